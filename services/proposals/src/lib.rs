@@ -1,0 +1,1 @@
+//! prop3d-proposals
