@@ -1,0 +1,220 @@
+use super::*;
+
+fn calib() -> Calib {
+    let mut c = Calib::default();
+    c.p2 = [
+        721.5, 0.0, 609.6, 44.9, 0.0, 721.5, 172.9, 0.2, 0.0, 0.0, 1.0, 0.003,
+    ];
+    c.p3 = [
+        721.5, 0.0, 609.6, -339.5, 0.0, 721.5, 172.9, 2.2, 0.0, 0.0, 1.0, 0.003,
+    ];
+    c
+}
+
+fn stereo(w: u32, h: u32) -> StereoHeader {
+    StereoHeader {
+        frame: FrameHeader::new(7, 100),
+        width: w,
+        height: h,
+        format: PixelFormat::Rgb8 as u32,
+        _reserved: 0,
+        calib: calib(),
+    }
+}
+
+#[test]
+fn stamps_append_and_derive() {
+    let mut h = FrameHeader::new(3, 10);
+    h.push_stamp(StageId::Source, 10, 12);
+    let d = h.derive(StageId::Depth, 20, 30);
+    assert_eq!(d.frame_id, 3);
+    assert_eq!(d.stamps().len(), 2);
+    assert_eq!(d.stamp(StageId::Depth).map(|s| s.published_ns), Some(30));
+    assert!(d.validate("t").is_ok());
+    // Overflowing the list keeps the newest stage in the last slot.
+    let mut f = d;
+    for i in 0..20 {
+        f.push_stamp(StageId::Sink, i, i);
+    }
+    assert_eq!(f.n_stamps as usize, MAX_STAMPS);
+    assert_eq!(f.stamps()[MAX_STAMPS - 1].received_ns, 19);
+}
+
+#[test]
+fn malformed_frame_headers_are_rejected() {
+    let mut h = FrameHeader::new(1, 1);
+    h.n_stamps = 9;
+    assert!(matches!(
+        h.validate("x"),
+        Err(WireError::OutOfRange {
+            field: "frame.n_stamps",
+            ..
+        })
+    ));
+    let mut h = FrameHeader::new(1, 1);
+    h.push_stamp(StageId::Source, 5, 5);
+    h.stamps[0].stage = 99;
+    assert!(h.validate("x").is_err());
+    let mut h = FrameHeader::new(1, 1);
+    h.push_stamp(StageId::Source, 9, 5);
+    assert!(h.validate("x").is_err());
+}
+
+#[test]
+fn stereo_validation_checks_sizes() {
+    let h = stereo(4, 2);
+    let payload = vec![1u8; 2 * 4 * 2 * 3];
+    let v = StereoFrame::view(&h, &payload).expect("valid");
+    assert_eq!(v.left.len(), 24);
+    assert_eq!(v.right.len(), 24);
+    // One byte short.
+    assert!(matches!(
+        StereoFrame::validate(&h, &payload[1..]),
+        Err(WireError::LengthMismatch {
+            expected: 48,
+            actual: 47,
+            ..
+        })
+    ));
+    let mut bad = h;
+    bad.format = 2;
+    assert!(StereoFrame::validate(&bad, &payload).is_err());
+    let mut bad = h;
+    bad.width = 0;
+    assert!(StereoFrame::validate(&bad, &payload).is_err());
+    let mut bad = h;
+    bad.width = u32::MAX;
+    assert!(StereoFrame::validate(&bad, &payload).is_err());
+    let mut bad = h;
+    bad.calib.p3 = bad.calib.p2; // no baseline
+    assert!(StereoFrame::validate(&bad, &payload).is_err());
+    let mut bad = h;
+    bad.calib.r0_rect[4] = f64::NAN;
+    assert!(matches!(
+        StereoFrame::validate(&bad, &payload),
+        Err(WireError::NotFinite {
+            field: "calib.r0_rect",
+            ..
+        })
+    ));
+}
+
+#[test]
+fn calib_baseline_matches_kitti() {
+    let c = calib();
+    assert!((c.baseline_m() - 0.5327).abs() < 1e-3, "{}", c.baseline_m());
+}
+
+#[test]
+fn lidar_and_depth_validation() {
+    let h = LidarHeader {
+        frame: FrameHeader::new(1, 1),
+        n_points: 3,
+        _reserved: 0,
+        calib: calib(),
+    };
+    assert!(LidarScan::validate(&h, &[LidarPoint::default(); 3]).is_ok());
+    assert!(LidarScan::validate(&h, &[LidarPoint::default(); 2]).is_err());
+    let mut big = h;
+    big.n_points = MAX_LIDAR_POINTS + 1;
+    assert!(LidarScan::validate(&big, &[]).is_err());
+
+    let d = DepthHeader {
+        frame: FrameHeader::new(1, 1),
+        source: DepthSource::Hybrid as u32,
+        width: 3,
+        height: 2,
+        n_stereo_points: 1,
+        n_lidar_points: 2,
+        _reserved: 0,
+        focal_px: 721.5,
+        baseline_m: 0.54,
+        calib: calib(),
+    };
+    let payload = vec![0.5f32; 6 + 4 + 8];
+    let v = DepthFrame::view(&d, &payload).expect("valid");
+    assert_eq!(v.disparity.len(), 6);
+    assert_eq!(v.stereo_points.len(), 4);
+    assert_eq!(v.lidar_points.len(), 8);
+    let mut bad = d;
+    bad.source = DepthSource::Stereo as u32; // stereo frame with lidar points
+    assert!(DepthFrame::validate(&bad, &payload).is_err());
+    let mut bad = d;
+    bad.height = 0;
+    assert!(DepthFrame::validate(&bad, &payload).is_err());
+    let mut bad = d;
+    bad.source = 0;
+    assert!(DepthFrame::validate(&bad, &payload).is_err());
+}
+
+#[test]
+fn plane_and_box_validation() {
+    let h = GroundHeader::default();
+    let good = GroundPlane {
+        normal: [0.0, -1.0, 0.0],
+        offset: 1.65,
+        sigma: 0.05,
+        inlier_fraction: 0.8,
+        flags: GroundPlane::VALID,
+        _reserved: 0,
+    };
+    assert!(GroundPlaneMsg::validate(&h, &[good]).is_ok());
+    assert!(GroundPlaneMsg::validate(&h, &[good, good]).is_err());
+    let mut bad = good;
+    bad.normal = [0.0, -2.0, 0.0];
+    assert!(GroundPlaneMsg::validate(&h, &[bad]).is_err());
+    let mut bad = good;
+    bad.flags = 8;
+    assert!(GroundPlaneMsg::validate(&h, &[bad]).is_err());
+
+    let ph = ProposalHeader {
+        count: 1,
+        calib: calib(),
+        ..Default::default()
+    };
+    let p = Proposal {
+        class: 0,
+        size: [1.5, 1.6, 3.9],
+        ..Default::default()
+    };
+    assert!(ProposalSet::validate(&ph, &[p]).is_ok());
+    let mut bad = p;
+    bad.class = 3;
+    assert!(matches!(
+        ProposalSet::validate(&ph, &[bad]),
+        Err(WireError::BadElement { index: 0, .. })
+    ));
+    let mut bad = p;
+    bad.size[1] = 0.0;
+    assert!(ProposalSet::validate(&ph, &[bad]).is_err());
+    let dh = DetectionHeader {
+        count: 1,
+        ..Default::default()
+    };
+    let d = Detection {
+        class: 2,
+        score: f32::NAN,
+        size: [1.7, 0.6, 1.8],
+        ..Default::default()
+    };
+    assert!(DetectionSet::validate(&dh, &[d]).is_err());
+}
+
+#[test]
+fn type_names_carry_versions() {
+    use iceoryx2::prelude::ZeroCopySend;
+    // SAFETY: type_name only returns the static string set by the derive.
+    let names = unsafe {
+        [
+            StereoHeader::type_name(),
+            LidarHeader::type_name(),
+            DepthHeader::type_name(),
+            GroundPlane::type_name(),
+            ProposalHeader::type_name(),
+            DetectionHeader::type_name(),
+        ]
+    };
+    for n in names {
+        assert!(n.starts_with("prop3d.") && n.ends_with(".v1"), "{n}");
+    }
+}

@@ -1,0 +1,678 @@
+//! The message types of `DESIGN.md`, one section each.
+
+use crate::{
+    FrameHeader, MAX_BOXES, MAX_CLOUD_POINTS, MAX_IMAGE_SIDE, MAX_LIDAR_POINTS, Message, WireError,
+    check_finite, check_finite32, check_range,
+};
+use iceoryx2::prelude::ZeroCopySend;
+
+// ---------------------------------------------------------------------------------------------------------
+// Calibration
+
+/// The calibration a frame was taken with (KITTI conventions, row-major, f64), carried in every sensor
+/// message so that no stage needs the dataset on disk.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("prop3d.Calib.v1")]
+#[repr(C)]
+pub struct Calib {
+    /// Left colour camera projection (3x4), rectified.
+    pub p2: [f64; 12],
+    /// Right colour camera projection (3x4), rectified.
+    pub p3: [f64; 12],
+    /// Rectifying rotation (3x3).
+    pub r0_rect: [f64; 9],
+    /// Velodyne to (unrectified) camera 0 (3x4).
+    pub tr_velo_to_cam: [f64; 12],
+}
+
+impl Default for Calib {
+    fn default() -> Self {
+        let mut r0 = [0.0; 9];
+        r0[0] = 1.0;
+        r0[4] = 1.0;
+        r0[8] = 1.0;
+        Self {
+            p2: [0.0; 12],
+            p3: [0.0; 12],
+            r0_rect: r0,
+            tr_velo_to_cam: [0.0; 12],
+        }
+    }
+}
+
+impl Calib {
+    /// Focal length in pixels (P2[0,0]).
+    pub fn focal_px(&self) -> f64 {
+        self.p2[0]
+    }
+
+    /// Stereo baseline in metres, from the P2/P3 translations.
+    pub fn baseline_m(&self) -> f64 {
+        if self.p2[0] == 0.0 {
+            return 0.0;
+        }
+        (self.p2[3] - self.p3[3]) / self.p2[0]
+    }
+
+    fn validate(&self, message: &'static str, need_stereo: bool) -> Result<(), WireError> {
+        check_finite(message, "calib.p2", &self.p2)?;
+        check_finite(message, "calib.p3", &self.p3)?;
+        check_finite(message, "calib.r0_rect", &self.r0_rect)?;
+        check_finite(message, "calib.tr_velo_to_cam", &self.tr_velo_to_cam)?;
+        if self.p2[0] <= 0.0 {
+            return Err(WireError::OutOfRange {
+                message,
+                field: "calib.p2[0]",
+                value: 0,
+                expected: "focal length > 0",
+            });
+        }
+        if need_stereo && self.baseline_m() <= 0.0 {
+            return Err(WireError::OutOfRange {
+                message,
+                field: "calib.p3",
+                value: 0,
+                expected: "a positive stereo baseline from P2/P3",
+            });
+        }
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// StereoFrame
+
+/// Pixel formats of [`StereoHeader::format`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum PixelFormat {
+    Gray8 = 1,
+    Rgb8 = 3,
+}
+
+impl PixelFormat {
+    pub fn from_u32(v: u32) -> Option<Self> {
+        match v {
+            1 => Some(Self::Gray8),
+            3 => Some(Self::Rgb8),
+            _ => None,
+        }
+    }
+
+    /// Bytes per pixel.
+    pub fn channels(self) -> usize {
+        self as usize
+    }
+}
+
+/// Header of a rectified stereo pair. Payload: `[u8]`, the left image then the right image, row-major,
+/// `width * height * channels` bytes each.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("prop3d.StereoFrame.v1")]
+#[repr(C)]
+pub struct StereoHeader {
+    pub frame: FrameHeader,
+    pub width: u32,
+    pub height: u32,
+    /// A [`PixelFormat`] value.
+    pub format: u32,
+    pub _reserved: u32,
+    pub calib: Calib,
+}
+
+impl StereoHeader {
+    /// Bytes of one image.
+    pub fn image_bytes(&self) -> usize {
+        let c = PixelFormat::from_u32(self.format).map_or(0, PixelFormat::channels);
+        self.width as usize * self.height as usize * c
+    }
+}
+
+/// Marker for the stereo topic.
+#[derive(Debug)]
+pub struct StereoFrame;
+
+/// A validated stereo message.
+#[derive(Debug, Clone, Copy)]
+pub struct StereoView<'a> {
+    pub header: &'a StereoHeader,
+    pub left: &'a [u8],
+    pub right: &'a [u8],
+}
+
+impl StereoFrame {
+    /// Validates and splits a received message.
+    pub fn view<'a>(h: &'a StereoHeader, payload: &'a [u8]) -> Result<StereoView<'a>, WireError> {
+        Self::validate(h, payload)?;
+        let (left, right) = payload.split_at(h.image_bytes());
+        Ok(StereoView {
+            header: h,
+            left,
+            right,
+        })
+    }
+}
+
+impl Message for StereoFrame {
+    type Header = StereoHeader;
+    type Elem = u8;
+    const NAME: &'static str = "StereoFrame";
+
+    fn frame(h: &StereoHeader) -> &FrameHeader {
+        &h.frame
+    }
+    fn frame_mut(h: &mut StereoHeader) -> &mut FrameHeader {
+        &mut h.frame
+    }
+    fn expected_len(h: &StereoHeader) -> Result<usize, WireError> {
+        check_range(Self::NAME, "width", h.width, 1, MAX_IMAGE_SIDE, "1..=8192")?;
+        check_range(
+            Self::NAME,
+            "height",
+            h.height,
+            1,
+            MAX_IMAGE_SIDE,
+            "1..=8192",
+        )?;
+        if PixelFormat::from_u32(h.format).is_none() {
+            return Err(WireError::OutOfRange {
+                message: Self::NAME,
+                field: "format",
+                value: h.format.into(),
+                expected: "1 (Gray8) or 3 (Rgb8)",
+            });
+        }
+        h.calib.validate(Self::NAME, true)?;
+        Ok(2 * h.image_bytes())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// LidarScan
+
+/// One Velodyne return, in the Velodyne frame (x forward, y left, z up; metres).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("prop3d.LidarPoint.v1")]
+#[repr(C)]
+pub struct LidarPoint {
+    pub x: f32,
+    pub y: f32,
+    pub z: f32,
+    pub reflectance: f32,
+}
+
+/// Header of a LIDAR sweep. Payload: `[LidarPoint]`, `n_points` long.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("prop3d.LidarScan.v1")]
+#[repr(C)]
+pub struct LidarHeader {
+    pub frame: FrameHeader,
+    pub n_points: u32,
+    pub _reserved: u32,
+    pub calib: Calib,
+}
+
+/// Marker for the LIDAR topic.
+#[derive(Debug)]
+pub struct LidarScan;
+
+impl Message for LidarScan {
+    type Header = LidarHeader;
+    type Elem = LidarPoint;
+    const NAME: &'static str = "LidarScan";
+
+    fn frame(h: &LidarHeader) -> &FrameHeader {
+        &h.frame
+    }
+    fn frame_mut(h: &mut LidarHeader) -> &mut FrameHeader {
+        &mut h.frame
+    }
+    fn expected_len(h: &LidarHeader) -> Result<usize, WireError> {
+        check_range(
+            Self::NAME,
+            "n_points",
+            h.n_points,
+            0,
+            MAX_LIDAR_POINTS,
+            "<= 400000",
+        )?;
+        h.calib.validate(Self::NAME, false)?;
+        Ok(h.n_points as usize)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// DepthFrame
+
+/// Which sensor produced a depth frame ([`DepthHeader::source`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum DepthSource {
+    Stereo = 1,
+    Lidar = 2,
+    Hybrid = 3,
+}
+
+impl DepthSource {
+    pub fn from_u32(v: u32) -> Option<Self> {
+        match v {
+            1 => Some(Self::Stereo),
+            2 => Some(Self::Lidar),
+            3 => Some(Self::Hybrid),
+            _ => None,
+        }
+    }
+}
+
+/// Header of a depth frame. Payload: `[f32]` = the disparity map (`width * height`, <= 0 means invalid),
+/// then `n_stereo_points` points, then `n_lidar_points` points, each `x, y, z, intensity` in rectified
+/// camera coordinates (x right, y down, z forward, metres).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("prop3d.DepthFrame.v1")]
+#[repr(C)]
+pub struct DepthHeader {
+    pub frame: FrameHeader,
+    /// A [`DepthSource`] value.
+    pub source: u32,
+    /// Disparity map size (0 x 0 when there is none).
+    pub width: u32,
+    pub height: u32,
+    pub n_stereo_points: u32,
+    pub n_lidar_points: u32,
+    pub _reserved: u32,
+    pub focal_px: f64,
+    pub baseline_m: f64,
+    pub calib: Calib,
+}
+
+/// Marker for the depth topic.
+#[derive(Debug)]
+pub struct DepthFrame;
+
+/// A validated depth message.
+#[derive(Debug, Clone, Copy)]
+pub struct DepthView<'a> {
+    pub header: &'a DepthHeader,
+    pub source: DepthSource,
+    pub disparity: &'a [f32],
+    /// Stereo points, 4 floats each.
+    pub stereo_points: &'a [f32],
+    /// LIDAR points, 4 floats each.
+    pub lidar_points: &'a [f32],
+}
+
+impl DepthFrame {
+    pub fn view<'a>(h: &'a DepthHeader, payload: &'a [f32]) -> Result<DepthView<'a>, WireError> {
+        Self::validate(h, payload)?;
+        let n_disp = h.width as usize * h.height as usize;
+        let (disparity, rest) = payload.split_at(n_disp);
+        let (stereo_points, lidar_points) = rest.split_at(4 * h.n_stereo_points as usize);
+        Ok(DepthView {
+            header: h,
+            source: DepthSource::from_u32(h.source).unwrap_or(DepthSource::Stereo),
+            disparity,
+            stereo_points,
+            lidar_points,
+        })
+    }
+}
+
+impl Message for DepthFrame {
+    type Header = DepthHeader;
+    type Elem = f32;
+    const NAME: &'static str = "DepthFrame";
+
+    fn frame(h: &DepthHeader) -> &FrameHeader {
+        &h.frame
+    }
+    fn frame_mut(h: &mut DepthHeader) -> &mut FrameHeader {
+        &mut h.frame
+    }
+    fn expected_len(h: &DepthHeader) -> Result<usize, WireError> {
+        let Some(source) = DepthSource::from_u32(h.source) else {
+            return Err(WireError::OutOfRange {
+                message: Self::NAME,
+                field: "source",
+                value: h.source.into(),
+                expected: "1 (stereo), 2 (lidar) or 3 (hybrid)",
+            });
+        };
+        check_range(Self::NAME, "width", h.width, 0, MAX_IMAGE_SIDE, "<= 8192")?;
+        check_range(Self::NAME, "height", h.height, 0, MAX_IMAGE_SIDE, "<= 8192")?;
+        if (h.width == 0) != (h.height == 0) {
+            return Err(WireError::OutOfRange {
+                message: Self::NAME,
+                field: "width",
+                value: h.width.into(),
+                expected: "0 exactly when height is 0",
+            });
+        }
+        check_range(
+            Self::NAME,
+            "n_stereo_points",
+            h.n_stereo_points,
+            0,
+            MAX_CLOUD_POINTS,
+            "<= 1000000",
+        )?;
+        check_range(
+            Self::NAME,
+            "n_lidar_points",
+            h.n_lidar_points,
+            0,
+            MAX_LIDAR_POINTS,
+            "<= 400000",
+        )?;
+        let has_stereo = h.width > 0 || h.n_stereo_points > 0;
+        let has_lidar = h.n_lidar_points > 0;
+        let consistent = match source {
+            DepthSource::Stereo => !has_lidar,
+            DepthSource::Lidar => !has_stereo,
+            DepthSource::Hybrid => true,
+        };
+        if !consistent {
+            return Err(WireError::OutOfRange {
+                message: Self::NAME,
+                field: "source",
+                value: h.source.into(),
+                expected: "stereo frames carry no lidar points and lidar frames no stereo data",
+            });
+        }
+        check_finite(Self::NAME, "focal_px", &[h.focal_px, h.baseline_m])?;
+        if h.width > 0 && (h.focal_px <= 0.0 || h.baseline_m <= 0.0) {
+            return Err(WireError::OutOfRange {
+                message: Self::NAME,
+                field: "baseline_m",
+                value: 0,
+                expected: "focal_px > 0 and baseline_m > 0 with a disparity map",
+            });
+        }
+        h.calib.validate(Self::NAME, false)?;
+        Ok(h.width as usize * h.height as usize
+            + 4 * (h.n_stereo_points as usize + h.n_lidar_points as usize))
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// GroundPlane
+
+/// The ground plane `normal . X + offset = 0` in rectified camera coordinates (KITTI `planes`: `a b c d`,
+/// normal pointing up, about (0, -1, 0), offset about the camera height 1.65 m).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("prop3d.GroundPlane.v1")]
+#[repr(C)]
+pub struct GroundPlane {
+    pub normal: [f32; 3],
+    pub offset: f32,
+    /// Standard deviation of road points about the plane (m).
+    pub sigma: f32,
+    /// Share of candidate road points within the inlier band.
+    pub inlier_fraction: f32,
+    /// [`GroundPlane::VALID`] and/or [`GroundPlane::FALLBACK`].
+    pub flags: u32,
+    pub _reserved: u32,
+}
+
+impl GroundPlane {
+    /// The plane passed the plausibility gate on this frame.
+    pub const VALID: u32 = 1;
+    /// The fit was rejected; this is the last good plane (or the default), not a fit to this frame.
+    pub const FALLBACK: u32 = 2;
+}
+
+/// Header of a ground plane message: the frame header alone. Payload: `[GroundPlane]` of length 1.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("prop3d.GroundPlaneHeader.v1")]
+#[repr(C)]
+pub struct GroundHeader {
+    pub frame: FrameHeader,
+}
+
+/// Marker for the ground-plane topic.
+#[derive(Debug)]
+pub struct GroundPlaneMsg;
+
+impl Message for GroundPlaneMsg {
+    type Header = GroundHeader;
+    type Elem = GroundPlane;
+    const NAME: &'static str = "GroundPlane";
+
+    fn frame(h: &GroundHeader) -> &FrameHeader {
+        &h.frame
+    }
+    fn frame_mut(h: &mut GroundHeader) -> &mut FrameHeader {
+        &mut h.frame
+    }
+    fn expected_len(_h: &GroundHeader) -> Result<usize, WireError> {
+        Ok(1)
+    }
+    fn validate_elements(_h: &GroundHeader, payload: &[GroundPlane]) -> Result<(), WireError> {
+        for (index, p) in payload.iter().enumerate() {
+            check_finite32(Self::NAME, "normal", &p.normal)?;
+            check_finite32(
+                Self::NAME,
+                "offset",
+                &[p.offset, p.sigma, p.inlier_fraction],
+            )?;
+            if p.flags & !(GroundPlane::VALID | GroundPlane::FALLBACK) != 0 {
+                return Err(WireError::BadElement {
+                    message: Self::NAME,
+                    index,
+                    reason: "unknown flag bits",
+                });
+            }
+            let norm = p.normal.iter().map(|v| v * v).sum::<f32>().sqrt();
+            if p.flags != 0 && (norm - 1.0).abs() > 1e-3 {
+                return Err(WireError::BadElement {
+                    message: Self::NAME,
+                    index,
+                    reason: "normal is not a unit vector",
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// ProposalSet and DetectionSet
+
+/// Object classes on the wire.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum ObjectClass {
+    Car = 0,
+    Pedestrian = 1,
+    Cyclist = 2,
+}
+
+impl ObjectClass {
+    pub const ALL: [ObjectClass; 3] = [Self::Car, Self::Pedestrian, Self::Cyclist];
+
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Self::ALL.get(v as usize).copied()
+    }
+
+    /// The KITTI label name.
+    pub fn kitti_name(self) -> &'static str {
+        match self {
+            Self::Car => "Car",
+            Self::Pedestrian => "Pedestrian",
+            Self::Cyclist => "Cyclist",
+        }
+    }
+}
+
+/// One 3D box proposal.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("prop3d.Proposal.v1")]
+#[repr(C)]
+pub struct Proposal {
+    /// An [`ObjectClass`] value.
+    pub class: u32,
+    /// Index of the size template within the class.
+    pub template: u32,
+    /// KITTI location: bottom centre in rectified camera coordinates (m).
+    pub location: [f32; 3],
+    /// KITTI dimensions h, w, l (m).
+    pub size: [f32; 3],
+    /// KITTI rotation_y (rad).
+    pub yaw: f32,
+    /// The 3DOP energy (lower is better).
+    pub energy: f32,
+    /// The projected 2D box x1, y1, x2, y2 (pixels, clipped to the image).
+    pub bbox2d: [f32; 4],
+}
+
+/// Header of a proposal set. Payload: `[Proposal]`, `count` long, best first.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("prop3d.ProposalSet.v1")]
+#[repr(C)]
+pub struct ProposalHeader {
+    pub frame: FrameHeader,
+    pub count: u32,
+    pub _reserved: u32,
+    /// The image size the 2D boxes refer to.
+    pub image_width: u32,
+    pub image_height: u32,
+    pub calib: Calib,
+}
+
+/// Marker for the proposal topic.
+#[derive(Debug)]
+pub struct ProposalSet;
+
+fn check_box(
+    message: &'static str,
+    index: usize,
+    class: u32,
+    location: &[f32; 3],
+    size: &[f32; 3],
+    angles: &[f32],
+    bbox2d: &[f32; 4],
+) -> Result<(), WireError> {
+    if ObjectClass::from_u32(class).is_none() {
+        return Err(WireError::BadElement {
+            message,
+            index,
+            reason: "unknown class",
+        });
+    }
+    let finite = location
+        .iter()
+        .chain(size)
+        .chain(angles)
+        .chain(bbox2d)
+        .all(|v| v.is_finite());
+    if !finite {
+        return Err(WireError::BadElement {
+            message,
+            index,
+            reason: "non-finite value",
+        });
+    }
+    if size.iter().any(|s| *s <= 0.0) {
+        return Err(WireError::BadElement {
+            message,
+            index,
+            reason: "non-positive box size",
+        });
+    }
+    Ok(())
+}
+
+impl Message for ProposalSet {
+    type Header = ProposalHeader;
+    type Elem = Proposal;
+    const NAME: &'static str = "ProposalSet";
+
+    fn frame(h: &ProposalHeader) -> &FrameHeader {
+        &h.frame
+    }
+    fn frame_mut(h: &mut ProposalHeader) -> &mut FrameHeader {
+        &mut h.frame
+    }
+    fn expected_len(h: &ProposalHeader) -> Result<usize, WireError> {
+        check_range(Self::NAME, "count", h.count, 0, MAX_BOXES, "<= 16384")?;
+        h.calib.validate(Self::NAME, false)?;
+        Ok(h.count as usize)
+    }
+    fn validate_elements(_h: &ProposalHeader, payload: &[Proposal]) -> Result<(), WireError> {
+        for (i, p) in payload.iter().enumerate() {
+            check_box(
+                Self::NAME,
+                i,
+                p.class,
+                &p.location,
+                &p.size,
+                &[p.yaw, p.energy],
+                &p.bbox2d,
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// One scored detection.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("prop3d.Detection.v1")]
+#[repr(C)]
+pub struct Detection {
+    /// An [`ObjectClass`] value.
+    pub class: u32,
+    pub score: f32,
+    /// KITTI observation angle alpha (rad).
+    pub alpha: f32,
+    /// KITTI location: bottom centre in rectified camera coordinates (m).
+    pub location: [f32; 3],
+    /// KITTI dimensions h, w, l (m).
+    pub size: [f32; 3],
+    pub rotation_y: f32,
+    /// x1, y1, x2, y2 (pixels).
+    pub bbox2d: [f32; 4],
+}
+
+/// Header of a detection set. Payload: `[Detection]`, `count` long.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("prop3d.DetectionSet.v1")]
+#[repr(C)]
+pub struct DetectionHeader {
+    pub frame: FrameHeader,
+    pub count: u32,
+    pub _reserved: u32,
+}
+
+/// Marker for the detection topic.
+#[derive(Debug)]
+pub struct DetectionSet;
+
+impl Message for DetectionSet {
+    type Header = DetectionHeader;
+    type Elem = Detection;
+    const NAME: &'static str = "DetectionSet";
+
+    fn frame(h: &DetectionHeader) -> &FrameHeader {
+        &h.frame
+    }
+    fn frame_mut(h: &mut DetectionHeader) -> &mut FrameHeader {
+        &mut h.frame
+    }
+    fn expected_len(h: &DetectionHeader) -> Result<usize, WireError> {
+        check_range(Self::NAME, "count", h.count, 0, MAX_BOXES, "<= 16384")?;
+        Ok(h.count as usize)
+    }
+    fn validate_elements(_h: &DetectionHeader, payload: &[Detection]) -> Result<(), WireError> {
+        for (i, d) in payload.iter().enumerate() {
+            check_box(
+                Self::NAME,
+                i,
+                d.class,
+                &d.location,
+                &d.size,
+                &[d.score, d.alpha, d.rotation_y],
+                &d.bbox2d,
+            )?;
+        }
+        Ok(())
+    }
+}
