@@ -1,0 +1,281 @@
+//! Intersection-over-union in the image, in bird's-eye view (exact convex polygon clipping of rotated
+//! rectangles) and in 3D (BEV intersection times the vertical overlap of `[y - h, y]`, as the KITTI devkit).
+//!
+//! Nothing here allocates: polygons are clipped in fixed-size stack buffers.
+
+use crate::box3d::{Box2d, Box3d};
+
+/// Most vertices a clipped polygon may have (inputs are limited to [`MAX_POLY`] vertices each).
+const CAP: usize = 2 * MAX_POLY;
+/// Most vertices accepted per input polygon by [`convex_polygon_intersection`].
+pub const MAX_POLY: usize = 16;
+
+/// Intersection area of two image boxes.
+pub fn box2d_intersection(a: &Box2d, b: &Box2d) -> f64 {
+    let iw = a.x2.min(b.x2) - a.x1.max(b.x1);
+    let ih = a.y2.min(b.y2) - a.y1.max(b.y1);
+    if iw <= 0.0 || ih <= 0.0 { 0.0 } else { iw * ih }
+}
+
+/// IoU of two image boxes (KITTI devkit `boxoverlap` with the union criterion). 0 if the union is empty.
+pub fn box2d_iou(a: &Box2d, b: &Box2d) -> f64 {
+    let inter = box2d_intersection(a, b);
+    let union = a.area() + b.area() - inter;
+    if union > 0.0 { inter / union } else { 0.0 }
+}
+
+/// Signed area of a polygon (positive when counter-clockwise in the (x, z) plane as drawn with x right and
+/// z up).
+fn signed_area(p: &[[f64; 2]]) -> f64 {
+    let n = p.len();
+    let mut s = 0.0;
+    for i in 0..n {
+        let a = p[i];
+        let b = p[(i + 1) % n];
+        s += a[0] * b[1] - a[1] * b[0];
+    }
+    s / 2.0
+}
+
+/// Area of a simple polygon given by its vertices in order (either orientation).
+pub fn convex_polygon_area(p: &[[f64; 2]]) -> f64 {
+    signed_area(p).abs()
+}
+
+/// Intersection area of two convex polygons (any orientation, at most [`MAX_POLY`] vertices each; extra
+/// vertices are ignored), by Sutherland-Hodgman clipping. Exact up to floating-point rounding.
+pub fn convex_polygon_intersection(a: &[[f64; 2]], b: &[[f64; 2]]) -> f64 {
+    let a = &a[..a.len().min(MAX_POLY)];
+    let b = &b[..b.len().min(MAX_POLY)];
+    if a.len() < 3 || b.len() < 3 {
+        return 0.0;
+    }
+    let mut cur = [[0.0f64; 2]; CAP];
+    let mut nxt = [[0.0f64; 2]; CAP];
+    let mut n = a.len();
+    cur[..n].copy_from_slice(a);
+    // Clip polygon must be counter-clockwise so that "inside" is to the left of each edge.
+    let orient = if signed_area(b) >= 0.0 { 1.0 } else { -1.0 };
+    let m = b.len();
+    for i in 0..m {
+        let e0 = b[i];
+        let e1 = b[(i + 1) % m];
+        let ex = e1[0] - e0[0];
+        let ey = e1[1] - e0[1];
+        let side = |p: [f64; 2]| orient * (ex * (p[1] - e0[1]) - ey * (p[0] - e0[0]));
+        let mut k = 0;
+        for j in 0..n {
+            let p = cur[j];
+            let q = cur[(j + 1) % n];
+            let sp = side(p);
+            let sq = side(q);
+            if sp >= 0.0 {
+                if k < CAP {
+                    nxt[k] = p;
+                    k += 1;
+                }
+                if sq < 0.0 && k < CAP {
+                    let t = sp / (sp - sq);
+                    nxt[k] = [p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])];
+                    k += 1;
+                }
+            } else if sq >= 0.0 && k < CAP {
+                let t = sp / (sp - sq);
+                nxt[k] = [p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])];
+                k += 1;
+            }
+        }
+        n = k;
+        if n < 3 {
+            return 0.0;
+        }
+        std::mem::swap(&mut cur, &mut nxt);
+    }
+    convex_polygon_area(&cur[..n])
+}
+
+/// Intersection area of the bird's-eye-view footprints (rotated rectangles in the x-z plane).
+pub fn bev_intersection(a: &Box3d, b: &Box3d) -> f64 {
+    convex_polygon_intersection(&a.bev_corners(), &b.bev_corners())
+}
+
+/// Bird's-eye-view IoU of two boxes. 0 if the union is empty.
+pub fn bev_iou(a: &Box3d, b: &Box3d) -> f64 {
+    let inter = bev_intersection(a, b);
+    let union = a.l * a.w + b.l * b.w - inter;
+    if union > 0.0 { inter / union } else { 0.0 }
+}
+
+/// Overlap of the vertical extents `[y - h, y]` (camera y points down, `y` is the bottom), metres.
+pub fn vertical_overlap(a: &Box3d, b: &Box3d) -> f64 {
+    let top = (a.location[1] - a.h).max(b.location[1] - b.h);
+    let bottom = a.location[1].min(b.location[1]);
+    (bottom - top).max(0.0)
+}
+
+/// 3D intersection volume: BEV intersection area times vertical overlap.
+pub fn box3d_intersection(a: &Box3d, b: &Box3d) -> f64 {
+    let v = vertical_overlap(a, b);
+    if v <= 0.0 {
+        return 0.0;
+    }
+    bev_intersection(a, b) * v
+}
+
+/// 3D IoU of two boxes. 0 if the union is empty.
+pub fn box3d_iou(a: &Box3d, b: &Box3d) -> f64 {
+    let inter = box3d_intersection(a, b);
+    let union = a.volume() + b.volume() - inter;
+    if union > 0.0 { inter / union } else { 0.0 }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use std::f64::consts::PI;
+
+    #[test]
+    fn iou2d_hand() {
+        let a = Box2d::new(0.0, 0.0, 10.0, 10.0);
+        let b = Box2d::new(5.0, 0.0, 15.0, 10.0);
+        assert!((box2d_iou(&a, &b) - 50.0 / 150.0).abs() < 1e-12);
+        assert_eq!(box2d_iou(&a, &Box2d::new(20.0, 20.0, 30.0, 30.0)), 0.0);
+        assert!((box2d_iou(&a, &a) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn bev_axis_aligned_hand() {
+        // Two 4 x 2 footprints shifted by 1 m along x: intersection 3 x 2 = 6, union 8 + 8 - 6 = 10.
+        let a = Box3d::new([0.0, 0.0, 10.0], 1.5, 2.0, 4.0, 0.0);
+        let b = Box3d::new([1.0, 0.0, 10.0], 1.5, 2.0, 4.0, 0.0);
+        assert!((bev_iou(&a, &b) - 0.6).abs() < 1e-12);
+        // Rotating both by pi is the same footprint.
+        let c = Box3d::new([0.0, 0.0, 10.0], 1.5, 2.0, 4.0, PI);
+        assert!((bev_iou(&a, &c) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn iou3d_rotated_hand() {
+        // Two 2 x 2 squares (l = w = 2) centred at the same point, one rotated by 45 degrees: the
+        // intersection is a regular octagon of inradius 1, area 8 (sqrt 2 - 1) = 3.313708..., union
+        // 4 + 4 - 3.3137 = 4.6863. Heights: a spans y in [-2, 0], b spans [-2.5, -0.5]: overlap 1.5 m.
+        // Volumes 8 and 8, intersection 1.5 * 3.3137 = 4.97056, IoU = 4.97056 / (16 - 4.97056).
+        let a = Box3d::new([3.0, 0.0, 20.0], 2.0, 2.0, 2.0, 0.0);
+        let b = Box3d::new([3.0, -0.5, 20.0], 2.0, 2.0, 2.0, PI / 4.0);
+        let oct = 8.0 * (2f64.sqrt() - 1.0);
+        assert!((bev_intersection(&a, &b) - oct).abs() < 1e-9);
+        assert!((bev_iou(&a, &b) - oct / (8.0 - oct)).abs() < 1e-9);
+        let want = 1.5 * oct / (16.0 - 1.5 * oct);
+        assert!(
+            (box3d_iou(&a, &b) - want).abs() < 1e-6,
+            "{}",
+            box3d_iou(&a, &b)
+        );
+        assert!((want - 0.450_663_314_467).abs() < 1e-9);
+    }
+
+    #[test]
+    fn iou3d_no_vertical_overlap() {
+        let a = Box3d::new([0.0, 0.0, 10.0], 1.0, 2.0, 4.0, 0.3);
+        let b = Box3d::new([0.0, -1.0, 10.0], 1.0, 2.0, 4.0, 0.3);
+        assert_eq!(box3d_iou(&a, &b), 0.0);
+    }
+
+    fn arb_box() -> impl Strategy<Value = Box3d> {
+        (
+            -10.0..10.0f64,
+            0.0..3.0f64,
+            0.0..40.0f64,
+            0.3..3.0f64,
+            0.3..3.0f64,
+            0.3..6.0f64,
+            -PI..PI,
+        )
+            .prop_map(|(x, y, z, h, w, l, r)| Box3d::new([x, y, z], h, w, l, r))
+    }
+
+    fn near(a: &Box3d, dx: f64, dz: f64, dr: f64) -> Box3d {
+        let mut b = *a;
+        b.location[0] += dx;
+        b.location[2] += dz;
+        b.rotation_y += dr;
+        b
+    }
+
+    proptest! {
+        #[test]
+        fn iou_symmetric_and_bounded(a in arb_box(), b in arb_box(), dx in -2.0..2.0f64, dz in -2.0..2.0f64, dr in -1.0..1.0f64) {
+            // Random pairs rarely overlap; also test a perturbed copy.
+            for b in [b, near(&a, dx, dz, dr)] {
+                for (f, name) in [(bev_iou as fn(&Box3d, &Box3d) -> f64, "bev"), (box3d_iou, "3d")] {
+                    let ab = f(&a, &b);
+                    let ba = f(&b, &a);
+                    prop_assert!((0.0..=1.0 + 1e-12).contains(&ab), "{name} {ab}");
+                    prop_assert!((ab - ba).abs() < 1e-9, "{name} {ab} {ba}");
+                }
+                let a2 = a.project_box();
+                let b2 = b.project_box();
+                let i = box2d_iou(&a2, &b2);
+                prop_assert!((0.0..=1.0).contains(&i));
+                prop_assert!((i - box2d_iou(&b2, &a2)).abs() < 1e-12);
+            }
+        }
+
+        #[test]
+        fn iou_self_is_one(a in arb_box()) {
+            prop_assert!((bev_iou(&a, &a) - 1.0).abs() < 1e-9);
+            prop_assert!((box3d_iou(&a, &a) - 1.0).abs() < 1e-9);
+        }
+
+        #[test]
+        fn intersection_not_above_min_area(a in arb_box(), dx in -2.0..2.0f64, dz in -2.0..2.0f64, dr in -1.0..1.0f64) {
+            let b = near(&a, dx, dz, dr);
+            let i = bev_intersection(&a, &b);
+            prop_assert!(i <= a.l * a.w + 1e-9 && i <= b.l * b.w + 1e-9 && i >= 0.0);
+        }
+
+        #[test]
+        fn corners_round_trip(a in arb_box()) {
+            let b = Box3d::from_corners(&a.corners()).expect("non-degenerate");
+            for k in 0..3 {
+                prop_assert!((a.location[k] - b.location[k]).abs() < 1e-9);
+            }
+            prop_assert!((a.h - b.h).abs() < 1e-9 && (a.w - b.w).abs() < 1e-9 && (a.l - b.l).abs() < 1e-9);
+            prop_assert!(crate::normalize_angle(a.rotation_y - b.rotation_y).abs() < 1e-9);
+            let c = a.corners();
+            let d = b.corners();
+            for i in 0..8 {
+                for k in 0..3 {
+                    prop_assert!((c[i][k] - d[i][k]).abs() < 1e-9);
+                }
+            }
+        }
+
+        #[test]
+        fn project_back_project_identity(x in -20.0..20.0f64, y in -3.0..3.0f64, z in 1.0..80.0f64) {
+            let c = crate::calib::calib_000000();
+            let (u, v, w) = c.rect_to_image([x, y, z]);
+            let p = c.image_to_rect(u, v, w);
+            prop_assert!((p[0] - x).abs() < 1e-9 && (p[1] - y).abs() < 1e-9 && (p[2] - z).abs() < 1e-9);
+            let d = c.depth_to_disparity(w).expect("positive");
+            let q = c.disparity_to_rect(u, v, d).expect("positive");
+            prop_assert!((q[0] - x).abs() < 1e-9 && (q[1] - y).abs() < 1e-9 && (q[2] - z).abs() < 1e-9);
+        }
+    }
+
+    trait ProjectBox {
+        fn project_box(&self) -> Box2d;
+    }
+    impl ProjectBox for Box3d {
+        /// A cheap stand-in 2D box for the symmetry test.
+        fn project_box(&self) -> Box2d {
+            Box2d::new(
+                self.location[0] * 10.0,
+                self.location[2],
+                self.location[0] * 10.0 + self.l * 10.0,
+                self.location[2] + self.h * 10.0,
+            )
+        }
+    }
+}
