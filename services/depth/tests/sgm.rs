@@ -1,0 +1,240 @@
+//! SGM tests on synthetic pairs built in the test: the fast matcher against the scalar oracle, recovery
+//! of a known sub-pixel shift, occlusion removal by the left-right check, and named errors.
+
+use prop3d_depth::DepthError;
+use prop3d_depth::sgm::{INVALID_DISP, Paths, SgmConfig, SimdChoice, Sgm, reference};
+
+/// xorshift64*: deterministic test noise.
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545_f491_4f6c_dd1d)
+    }
+    fn unit(&mut self) -> f32 {
+        (self.next() >> 40) as f32 / (1u64 << 24) as f32
+    }
+}
+
+/// A smooth random texture `t(u, v)`, sampled bilinearly from a coarse random grid.
+struct Texture {
+    g: Vec<f32>,
+    gw: usize,
+    gh: usize,
+    cell: f32,
+}
+impl Texture {
+    fn new(seed: u64, w: usize, h: usize, cell: f32) -> Self {
+        let mut rng = Rng(seed | 1);
+        let gw = (w as f32 / cell) as usize + 4;
+        let gh = (h as f32 / cell) as usize + 4;
+        let g = (0..gw * gh).map(|_| rng.unit() * 255.0).collect();
+        Self { g, gw, gh, cell }
+    }
+    fn at(&self, u: f32, v: f32) -> f32 {
+        let (gu, gv) = (u / self.cell + 1.0, v / self.cell + 1.0);
+        let (i, j) = (gu.floor() as usize, gv.floor() as usize);
+        let (fu, fv) = (gu - gu.floor(), gv - gv.floor());
+        let i = i.min(self.gw - 2);
+        let j = j.min(self.gh - 2);
+        let g = |a: usize, b: usize| self.g[b * self.gw + a];
+        let top = g(i, j) * (1.0 - fu) + g(i + 1, j) * fu;
+        let bot = g(i, j + 1) * (1.0 - fu) + g(i + 1, j + 1) * fu;
+        top * (1.0 - fv) + bot * fv
+    }
+}
+
+fn quant(v: f32) -> u8 {
+    v.round().clamp(0.0, 255.0) as u8
+}
+
+/// A pair whose true disparity is `disp(x, y)` (right(x - d) = left(x)), rendered by inverse lookup
+/// from the textures of each layer; layers later in `layers` are in front.
+fn render(w: usize, h: usize, seed: u64, noise: f32, disp_of: impl Fn(f32, f32) -> f32) -> (Vec<u8>, Vec<u8>) {
+    let tex = Texture::new(seed, w + 64, h, 2.5);
+    let mut rng = Rng(seed.wrapping_mul(7) | 1);
+    let mut l = vec![0u8; w * h];
+    let mut r = vec![0u8; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let n = (rng.unit() - 0.5) * noise;
+            l[y * w + x] = quant(tex.at(x as f32 + 32.0, y as f32) + n);
+        }
+    }
+    // Right image: for each right pixel, the frontmost (largest disparity) left point that lands on it.
+    for y in 0..h {
+        for xr in 0..w {
+            let mut best: Option<(f32, f32)> = None; // (disparity, left u)
+            for xl in 0..w + 64 {
+                let d = disp_of(xl as f32, y as f32);
+                let u = xr as f32 + d; // left coordinate that maps to xr
+                if (u - xl as f32).abs() < 0.5 && best.is_none_or(|(bd, _)| d > bd) {
+                    best = Some((d, u));
+                }
+            }
+            let u = best.map(|(_, u)| u).unwrap_or(xr as f32 + disp_of(xr as f32, y as f32));
+            let n = (rng.unit() - 0.5) * noise;
+            r[y * w + xr] = quant(tex.at(u + 32.0, y as f32) + n);
+        }
+    }
+    (l, r)
+}
+
+fn raw_cfg(nd: usize, paths: Paths) -> SgmConfig {
+    SgmConfig {
+        num_disparities: nd,
+        paths,
+        speckle_size: 0,
+        median: false,
+        fill_holes: false,
+        ..SgmConfig::default()
+    }
+}
+
+fn reference_raw(l: &[u8], r: &[u8], w: usize, h: usize, cfg: &SgmConfig) -> Vec<f32> {
+    let cl = reference::census(l, w, h);
+    let cr = reference::census(r, w, h);
+    let cost = reference::cost_volume(&cl, &cr, w, h, cfg.num_disparities);
+    let sum = reference::aggregate(l, &cost, w, h, cfg);
+    reference::select(&sum, w, h, cfg)
+}
+
+#[test]
+fn fast_matches_reference_on_random_images() {
+    let mut rng = Rng(99);
+    for case in 0..6u64 {
+        let (w, h) = (37 + (rng.next() % 40) as usize, 9 + (rng.next() % 20) as usize);
+        let nd = [2usize, 7, 16, 24, 33, 64][case as usize];
+        let paths = if case % 2 == 0 { Paths::Four } else { Paths::Eight };
+        // Half the cases: pure noise; half: a shifted texture with noise (meaningful matches).
+        let (l, r) = if case < 3 {
+            let l: Vec<u8> = (0..w * h).map(|_| rng.next() as u8).collect();
+            let r: Vec<u8> = (0..w * h).map(|_| rng.next() as u8).collect();
+            (l, r)
+        } else {
+            render(w, h, case, 8.0, |x, _| 3.0 + x * 0.1)
+        };
+        for simd in [SimdChoice::Portable, SimdChoice::Avx2, SimdChoice::Auto] {
+            let mut cfg = raw_cfg(nd, paths);
+            cfg.simd = simd;
+            cfg.uniqueness = (case * 5) as u8;
+            cfg.p2_gamma = if case == 4 { 0 } else { 32 };
+            let want = reference_raw(&l, &r, w, h, &cfg);
+            let mut sgm = Sgm::new(w, h, cfg.clone()).expect("config");
+            let mut got = vec![0f32; w * h];
+            sgm.compute_raw(&l, &r, &mut got).expect("compute");
+            for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+                assert!(
+                    a.to_bits() == b.to_bits(),
+                    "case {case} {w}x{h} nd {nd} {paths:?} {:?}: pixel ({}, {}) fast {a} reference {b}",
+                    sgm.isa(),
+                    i % w,
+                    i / w
+                );
+            }
+            // The post-processed outputs agree too (same filters after the same raw map).
+            let mut full = vec![0f32; w * h];
+            let mut cfg_post = cfg.clone();
+            cfg_post.speckle_size = 10;
+            cfg_post.median = true;
+            cfg_post.fill_holes = true;
+            let mut sgm = Sgm::new(w, h, cfg_post.clone()).expect("config");
+            sgm.compute(&l, &r, &mut full).expect("compute");
+            let want = reference::sgm(&l, &r, w, h, &cfg_post).expect("reference");
+            assert_eq!(full, want, "case {case}: post-processed maps differ");
+        }
+    }
+}
+
+#[test]
+fn recovers_a_subpixel_shift_of_a_textured_plane() {
+    let (w, h) = (160, 48);
+    for &d in &[5.0f32, 9.3, 17.75] {
+        let (l, r) = render(w, h, 7, 0.0, |_, _| d);
+        let mut sgm = Sgm::new(w, h, raw_cfg(32, Paths::Four)).expect("config");
+        let mut out = vec![0f32; w * h];
+        sgm.compute_raw(&l, &r, &mut out).expect("compute");
+        // Interior pixels (away from the left border where x - d < 0 and the census borders).
+        let mut errs: Vec<f32> = Vec::new();
+        for y in 4..h - 4 {
+            for x in 40..w - 5 {
+                let v = out[y * w + x];
+                assert!(v >= 0.0, "d {d}: pixel ({x},{y}) invalid on a fully visible plane");
+                errs.push((v - d).abs());
+            }
+        }
+        let mean = errs.iter().sum::<f32>() / errs.len() as f32;
+        let max = errs.iter().copied().fold(0.0, f32::max);
+        assert!(mean <= 0.25, "d {d}: mean error {mean} px > 0.25");
+        assert!(max <= 0.6, "d {d}: max error {max} px");
+    }
+}
+
+#[test]
+fn left_right_check_removes_occluded_pixels() {
+    // Background at disparity 4, a foreground block at disparity 16 over x in [80, 130) (left image).
+    let (w, h) = (200, 40);
+    let fg = |x: f32, y: f32| (80.0..130.0).contains(&x) && (8.0..32.0).contains(&y);
+    let disp = |x: f32, y: f32| if fg(x, y) { 16.0 } else { 4.0 };
+    let (l, r) = render(w, h, 11, 2.0, disp);
+    let mut cfg = raw_cfg(32, Paths::Four);
+    cfg.uniqueness = 0;
+    let mut sgm = Sgm::new(w, h, cfg.clone()).expect("config");
+    let mut out = vec![0f32; w * h];
+    sgm.compute_raw(&l, &r, &mut out).expect("compute");
+    // Left pixels whose scene point is hidden in the right view: background x in [68, 80) (its right
+    // position x - 4 falls under the foreground, which covers right x in [64, 114)).
+    let (mut occ, mut occ_removed, mut occ_wrong, mut vis, mut vis_ok) = (0, 0, 0, 0, 0);
+    for y in 12..28 {
+        for x in 40..190 {
+            let v = out[y * w + x];
+            if (69..79).contains(&x) {
+                occ += 1;
+                occ_removed += usize::from(v == INVALID_DISP);
+                occ_wrong += usize::from(v >= 0.0 && (v - 4.0).abs() > 2.0);
+            } else if !(66..83).contains(&x) && !(127..133).contains(&x) {
+                vis += 1;
+                vis_ok += usize::from(v >= 0.0 && (v - disp(x as f32, y as f32)).abs() <= 1.0);
+            }
+        }
+    }
+    let removed = occ_removed as f32 / occ as f32;
+    let kept = vis_ok as f32 / vis as f32;
+    // The band's edge pixels keep near-background estimates (a valid guess); what must not survive is a
+    // wrong one.
+    assert!(removed >= 0.75, "only {:.0}% of occluded pixels removed", removed * 100.0);
+    assert!(occ_wrong * 20 <= occ, "{occ_wrong} of {occ} occluded pixels kept a wrong disparity");
+    assert!(kept >= 0.95, "only {:.0}% of visible pixels kept and correct", kept * 100.0);
+    // Without the check, the occluded band gets (wrong) estimates.
+    cfg.lr_max_diff = -1;
+    let mut sgm = Sgm::new(w, h, cfg).expect("config");
+    sgm.compute_raw(&l, &r, &mut out).expect("compute");
+    let filled = (12..28)
+        .flat_map(|y| (69..79).map(move |x| (x, y)))
+        .filter(|&(x, y)| out[y * w + x] >= 0.0)
+        .count();
+    assert!(filled as f32 >= 0.9 * occ as f32, "without the check the band should be matched");
+}
+
+#[test]
+fn bad_frames_and_configs_give_named_errors() {
+    let mut sgm = Sgm::new(64, 32, SgmConfig::default()).expect("config");
+    let img = vec![0u8; 64 * 32];
+    let mut out = vec![0f32; 64 * 32];
+    let err = sgm.compute(&img[..100], &img, &mut out).expect_err("short left image");
+    assert!(matches!(err, DepthError::BadSize { what: "left image", expected: 2048, actual: 100, .. }));
+    assert!(err.to_string().contains("left image"), "{err}");
+    let err = sgm.compute(&img, &img, &mut out[..5]).expect_err("short output");
+    assert!(matches!(err, DepthError::BadSize { what: "disparity map", .. }));
+
+    let cfg = SgmConfig { p2: 200, ..SgmConfig::default() };
+    let err = Sgm::new(64, 32, cfg).expect_err("p2 too large");
+    assert!(matches!(err, DepthError::BadConfig { field: "p2", value: 200, .. }), "{err}");
+    let cfg = SgmConfig { num_disparities: 1, ..SgmConfig::default() };
+    assert!(matches!(
+        Sgm::new(64, 32, cfg),
+        Err(DepthError::BadConfig { field: "num_disparities", .. })
+    ));
+}
