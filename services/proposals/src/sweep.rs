@@ -1,0 +1,309 @@
+//! Candidate boxes and the 3DOP energy (paper Sec. 3.1, 3.2 "Bounding Boxes Sampling and Scoring").
+//!
+//! A candidate is a template (size `h, w, l`) at one of two orientations (`theta in {0, 90 deg}`), placed
+//! with its bottom on the road plane (or, beyond [`FAR_SAMPLING_M`], also on the planes
+//! `y_road +- sigma_road`), at every voxel position of the grid. Its energy is
+//!
+//! `E = w_pcd phi_pcd + w_fs phi_fs + w_ht phi_ht + w_htc phi_htc`
+//!
+//! - `phi_pcd = sum_{v in box} P(v) / |box|` (fraction of occupied voxels),
+//! - `phi_fs  = sum_{v in box} (1 - F(v)) / |box|` (fraction of non-free voxels),
+//! - `phi_ht  = sum_{v in box} H_c(v) / |box|`,
+//! - `phi_htc = S(y) / (S(y+) - S(y) + eps)`, with `S` the sum of `H_c` over a box and `y+` the box grown
+//!   by [`GROW_M`] = 0.6 m on every face. The paper writes `phi_ht(y) / (phi_ht(y+) - phi_ht(y))`; read with
+//!   the box-normalised `phi_ht`, that denominator changes sign wherever the shell's mean equals the
+//!   box's mean, a pole inside the search space. We read it, as the text motivates ("the point cloud
+//!   surrounding the box should have lower values of the height prior relative to the box"), as the
+//!   ratio of the prior mass in the box to the prior mass in the surrounding shell `y+ \ y`, with
+//!   `eps` = one voxel of full prior ([`HTC_EPS_VOXELS`]) against empty shells.
+//!
+//! Boxes with no occupied voxel are skipped (`E = +inf`). A sweep computes the energies of one row of
+//! candidates (fixed template, orientation, plane and `x`) for all `z` positions from 4 accumulator rows
+//! per box sum, in loops the compiler vectorises; [`features`] is the scalar reference.
+
+use crate::grid::{HEIGHT_PRIOR_SCALE, VOL_HEIGHT, VOL_NOT_FREE, VOL_OCC, VoxelGrids};
+use crate::model::{Template, Weights};
+
+/// Growth of the height-contrast box on every face (m), Sec. 3.1.
+pub const GROW_M: f32 = 0.6;
+/// Candidates farther than this from the camera are also sampled on `y_road +- sigma_road` (m), Sec. 3.2.
+pub const FAR_SAMPLING_M: f32 = 20.0;
+/// `eps` of the height-contrast ratio, in voxels of full height prior.
+pub const HTC_EPS_VOXELS: f32 = 1.0;
+/// The two orientations (KITTI `rotation_y`, rad): 0 and 90 degrees.
+pub const ORIENTATIONS: [f32; 2] = [0.0, std::f32::consts::FRAC_PI_2];
+/// Planes sampled: the road, then (far only) road - sigma and road + sigma in height.
+pub const PLANES: usize = 3;
+/// Largest `nz` a sweep supports (stack scratch).
+pub const MAX_NZ: usize = 2048;
+
+/// A template at one orientation and plane, in voxels.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BoxShape {
+    /// Extent along x, z and height (voxels).
+    pub lx: usize,
+    pub lz: usize,
+    pub lh: usize,
+    /// First layer of the box.
+    pub l0: usize,
+    /// Plane index (0 = road, 1 = road - sigma, 2 = road + sigma).
+    pub plane: usize,
+    /// Height of the box bottom above the road (m, after quantisation to layers).
+    pub bottom_m: f32,
+}
+
+impl BoxShape {
+    /// Voxel count `|box|`.
+    pub fn voxels(&self) -> usize {
+        self.lx * self.lz * self.lh
+    }
+}
+
+/// The voxel shape of `template` at orientation `orient` on plane `plane`, or `None` if it does not fit
+/// the grid's layers. `sigma_layers` is sigma_road in layers (>= 1).
+pub fn box_shape(
+    grids: &VoxelGrids,
+    template: &Template,
+    orient: usize,
+    plane: usize,
+    sigma_layers: usize,
+) -> Option<BoxShape> {
+    let spec = grids.spec();
+    let s = spec.voxel_m;
+    let vox = |m: f32| ((m / s).round() as usize).max(1);
+    let [h, w, l] = template.size;
+    // KITTI: rotation_y = 0 puts the length along camera x.
+    let (lx, lz) = if orient == 0 {
+        (vox(l), vox(w))
+    } else {
+        (vox(w), vox(l))
+    };
+    let lh = vox(h);
+    let off: isize = match plane {
+        0 => 0,
+        1 => -(sigma_layers as isize),
+        _ => sigma_layers as isize,
+    };
+    let l0 = spec.below_road_layers as isize + off;
+    let d = grids.dims();
+    if l0 < 0 || l0 as usize + lh > d.nl || lx > d.nx || lz > d.nz {
+        return None;
+    }
+    Some(BoxShape {
+        lx,
+        lz,
+        lh,
+        l0: l0 as usize,
+        plane,
+        bottom_m: off as f32 * s,
+    })
+}
+
+/// Grown-box half-open ranges of a candidate (clamped to the grid), `grow` voxels on every face.
+#[inline]
+fn grown(grids: &VoxelGrids, sh: &BoxShape, ix: usize, iz: usize, grow: usize) -> [usize; 6] {
+    let d = grids.dims();
+    [
+        ix.saturating_sub(grow),
+        (ix + sh.lx + grow).min(d.nx),
+        sh.l0.saturating_sub(grow),
+        (sh.l0 + sh.lh + grow).min(d.nl),
+        iz.saturating_sub(grow),
+        (iz + sh.lz + grow).min(d.nz),
+    ]
+}
+
+/// Raw box sums of one candidate: `(P, 1-F, H, H over the grown box)`.
+pub fn box_sums(
+    grids: &VoxelGrids,
+    prior: usize,
+    sh: &BoxShape,
+    ix: usize,
+    iz: usize,
+    grow: usize,
+) -> [u32; 4] {
+    let (x1, l1, z1) = (ix + sh.lx, sh.l0 + sh.lh, iz + sh.lz);
+    let vh = VOL_HEIGHT + prior;
+    let g = grown(grids, sh, ix, iz, grow);
+    [
+        grids.box_sum(VOL_OCC, ix, x1, sh.l0, l1, iz, z1),
+        grids.box_sum(VOL_NOT_FREE, ix, x1, sh.l0, l1, iz, z1),
+        grids.box_sum(vh, ix, x1, sh.l0, l1, iz, z1),
+        grids.box_sum(vh, g[0], g[1], g[2], g[3], g[4], g[5]),
+    ]
+}
+
+/// The four potentials from raw sums and the box volume.
+#[inline]
+pub fn potentials(sums: [u32; 4], voxels: usize) -> [f32; 4] {
+    let inv = 1.0 / voxels as f32;
+    let h = sums[2] as f32;
+    let shell = sums[3].wrapping_sub(sums[2]) as f32;
+    [
+        sums[0] as f32 * inv,
+        sums[1] as f32 * inv,
+        h * inv / HEIGHT_PRIOR_SCALE,
+        h / (shell + HTC_EPS_VOXELS * HEIGHT_PRIOR_SCALE),
+    ]
+}
+
+/// Scalar reference: the potentials of one candidate, `None` for an empty box (no occupied voxel).
+pub fn features(
+    grids: &VoxelGrids,
+    prior: usize,
+    sh: &BoxShape,
+    ix: usize,
+    iz: usize,
+    grow: usize,
+) -> Option<[f32; 4]> {
+    let s = box_sums(grids, prior, sh, ix, iz, grow);
+    (s[0] > 0).then(|| potentials(s, sh.voxels()))
+}
+
+/// `w . phi`.
+#[inline]
+pub fn energy(w: &Weights, phi: &[f32; 4]) -> f32 {
+    w[0] * phi[0] + w[1] * phi[1] + w[2] * phi[2] + w[3] * phi[3]
+}
+
+/// Growth in voxels.
+pub fn grow_voxels(voxel_m: f32) -> usize {
+    (GROW_M / voxel_m).round() as usize
+}
+
+/// `out[i] = C(min(i + lz + pad, nz)) - C(i - pad clamped at 0)` for `i in 0..out.len()`, where
+/// `C(z) = r[0][z] - r[1][z] - r[2][z] + r[3][z]`: box sums along z of a window `lz` long grown by `pad`
+/// on both sides. The interior loop has no clamps and vectorises.
+#[inline]
+fn window_sums(r: [&[u32]; 4], lz: usize, pad: usize, nz: usize, out: &mut [u32]) {
+    let c = |z: usize| {
+        r[0][z]
+            .wrapping_sub(r[1][z])
+            .wrapping_sub(r[2][z])
+            .wrapping_add(r[3][z])
+    };
+    let n = out.len();
+    let edge = |i: usize| c((i + lz + pad).min(nz)).wrapping_sub(c(i.saturating_sub(pad)));
+    let lo = pad.min(n);
+    let hi = n.saturating_sub(pad).max(lo);
+    for (i, o) in out[..lo].iter_mut().enumerate() {
+        *o = edge(i);
+    }
+    if hi > lo {
+        let m = hi - lo;
+        let a = lo + lz + pad; // upper index for i = lo
+        let b = lo - pad; // lower index for i = lo
+        let (ah, bh, ch, dh) = (
+            &r[0][a..a + m],
+            &r[1][a..a + m],
+            &r[2][a..a + m],
+            &r[3][a..a + m],
+        );
+        let (al, bl, cl, dl) = (
+            &r[0][b..b + m],
+            &r[1][b..b + m],
+            &r[2][b..b + m],
+            &r[3][b..b + m],
+        );
+        let o = &mut out[lo..hi];
+        for k in 0..m {
+            let up = ah[k]
+                .wrapping_sub(bh[k])
+                .wrapping_sub(ch[k])
+                .wrapping_add(dh[k]);
+            let dn = al[k]
+                .wrapping_sub(bl[k])
+                .wrapping_sub(cl[k])
+                .wrapping_add(dl[k]);
+            o[k] = up.wrapping_sub(dn);
+        }
+    }
+    for i in hi..n {
+        out[i] = edge(i);
+    }
+}
+
+/// One row of candidates to sweep.
+#[derive(Debug, Clone, Copy)]
+pub struct RowJob<'a> {
+    pub grids: &'a VoxelGrids,
+    pub prior: usize,
+    pub shape: BoxShape,
+    pub ix: usize,
+    pub grow: usize,
+    pub weights: Weights,
+    /// Positions `iz < first_iz` are not sampled (far-only planes).
+    pub first_iz: usize,
+}
+
+/// Energies of all candidates of a row, `out[iz]` for `iz in 0..nz` (`+inf` where skipped). Returns the
+/// minimum and maximum finite energy (`(inf, -inf)` if none).
+pub fn sweep_row(job: &RowJob<'_>, out: &mut [f32]) -> (f32, f32) {
+    let g = job.grids;
+    let d = g.dims();
+    let sh = &job.shape;
+    out.iter_mut().for_each(|e| *e = f32::INFINITY);
+    if job.ix + sh.lx > d.nx || sh.lz > d.nz || d.nz > MAX_NZ {
+        return (f32::INFINITY, f32::NEG_INFINITY);
+    }
+    let n = d.nz + 1 - sh.lz;
+    let (x0, x1, l0, l1) = (job.ix, job.ix + sh.lx, sh.l0, sh.l0 + sh.lh);
+    let vh = VOL_HEIGHT + job.prior;
+    let rows = |vol: usize, x0: usize, x1: usize, l0: usize, l1: usize| {
+        [
+            g.row(vol, x1, l1),
+            g.row(vol, x0, l1),
+            g.row(vol, x1, l0),
+            g.row(vol, x0, l0),
+        ]
+    };
+    let mut sp = [0u32; MAX_NZ + 1];
+    let mut snf = [0u32; MAX_NZ + 1];
+    let mut sh_in = [0u32; MAX_NZ + 1];
+    let mut sh_gr = [0u32; MAX_NZ + 1];
+    window_sums(rows(VOL_OCC, x0, x1, l0, l1), sh.lz, 0, d.nz, &mut sp[..n]);
+    window_sums(rows(VOL_NOT_FREE, x0, x1, l0, l1), sh.lz, 0, d.nz, &mut snf[..n]);
+    window_sums(rows(vh, x0, x1, l0, l1), sh.lz, 0, d.nz, &mut sh_in[..n]);
+    let gw = job.grow;
+    let (gx0, gx1) = (x0.saturating_sub(gw), (x1 + gw).min(d.nx));
+    let (gl0, gl1) = (l0.saturating_sub(gw), (l1 + gw).min(d.nl));
+    window_sums(rows(vh, gx0, gx1, gl0, gl1), sh.lz, gw, d.nz, &mut sh_gr[..n]);
+    let inv = 1.0 / sh.voxels() as f32;
+    let w = job.weights;
+    let (w0, w1, w2, w3) = (w[0] * inv, w[1] * inv, w[2] * inv / HEIGHT_PRIOR_SCALE, w[3]);
+    let eps = HTC_EPS_VOXELS * HEIGHT_PRIOR_SCALE;
+    let (o, sp, snf, shi, shg) = (&mut out[..n], &sp[..n], &snf[..n], &sh_in[..n], &sh_gr[..n]);
+    for k in 0..n {
+        let h = shi[k] as f32;
+        let shell = shg[k].wrapping_sub(shi[k]) as f32;
+        let e = w0 * sp[k] as f32 + w1 * snf[k] as f32 + w2 * h + w3 * h / (shell + eps);
+        o[k] = if sp[k] == 0 { f32::INFINITY } else { e };
+    }
+    let first = job.first_iz.min(n);
+    o[..first].iter_mut().for_each(|e| *e = f32::INFINITY);
+    let mut lo = f32::INFINITY;
+    let mut hi = f32::NEG_INFINITY;
+    for &e in o.iter() {
+        if e < f32::INFINITY {
+            lo = lo.min(e);
+            hi = hi.max(e);
+        }
+    }
+    (lo, hi)
+}
+
+/// The first `iz` whose candidate centre is farther than `FAR_SAMPLING_M` from the camera, for a row at
+/// lateral voxel `ix` (the far-only planes start there).
+pub fn far_start(grids: &VoxelGrids, sh: &BoxShape, ix: usize) -> usize {
+    let spec = grids.spec();
+    let s = spec.voxel_m;
+    let xc = spec.x_min + (ix as f32 + sh.lx as f32 * 0.5) * s;
+    let r2 = FAR_SAMPLING_M * FAR_SAMPLING_M - xc * xc;
+    if r2 <= 0.0 {
+        return 0;
+    }
+    // centre z = z_min + (iz + lz/2) s > sqrt(r2)
+    let zc = r2.sqrt();
+    let iz = ((zc - spec.z_min) / s - sh.lz as f32 * 0.5).floor() + 1.0;
+    iz.max(0.0) as usize
+}

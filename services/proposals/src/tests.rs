@@ -1,0 +1,296 @@
+//! Unit tests of the grids, the sweep and the stage on synthetic scenes built in the test.
+
+use prop3d_frames::Proposal;
+use prop3d_geometry::{Box3d, box3d_iou};
+
+use crate::grid::{Camera, GridSpec, HeightPrior, RoadPlane, VoxelGrids};
+use crate::model::{Group, ProposalModel, Template};
+use crate::stage::{ProposalStage, StageConfig};
+use crate::sweep;
+
+/// KITTI 000000's P2.
+pub(crate) const P2: [f64; 12] = [
+    7.070493e2, 0.0, 6.040814e2, 4.575831e1, 0.0, 7.070493e2, 1.805066e2, -3.454157e-1, 0.0, 0.0, 1.0,
+    4.981016e-3,
+];
+
+pub(crate) fn camera() -> Camera {
+    Camera::new(&P2, 1242, 375).expect("valid camera")
+}
+
+pub(crate) struct Rng(pub u64);
+impl Rng {
+    pub fn f(&mut self) -> f32 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        (self.0 >> 40) as f32 / (1u64 << 24) as f32
+    }
+}
+
+/// A tilted road plane (about 1 degree of pitch and a little roll), camera 1.65 m above it.
+pub(crate) const PLANE: [f32; 4] = [-0.007, -0.9998, -0.0198, 1.68];
+
+/// Road points on a 0.25 m lattice plus the visible surfaces (camera-facing side, front, top) of a
+/// box, sampled every 0.05 m.
+pub(crate) fn scene(b: &Box3d, rng: &mut Rng) -> Vec<[f32; 4]> {
+    let plane = RoadPlane::new(PLANE).expect("plane");
+    let mut pts = Vec::new();
+    let mut z = 3.0f32;
+    while z < 40.0 {
+        let mut x = -12.0f32;
+        while x < 12.0 {
+            let (jx, jz) = (rng.f() * 0.1, rng.f() * 0.1);
+            let y = plane.y_at(x + jx, z + jz) + (rng.f() - 0.5) * 0.04;
+            pts.push([x + jx, y, z + jz, 0.0]);
+            x += 0.25;
+        }
+        z += 0.25;
+    }
+    // Axis-aligned box (yaw 0): length along x.
+    let [bx, by, bz] = b.location.map(|v| v as f32);
+    let (hx, hz, h) = (b.l as f32 / 2.0, b.w as f32 / 2.0, b.h as f32);
+    let step = 0.05;
+    let n = |len: f32| (len / step) as usize;
+    for i in 0..=n(2.0 * hx) {
+        for j in 0..=n(h) {
+            // Front face (z = bz - hz).
+            pts.push([bx - hx + i as f32 * step, by - j as f32 * step, bz - hz, 0.0]);
+        }
+        for j in 0..=n(2.0 * hz) {
+            // Top face.
+            pts.push([bx - hx + i as f32 * step, by - h, bz - hz + j as f32 * step, 0.0]);
+        }
+    }
+    let side = if bx > 0.0 { bx - hx } else { bx + hx };
+    for i in 0..=n(2.0 * hz) {
+        for j in 0..=n(h) {
+            pts.push([side, by - j as f32 * step, bz - hz + i as f32 * step, 0.0]);
+        }
+    }
+    pts
+}
+
+fn small_spec() -> GridSpec {
+    GridSpec {
+        x_min: -6.0,
+        x_max: 6.0,
+        z_min: 2.0,
+        z_max: 22.0,
+        layers: 18,
+        ..GridSpec::default()
+    }
+}
+
+#[test]
+fn fused_grid_build_matches_scalar_reference() {
+    let mut rng = Rng(0xdead_beef_1234_5678);
+    let gt = Box3d::new([1.5, 1.6, 12.0], 1.5, 1.6, 3.9, 0.0);
+    let pts = scene(&gt, &mut rng);
+    let priors = [
+        HeightPrior {
+            mean_m: 1.5,
+            sigma_m: 0.3,
+        },
+        HeightPrior {
+            mean_m: 0.9,
+            sigma_m: 0.5,
+        },
+    ];
+    let mut grids = VoxelGrids::new(small_spec(), &priors, 1242, 375).expect("grids");
+    let plane = RoadPlane::new(PLANE).expect("plane");
+    let stats = grids.build(&pts, plane, camera()).expect("build");
+    assert!(stats.occupied_voxels > 500, "{stats:?}");
+    let d = grids.dims();
+    // Every voxel's value from single-voxel box sums equals the scalar reference.
+    let mut n_free = 0;
+    let mut n_occ = 0;
+    for x in 0..d.nx {
+        for l in 0..d.nl {
+            for z in (0..d.nz).step_by(3) {
+                let want = grids.reference_values(x, l, z).expect("built");
+                let got: Vec<u32> = (0..grids.volumes())
+                    .map(|v| grids.box_sum(v, x, x + 1, l, l + 1, z, z + 1))
+                    .collect();
+                assert_eq!(got, want, "voxel {x} {l} {z}");
+                n_occ += want[0] as usize;
+                n_free += (want[1] == 0) as usize;
+            }
+        }
+    }
+    assert!(n_occ > 100 && n_free > 1000, "occ {n_occ} free {n_free}");
+    // Re-building with other points leaves no trace of the previous frame.
+    grids.build(&pts[..10], plane, camera()).expect("rebuild");
+    assert_eq!(grids.occupied_list().len(), 10.min(grids.occupied_list().len()));
+    let total = grids.box_sum(0, 0, d.nx, 0, d.nl, 0, d.nz);
+    assert_eq!(total as usize, grids.occupied_list().len());
+}
+
+#[test]
+fn free_space_behind_a_wall_is_not_free_and_in_front_is() {
+    // A wall of points across the road at z = 10 m.
+    let plane = RoadPlane::new([0.0, -1.0, 0.0, 1.65]).expect("plane");
+    let mut pts = Vec::new();
+    for i in 0..400 {
+        for j in 0..60 {
+            pts.push([-5.0 + i as f32 * 0.025, 1.6 - j as f32 * 0.05, 10.05, 0.0]);
+        }
+    }
+    let mut g = VoxelGrids::new(small_spec(), &[], 1242, 375).expect("grids");
+    g.build(&pts, plane, camera()).expect("build");
+    // Voxel at x = 0, height ~1 m, z = 6 m (in front): free. z = 15 m (behind): not free.
+    let ix = 30; // x in [0, 0.2)
+    let l = g.spec().below_road_layers + 5;
+    let iz_front = ((6.0 - 2.0) / 0.2) as usize;
+    let iz_back = ((15.0 - 2.0) / 0.2) as usize;
+    assert_eq!(g.box_sum(1, ix, ix + 1, l, l + 1, iz_front, iz_front + 1), 0);
+    assert_eq!(g.box_sum(1, ix, ix + 1, l, l + 1, iz_back, iz_back + 1), 1);
+    assert_eq!(g.box_sum(0, ix, ix + 1, l, l + 1, iz_back, iz_back + 1), 0);
+}
+
+#[test]
+fn sweep_matches_scalar_features_on_random_scene() {
+    let mut rng = Rng(42);
+    let gt = Box3d::new([-2.0, 1.6, 9.0], 1.5, 1.6, 3.9, 0.0);
+    let mut pts = scene(&gt, &mut rng);
+    // Add clutter.
+    for _ in 0..3000 {
+        pts.push([rng.f() * 12.0 - 6.0, rng.f() * 3.0 - 1.0, 2.0 + rng.f() * 20.0, 0.0]);
+    }
+    let prior = [HeightPrior {
+        mean_m: 1.5,
+        sigma_m: 0.3,
+    }];
+    let mut g = VoxelGrids::new(small_spec(), &prior, 1242, 375).expect("grids");
+    g.build(&pts, RoadPlane::new(PLANE).expect("plane"), camera())
+        .expect("build");
+    let w = [-1.0, -0.5, -2.0, -0.3];
+    let grow = sweep::grow_voxels(0.2);
+    for t in [[1.5f32, 1.6, 3.9], [0.6, 0.6, 0.6], [1.8, 0.7, 1.8]] {
+        let tpl = Template {
+            class: 0,
+            size: t,
+            cluster_size: 1,
+        };
+        for orient in 0..2 {
+            for plane in 0..3 {
+                let Some(sh) = sweep::box_shape(&g, &tpl, orient, plane, 1) else {
+                    continue;
+                };
+                for ix in 0..g.dims().nx {
+                    let job = sweep::RowJob {
+                        grids: &g,
+                        prior: 0,
+                        shape: sh,
+                        ix,
+                        grow,
+                        weights: w,
+                        first_iz: if plane == 0 { 0 } else { sweep::far_start(&g, &sh, ix) },
+                    };
+                    let mut row = vec![0f32; g.dims().nz];
+                    sweep::sweep_row(&job, &mut row);
+                    for (iz, &e) in row.iter().enumerate() {
+                        let want = if iz + sh.lz > g.dims().nz || ix + sh.lx > g.dims().nx {
+                            None
+                        } else if iz < job.first_iz {
+                            None
+                        } else {
+                            sweep::features(&g, 0, &sh, ix, iz, grow)
+                                .map(|phi| sweep::energy(&w, &phi))
+                        };
+                        match want {
+                            None => assert_eq!(e, f32::INFINITY, "ix {ix} iz {iz}"),
+                            Some(v) => assert!(
+                                (e - v).abs() <= 1e-4 * (1.0 + v.abs()),
+                                "ix {ix} iz {iz}: sweep {e} reference {v}"
+                            ),
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn car_model(weights: [f32; 4]) -> ProposalModel {
+    ProposalModel {
+        groups: vec![Group {
+            name: "Car".into(),
+            templates: vec![
+                Template {
+                    class: 0,
+                    size: [1.5, 1.6, 3.9],
+                    cluster_size: 1,
+                },
+                Template {
+                    class: 0,
+                    size: [1.5, 1.7, 4.5],
+                    cluster_size: 1,
+                },
+            ],
+            prior: HeightPrior {
+                mean_m: 1.5,
+                sigma_m: 0.25,
+            },
+            weights,
+        }],
+        sigma_road_m: 0.2,
+    }
+}
+
+#[test]
+fn best_proposal_recovers_a_box_on_the_plane() {
+    for (seed, loc) in [(1u64, [2.1f64, 0.0, 14.3]), (2, [-3.2, 0.0, 8.9]), (3, [0.4, 0.0, 25.6])] {
+        let mut rng = Rng(seed);
+        let plane = RoadPlane::new(PLANE).expect("plane");
+        let y = plane.y_at(loc[0] as f32, loc[2] as f32) as f64;
+        let gt = Box3d::new([loc[0], y, loc[2]], 1.5, 1.6, 3.9, 0.0);
+        let pts = scene(&gt, &mut rng);
+        let cfg = StageConfig {
+            k: 50,
+            ..StageConfig::default()
+        };
+        let mut stage =
+            ProposalStage::new(cfg, &car_model([-1.0, -1.0, -1.0, -0.1]), 1242, 375).expect("stage");
+        let mut out = vec![Proposal::default(); stage.max_output()];
+        let (n, stats) = stage.process(&pts, PLANE, camera(), &mut out).expect("process");
+        assert!(n > 10, "{stats:?}");
+        let best = &out[0];
+        let b = Box3d::new(
+            best.location.map(f64::from),
+            best.size[0] as f64,
+            best.size[1] as f64,
+            best.size[2] as f64,
+            best.yaw as f64,
+        );
+        let iou = box3d_iou(&b, &gt);
+        assert!(iou > 0.7, "seed {seed}: best proposal {best:?} IoU {iou}");
+        // Proposals come best first and respect NMS.
+        for w in out[..n].windows(2) {
+            assert!(w[0].energy <= w[1].energy);
+        }
+        for i in 0..n {
+            for j in i + 1..n {
+                assert!(crate::nms::iou2d(&out[i].bbox2d, &out[j].bbox2d) < 0.75);
+            }
+        }
+    }
+}
+
+#[test]
+fn bad_inputs_are_errors_not_panics() {
+    let mut stage =
+        ProposalStage::new(StageConfig::default(), &car_model([-1.0; 4]), 1242, 375).expect("stage");
+    let mut out = vec![Proposal::default(); stage.max_output()];
+    let pts = vec![[f32::NAN, 1.0, 5.0, 0.0], [1.0, f32::INFINITY, 5.0, 0.0], [0.0, 1.0, 1e30, 0.0]];
+    // Non-finite points are dropped; a plane pointing down is an error; a too-large image is an error.
+    let (n, stats) = stage.process(&pts, PLANE, camera(), &mut out).expect("ok");
+    assert_eq!((n, stats.build.points_in_grid), (0, 0));
+    assert!(stage.process(&pts, [0.0, 1.0, 0.0, 1.65], camera(), &mut out).is_err());
+    assert!(stage.process(&pts, [f32::NAN, -1.0, 0.0, 1.65], camera(), &mut out).is_err());
+    let big = Camera::new(&P2, 2000, 375).expect("camera");
+    assert!(stage.process(&pts, PLANE, big, &mut out).is_err());
+    // An output buffer smaller than k per group is fine.
+    let (n, _) = stage.process(&pts, PLANE, camera(), &mut out[..3]).expect("ok");
+    assert_eq!(n, 0);
+}
