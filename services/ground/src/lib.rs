@@ -5,6 +5,8 @@
 //! with a plausibility gate ([`plane`]), and the stateful stage with its fallback ([`estimator`]). The
 //! library knows nothing about iceoryx2: it works on slices, and the daemon wraps it.
 
+pub mod cli;
+pub mod data;
 pub mod estimator;
 pub mod features;
 pub mod mlp;
