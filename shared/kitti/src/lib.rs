@@ -4,8 +4,10 @@
 //! Every reader is strict: a malformed file is a [`KittiError`] naming the file, the line and the field.
 
 mod calib;
+pub mod cli;
 mod dataset;
 mod error;
+pub mod eval;
 mod image;
 mod label;
 mod lists;
