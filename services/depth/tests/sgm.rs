@@ -106,7 +106,7 @@ fn fast_matches_reference_on_random_images() {
     let mut rng = Rng(99);
     for case in 0..6u64 {
         let (w, h) = (37 + (rng.next() % 40) as usize, 9 + (rng.next() % 20) as usize);
-        let nd = [2usize, 7, 16, 24, 33, 64][case as usize];
+        let nd = [32usize, 64, 32, 96, 64, 32][case as usize];
         let paths = if case % 2 == 0 { Paths::Four } else { Paths::Eight };
         // Half the cases: pure noise; half: a shifted texture with noise (meaningful matches).
         let (l, r) = if case < 3 {

@@ -9,7 +9,9 @@
 //!   right-left at the same time (`rayon::join`), then the WTA in stripes, then the row's left-right check.
 //! - Every buffer is allocated in [`Sgm::new`]; [`Sgm::compute`] allocates nothing.
 
-use super::kernels::{Isa, census_row, cost_pixel, multiversion, path_step};
+use super::kernels::{
+    Isa, LANES, census_row, cost_pixel, ld8, ld16, min_u8, multiversion, path_step,
+};
 use super::post::PostProcessor;
 use super::{
     CENSUS_RX, CENSUS_RY, INVALID_DISP, Paths, SgmConfig, check_len, lr_check_row, p2_lut,
@@ -339,7 +341,18 @@ struct Stored<'a> {
     sw: usize,
 }
 
-#[inline]
+/// `dst[i] += src[i]` (u16 += u8) over a length that is a multiple of `LANES`.
+#[inline(always)]
+fn add_u8(dst: &mut [u16], src: &[u8]) {
+    for k in 0..src.len() / LANES {
+        let o = k * LANES;
+        let (a, b) = (ld16(dst, o), ld8(src, o));
+        let r: [u16; LANES] = std::array::from_fn(|i| a[i] + u16::from(b[i]));
+        dst[o..o + LANES].copy_from_slice(&r);
+    }
+}
+
+#[inline(always)]
 fn pixel(img: &[u8], pw: usize, x: usize, y: usize) -> i32 {
     i32::from(img[(y + CENSUS_RY) * pw + x + CENSUS_RX])
 }
@@ -404,7 +417,7 @@ multiversion! {
                     cost_pixel(cl[y * w + x], crow, x, w, cost);
                     let prev = &before[((y - 1) * ws + xl) * nd..((y - 1) * ws + xl + 1) * nd];
                     let di = (pixel(img, pw, x, y) - pixel(img, pw, x, y - 1)).unsigned_abs();
-                    path_step(prev, cost, out, p1, lut[di as usize]);
+                    path_step(prev, min_u8(prev), cost, out, p1, lut[di as usize]);
                 }
             }
         }
@@ -442,25 +455,30 @@ multiversion! {
                 d2[r.clone()].copy_from_slice(cost);
             } else {
                 let di = (i0 - pixel(img, pw, x, y - 1)).unsigned_abs() as usize;
-                path_step(&prev.v[x * nd..(x + 1) * nd], cost, &mut tb[r.clone()], p1, lut[di]);
+                let p = &prev.v[x * nd..(x + 1) * nd];
+                path_step(p, min_u8(p), cost, &mut tb[r.clone()], p1, lut[di]);
                 if x == 0 {
                     d1[r.clone()].copy_from_slice(cost);
                 } else {
                     let di = (i0 - pixel(img, pw, x - 1, y - 1)).unsigned_abs() as usize;
                     let p = &prev.a[(x - 1) * nd..x * nd];
-                    path_step(p, cost, &mut d1[r.clone()], p1, lut[di]);
+                    path_step(p, min_u8(p), cost, &mut d1[r.clone()], p1, lut[di]);
                 }
                 if x + 1 == w {
                     d2[r.clone()].copy_from_slice(cost);
                 } else {
                     let di = (i0 - pixel(img, pw, x + 1, y - 1)).unsigned_abs() as usize;
                     let p = &prev.b[(x + 1) * nd..(x + 2) * nd];
-                    path_step(p, cost, &mut d2[r.clone()], p1, lut[di]);
+                    path_step(p, min_u8(p), cost, &mut d2[r.clone()], p1, lut[di]);
                 }
             }
             let o = &mut blk[(y * ws + xl) * nd..(y * ws + xl + 1) * nd];
-            for (((o, &a), &b), &c) in o.iter_mut().zip(&tb[r.clone()]).zip(&d1[r.clone()]).zip(&d2[r]) {
-                *o = u16::from(a) + u16::from(b) + u16::from(c);
+            for k in 0..nd / LANES {
+                let q = k * LANES;
+                let (a, b, c) = (ld8(&tb[r.clone()], q), ld8(&d1[r.clone()], q), ld8(&d2[r.clone()], q));
+                let v: [u16; LANES] =
+                    std::array::from_fn(|i| u16::from(a[i]) + u16::from(b[i]) + u16::from(c[i]));
+                o[q..q + LANES].copy_from_slice(&v);
             }
         }
         let _ = h;
@@ -501,7 +519,8 @@ multiversion! {
                 v[r.clone()].copy_from_slice(c);
             } else {
                 let di = (i0 - pixel(img, pw, x, y + 1)).unsigned_abs() as usize;
-                path_step(&prev.v[x * nd..(x + 1) * nd], c, &mut v[r.clone()], p1, lut[di]);
+                let p = &prev.v[x * nd..(x + 1) * nd];
+                path_step(p, min_u8(p), c, &mut v[r.clone()], p1, lut[di]);
             }
             let srow = &mut sum[r.clone()];
             if eight {
@@ -509,26 +528,35 @@ multiversion! {
                     da[r.clone()].copy_from_slice(c);
                 } else {
                     let di = (i0 - pixel(img, pw, x - 1, y + 1)).unsigned_abs() as usize;
-                    path_step(&prev.a[(x - 1) * nd..x * nd], c, &mut da[r.clone()], p1, lut[di]);
+                    let p = &prev.a[(x - 1) * nd..x * nd];
+                    path_step(p, min_u8(p), c, &mut da[r.clone()], p1, lut[di]);
                 }
                 if y + 1 == h || x + 1 == w {
                     db[r.clone()].copy_from_slice(c);
                 } else {
                     let di = (i0 - pixel(img, pw, x + 1, y + 1)).unsigned_abs() as usize;
-                    path_step(&prev.b[(x + 1) * nd..(x + 2) * nd], c, &mut db[r.clone()], p1, lut[di]);
+                    let p = &prev.b[(x + 1) * nd..(x + 2) * nd];
+                    path_step(p, min_u8(p), c, &mut db[r.clone()], p1, lut[di]);
                 }
                 let base = s * stored.sw * h * nd + (y * ws + xl) * nd;
                 let st = &stored.s16[base..base + nd];
-                for ((((o, &a), &b), &bb), &q) in
-                    srow.iter_mut().zip(&v[r.clone()]).zip(&da[r.clone()]).zip(&db[r.clone()]).zip(st)
-                {
-                    *o = q + u16::from(a) + u16::from(b) + u16::from(bb);
+                for k in 0..nd / LANES {
+                    let q = k * LANES;
+                    let (a, b, c) = (ld8(&v[r.clone()], q), ld8(&da[r.clone()], q), ld8(&db[r.clone()], q));
+                    let t = ld16(st, q);
+                    let o: [u16; LANES] = std::array::from_fn(|i| {
+                        t[i] + u16::from(a[i]) + u16::from(b[i]) + u16::from(c[i])
+                    });
+                    srow[q..q + LANES].copy_from_slice(&o);
                 }
             } else {
                 let base = s * stored.sw * h * nd + (y * ws + xl) * nd;
                 let st = &stored.s8[base..base + nd];
-                for ((o, &a), &q) in srow.iter_mut().zip(&v[r.clone()]).zip(st) {
-                    *o = u16::from(q) + u16::from(a);
+                for k in 0..nd / LANES {
+                    let q = k * LANES;
+                    let (a, t) = (ld8(&v[r.clone()], q), ld8(st, q));
+                    let o: [u16; LANES] = std::array::from_fn(|i| u16::from(t[i]) + u16::from(a[i]));
+                    srow[q..q + LANES].copy_from_slice(&o);
                 }
             }
         }
@@ -547,11 +575,12 @@ multiversion! {
     ) {
         let Geo { w, nd, pw, .. } = geo;
         lr[..nd].copy_from_slice(&cost_row[..nd]);
+        let mut mn = min_u8(&lr[..nd]);
         for x in 1..w {
             let (done, rest) = lr.split_at_mut(x * nd);
             let prev = &done[(x - 1) * nd..];
             let di = (pixel(img, pw, x, y) - pixel(img, pw, x - 1, y)).unsigned_abs() as usize;
-            path_step(prev, &cost_row[x * nd..(x + 1) * nd], &mut rest[..nd], p1, lut[di]);
+            mn = path_step(prev, mn, &cost_row[x * nd..(x + 1) * nd], &mut rest[..nd], p1, lut[di]);
         }
     }
 }
@@ -570,15 +599,12 @@ multiversion! {
         let Geo { w, nd, pw, .. } = geo;
         let (mut a, mut b) = tmp.split_at_mut(nd);
         a.copy_from_slice(&cost_row[(w - 1) * nd..]);
-        for (o, &v) in rowsum[(w - 1) * nd..].iter_mut().zip(a.iter()) {
-            *o += u16::from(v);
-        }
+        add_u8(&mut rowsum[(w - 1) * nd..], a);
+        let mut mn = min_u8(a);
         for x in (0..w - 1).rev() {
             let di = (pixel(img, pw, x, y) - pixel(img, pw, x + 1, y)).unsigned_abs() as usize;
-            path_step(a, &cost_row[x * nd..(x + 1) * nd], b, p1, lut[di]);
-            for (o, &v) in rowsum[x * nd..(x + 1) * nd].iter_mut().zip(b.iter()) {
-                *o += u16::from(v);
-            }
+            mn = path_step(a, mn, &cost_row[x * nd..(x + 1) * nd], b, p1, lut[di]);
+            add_u8(&mut rowsum[x * nd..(x + 1) * nd], b);
             std::mem::swap(&mut a, &mut b);
         }
     }
@@ -597,20 +623,29 @@ multiversion! {
         for (xl, ((b, bc), out)) in best.iter_mut().zip(bcost.iter_mut()).zip(disp.iter_mut()).enumerate() {
             let s = &mut sum[xl * nd..(xl + 1) * nd];
             let l = &lr[xl * nd..(xl + 1) * nd];
-            let mut mn = u16::MAX;
-            for (o, &v) in s.iter_mut().zip(l) {
-                *o += u16::from(v);
-                mn = mn.min(*o);
+            add_u8(s, l);
+            // Argmin with the lowest index on ties: minimum of (cost << 16 | d).
+            let mut acc = [u32::MAX; LANES];
+            for k in 0..nd / LANES {
+                let v = ld16(s, k * LANES);
+                for i in 0..LANES {
+                    acc[i] = acc[i].min((u32::from(v[i]) << 16) | (k * LANES + i) as u32);
+                }
             }
-            let bd = s.iter().position(|&v| v == mn).unwrap_or(0);
+            let packed = acc.iter().fold(u32::MAX, |a, &b| a.min(b));
+            let (mn, bd) = ((packed >> 16) as u16, (packed & 0xffff) as usize);
             if uniq > 0 {
-                let mut second = u16::MAX;
-                for &v in &s[..bd.saturating_sub(1)] {
-                    second = second.min(v);
+                let mut acc = [u16::MAX; LANES];
+                let bd16 = bd as u16;
+                for k in 0..nd / LANES {
+                    let v = ld16(s, k * LANES);
+                    for i in 0..LANES {
+                        let d = (k * LANES + i) as u16;
+                        let near = d.abs_diff(bd16) <= 1;
+                        acc[i] = acc[i].min(if near { u16::MAX } else { v[i] });
+                    }
                 }
-                for &v in s.get(bd + 2..).unwrap_or(&[]) {
-                    second = second.min(v);
-                }
+                let second = acc.iter().fold(u16::MAX, |a, &b| a.min(b));
                 if u32::from(second) * (100 - u32::from(uniq)) < u32::from(mn) * 100 {
                     *b = -1;
                     *bc = u32::MAX;

@@ -106,47 +106,91 @@ pub(crate) fn census_row(pad: &[u8], pw: usize, y: usize, out: &mut [u64]) {
     }
 }
 
+/// Lane count of the fixed-width blocks the kernels work in: disparities come in blocks of `LANES`
+/// (a multiple is required by [`super::SgmConfig::validate`]), so every inner loop is a fixed-size array
+/// operation that LLVM turns into vector instructions (one AVX2 register of u8, two NEON registers).
+pub const LANES: usize = 32;
+
+/// `LANES` u8 from `s[o..]`.
+#[inline(always)]
+pub(crate) fn ld8(s: &[u8], o: usize) -> [u8; LANES] {
+    let mut v = [0u8; LANES];
+    v.copy_from_slice(&s[o..o + LANES]);
+    v
+}
+
+/// `LANES` u16 from `s[o..]`.
+#[inline(always)]
+pub(crate) fn ld16(s: &[u16], o: usize) -> [u16; LANES] {
+    let mut v = [0u16; LANES];
+    v.copy_from_slice(&s[o..o + LANES]);
+    v
+}
+
+/// Smallest element of a u8 slice whose length is a multiple of `LANES`.
+#[inline(always)]
+pub(crate) fn min_u8(s: &[u8]) -> u8 {
+    let mut m = [u8::MAX; LANES];
+    for k in 0..s.len() / LANES {
+        let c = ld8(s, k * LANES);
+        for i in 0..LANES {
+            m[i] = m[i].min(c[i]);
+        }
+    }
+    m.iter().fold(u8::MAX, |a, &b| a.min(b))
+}
+
 /// Matching costs of left pixel `x` for every disparity: `crr_row` is the right census row reversed
 /// (`crr_row[w - 1 - x'] = census_r(x')`), padded by `out.len()` entries.
 #[inline(always)]
 pub(crate) fn cost_pixel(cl: u64, crr_row: &[u64], x: usize, w: usize, out: &mut [u8]) {
     let nd = out.len();
     let src = &crr_row[w - 1 - x..][..nd];
-    for (o, &c) in out.iter_mut().zip(src) {
-        *o = (cl ^ c).count_ones() as u8;
+    for k in 0..nd / LANES {
+        let o = k * LANES;
+        let mut s = [0u64; LANES];
+        s.copy_from_slice(&src[o..o + LANES]);
+        let mut r = [0u8; LANES];
+        for i in 0..LANES {
+            r[i] = (cl ^ s[i]).count_ones() as u8;
+        }
+        out[o..o + LANES].copy_from_slice(&r);
     }
     if x + 1 < nd {
         out[x + 1..].fill(COST_OUT_OF_VIEW);
     }
 }
 
-/// One SGM path step in u8 lanes: `out[d] = cost[d] + min(prev[d], prev[d±1] + p1, min(prev) + p2)
-/// - min(prev)`. Exact for the bounds in the module docs (saturation never changes a minimum).
+/// One SGM path step in u8 lanes: `out[d] = cost[d] + min(prev[d], prev[d±1] + p1, mn + p2) - mn` with
+/// `mn = min(prev)` given by the caller; returns `min(out)`. Exact for the bounds in the module docs
+/// (saturation never changes a minimum; the out-of-range neighbours read as 255, which never wins).
 #[inline(always)]
-pub(crate) fn path_step(prev: &[u8], cost: &[u8], out: &mut [u8], p1: u8, p2: u8) {
+pub(crate) fn path_step(prev: &[u8], mn: u8, cost: &[u8], out: &mut [u8], p1: u8, p2: u8) -> u8 {
     let n = cost.len();
-    let prev = &prev[..n];
-    let out = &mut out[..n];
-    let mut mn = u8::MAX;
-    for &v in prev {
-        mn = mn.min(v);
-    }
+    let kn = n / LANES;
     let big = mn.saturating_add(p2);
-    let step = |m: u8, c: u8| c.wrapping_add(m.wrapping_sub(mn));
-    out[0] = step(prev[0].min(prev[1].saturating_add(p1)).min(big), cost[0]);
-    out[n - 1] = step(
-        prev[n - 1].min(prev[n - 2].saturating_add(p1)).min(big),
-        cost[n - 1],
-    );
-    if n > 2 {
-        let l = &prev[..n - 2];
-        let c = &prev[1..n - 1];
-        let r = &prev[2..];
-        let co = &cost[1..n - 1];
-        let oo = &mut out[1..n - 1];
-        for i in 0..n - 2 {
+    let mut acc = [u8::MAX; LANES];
+    for k in 0..kn {
+        let o = k * LANES;
+        let c = ld8(prev, o);
+        let l: [u8; LANES] = if k == 0 {
+            std::array::from_fn(|i| if i == 0 { u8::MAX } else { c[i - 1] })
+        } else {
+            ld8(prev, o - 1)
+        };
+        let r: [u8; LANES] = if k + 1 == kn {
+            std::array::from_fn(|i| if i + 1 == LANES { u8::MAX } else { c[i + 1] })
+        } else {
+            ld8(prev, o + 1)
+        };
+        let co = ld8(cost, o);
+        let mut res = [0u8; LANES];
+        for i in 0..LANES {
             let m = c[i].min(l[i].min(r[i]).saturating_add(p1)).min(big);
-            oo[i] = step(m, co[i]);
+            res[i] = co[i].wrapping_add(m.wrapping_sub(mn));
+            acc[i] = acc[i].min(res[i]);
         }
+        out[o..o + LANES].copy_from_slice(&res);
     }
+    acc.iter().fold(u8::MAX, |a, &b| a.min(b))
 }

@@ -25,7 +25,7 @@ mod fast;
 mod kernels;
 
 pub use fast::Sgm;
-pub use kernels::Isa;
+pub use kernels::{Isa, LANES};
 
 use crate::DepthError;
 
@@ -72,7 +72,7 @@ pub enum SimdChoice {
 #[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SgmConfig {
-    /// Number of disparities searched, `0..num_disparities`.
+    /// Number of disparities searched, `0..num_disparities` (a multiple of [`LANES`]).
     pub num_disparities: usize,
     /// Aggregation directions.
     pub paths: Paths,
@@ -130,8 +130,14 @@ impl SgmConfig {
                 expected,
             })
         };
-        if !(2..=1024).contains(&self.num_disparities) {
-            return bad("num_disparities", self.num_disparities as i64, "2..=1024");
+        if !(kernels::LANES..=1024).contains(&self.num_disparities)
+            || self.num_disparities % kernels::LANES != 0
+        {
+            return bad(
+                "num_disparities",
+                self.num_disparities as i64,
+                "a multiple of 32 in 32..=1024",
+            );
         }
         if self.p1 == 0 || self.p1 >= self.p2 {
             return bad("p1", self.p1 as i64, "1..p2");

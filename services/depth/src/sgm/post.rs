@@ -88,37 +88,71 @@ impl PostProcessor {
         }
     }
 
-    /// Median of the valid pixels of each 3x3 window whose centre is valid (invalid stays invalid).
+    /// Median 3x3 of each valid pixel, where invalid neighbours count as the centre's value (so they
+    /// neither pull the median nor spread); invalid pixels stay invalid, borders are replicated.
+    /// A branch-free 19-exchange network (Devillard's `opt_med9`), vectorised along the row.
     pub fn median(&mut self, disp: &mut [f32]) {
         let (w, h) = (self.w, self.h);
         self.tmp.copy_from_slice(disp);
         let src = &self.tmp;
         disp.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            let r0 = &src[y.saturating_sub(1) * w..][..w];
+            let r1 = &src[y * w..][..w];
+            let r2 = &src[(y + 1).min(h - 1) * w..][..w];
             for (x, out) in row.iter_mut().enumerate() {
-                if src[y * w + x] < 0.0 {
+                let c = r1[x];
+                if c < 0.0 {
                     continue;
                 }
-                let mut v = [0f32; 9];
-                let mut n = 0;
-                for yy in y.saturating_sub(1)..(y + 2).min(h) {
-                    for xx in x.saturating_sub(1)..(x + 2).min(w) {
-                        let s = src[yy * w + xx];
-                        if s >= 0.0 {
-                            // insertion sort while gathering
-                            let mut i = n;
-                            while i > 0 && v[i - 1] > s {
-                                v[i] = v[i - 1];
-                                i -= 1;
-                            }
-                            v[i] = s;
-                            n += 1;
-                        }
-                    }
-                }
-                *out = v[n / 2];
+                let (xl, xr) = (x.saturating_sub(1), (x + 1).min(w - 1));
+                let pick = |v: f32| if v < 0.0 { c } else { v };
+                let mut p = [
+                    pick(r0[xl]),
+                    pick(r0[x]),
+                    pick(r0[xr]),
+                    pick(r1[xl]),
+                    c,
+                    pick(r1[xr]),
+                    pick(r2[xl]),
+                    pick(r2[x]),
+                    pick(r2[xr]),
+                ];
+                *out = med9(&mut p);
             }
         });
     }
+}
+
+/// Median of 9 by Devillard's exchange network (unrolled, branch-free min/max).
+#[inline(always)]
+fn med9(p: &mut [f32; 9]) -> f32 {
+    macro_rules! s2 {
+        ($a:literal, $b:literal) => {{
+            let (x, y) = (p[$a], p[$b]);
+            p[$a] = if x < y { x } else { y };
+            p[$b] = if x < y { y } else { x };
+        }};
+    }
+    s2!(1, 2);
+    s2!(4, 5);
+    s2!(7, 8);
+    s2!(0, 1);
+    s2!(3, 4);
+    s2!(6, 7);
+    s2!(1, 2);
+    s2!(4, 5);
+    s2!(7, 8);
+    s2!(0, 3);
+    s2!(5, 8);
+    s2!(4, 7);
+    s2!(3, 6);
+    s2!(1, 4);
+    s2!(2, 5);
+    s2!(4, 7);
+    s2!(4, 2);
+    s2!(6, 4);
+    s2!(4, 2);
+    p[4]
 }
 
 /// KITTI devkit `interpolateBackground`: along each row, an invalid run between two valid pixels takes

@@ -1,0 +1,74 @@
+//! SGM on a full KITTI pair (object training 000107, 1242x375, 128 disparities).
+//!
+//! `cargo bench -p prop3d-depth --bench sgm` (set `RAYON_NUM_THREADS=1` for one core).
+
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use prop3d_depth::sgm::{Paths, SgmConfig, SimdChoice, Sgm, rgb_to_gray};
+use std::path::{Path, PathBuf};
+
+fn kitti_root() -> Option<PathBuf> {
+    let mut dir = Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf();
+    loop {
+        let cand = dir.join("shared/data/kitti");
+        if cand.is_dir() {
+            return Some(cand);
+        }
+        let cand = dir.join("../shared/data/kitti");
+        if cand.is_dir() {
+            return Some(cand);
+        }
+        if !dir.pop() {
+            return None;
+        }
+    }
+}
+
+fn gray(path: &Path) -> (Vec<u8>, usize, usize) {
+    let img = image::open(path).expect("read png").to_rgb8();
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let mut g = vec![0u8; w * h];
+    rgb_to_gray(img.as_raw(), &mut g).expect("rgb");
+    (g, w, h)
+}
+
+fn bench(c: &mut Criterion) {
+    let Some(root) = kitti_root() else {
+        eprintln!("skipping: shared/data/kitti not found");
+        return;
+    };
+    let dir = root.join("object/training");
+    let (l, w, h) = gray(&dir.join("image_2/000107.png"));
+    let (r, _, _) = gray(&dir.join("image_3/000107.png"));
+    let mut g = c.benchmark_group("sgm_1242x375_d128");
+    g.throughput(Throughput::Elements((w * h) as u64));
+    g.sample_size(30);
+    let variants = [
+        ("4paths_auto_full", Paths::Four, SimdChoice::Auto, true),
+        ("4paths_auto_raw", Paths::Four, SimdChoice::Auto, false),
+        ("4paths_avx2_full", Paths::Four, SimdChoice::Avx2, true),
+        ("4paths_portable_full", Paths::Four, SimdChoice::Portable, true),
+        ("8paths_auto_full", Paths::Eight, SimdChoice::Auto, true),
+    ];
+    for (name, paths, simd, full) in variants {
+        let cfg = SgmConfig {
+            paths,
+            simd,
+            ..SgmConfig::default()
+        };
+        let mut sgm = Sgm::new(w, h, cfg).expect("config");
+        let mut out = vec![0f32; w * h];
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                if full {
+                    sgm.compute(&l, &r, &mut out).expect("sgm");
+                } else {
+                    sgm.compute_raw(&l, &r, &mut out).expect("sgm");
+                }
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

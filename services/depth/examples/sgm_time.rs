@@ -1,0 +1,64 @@
+//! Times the SGM on one KITTI pair and prints p50/p99/max.
+//!
+//! `cargo run --release -p prop3d-depth --example sgm_time -- [iterations] [paths 4|8] [simd auto|avx2|portable]`
+
+use prop3d_depth::sgm::{Paths, SgmConfig, SimdChoice, Sgm, rgb_to_gray};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+fn kitti_root() -> Option<PathBuf> {
+    let mut dir = Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf();
+    loop {
+        let cand = dir.join("shared/data/kitti");
+        if cand.is_dir() {
+            return Some(cand);
+        }
+        if !dir.pop() {
+            return None;
+        }
+    }
+}
+
+fn gray(path: &Path) -> anyhow::Result<(Vec<u8>, usize, usize)> {
+    let img = image::open(path)?.to_rgb8();
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let mut g = vec![0u8; w * h];
+    rgb_to_gray(img.as_raw(), &mut g)?;
+    Ok((g, w, h))
+}
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let iters: usize = args.get(1).map(|s| s.parse()).transpose()?.unwrap_or(20);
+    let paths = if args.get(2).map(String::as_str) == Some("8") { Paths::Eight } else { Paths::Four };
+    let simd = match args.get(3).map(String::as_str) {
+        Some("portable") => SimdChoice::Portable,
+        Some("avx2") => SimdChoice::Avx2,
+        _ => SimdChoice::Auto,
+    };
+    let root = kitti_root().ok_or_else(|| anyhow::anyhow!("shared/data/kitti not found"))?;
+    let dir = root.join("object/training");
+    let (l, w, h) = gray(&dir.join("image_2/000107.png"))?;
+    let (r, _, _) = gray(&dir.join("image_3/000107.png"))?;
+    let cfg = SgmConfig { paths, simd, ..SgmConfig::default() };
+    let mut sgm = Sgm::new(w, h, cfg)?;
+    let mut out = vec![0f32; w * h];
+    sgm.compute(&l, &r, &mut out)?;
+    let mut t = Vec::with_capacity(iters);
+    for _ in 0..iters {
+        let t0 = Instant::now();
+        sgm.compute(&l, &r, &mut out)?;
+        t.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    t.sort_by(f64::total_cmp);
+    let q = |p: f64| t[((t.len() - 1) as f64 * p).round() as usize];
+    println!(
+        "sgm {w}x{h} d128 {paths:?} {:?} threads {}: p50 {:.1} ms  p99 {:.1} ms  max {:.1} ms  (n={iters})",
+        sgm.isa(),
+        rayon::current_num_threads(),
+        q(0.5),
+        q(0.99),
+        t[t.len() - 1]
+    );
+    Ok(())
+}
