@@ -173,7 +173,7 @@ impl Overlap {
 /// Number of recall sample points of the precision curves (devkit `N_SAMPLE_PTS`).
 pub const N_SAMPLE_PTS: usize = 41;
 
-const NO_DETECTION: f64 = -10000.0;
+const NO_DETECTION: f64 = -10_000_000.0;
 
 /// One evaluated frame: its ground truth (all label rows, DontCare included) and its detections.
 #[derive(Debug, Clone, Default)]
