@@ -34,7 +34,7 @@ pub struct ProposalFrame {
     pub proposals: Vec<Object>,
 }
 
-/// The candidate counts of the recall curves: a 1-2-5 grid up to `max`, always including
+/// The candidate counts of the recall curves: a 1-2-5 grid up to `max`, `max` itself, and always
 /// [`REPORT_COUNTS`].
 pub fn candidate_grid(max: usize) -> Vec<usize> {
     let mut g: Vec<usize> = [
@@ -43,6 +43,7 @@ pub fn candidate_grid(max: usize) -> Vec<usize> {
     .into_iter()
     .filter(|&n| n <= max.max(1))
     .chain(REPORT_COUNTS)
+    .chain((max > 0).then_some(max))
     .collect();
     g.sort_unstable();
     g.dedup();
@@ -51,7 +52,7 @@ pub fn candidate_grid(max: usize) -> Vec<usize> {
 
 /// The IoU grid of the recall-vs-IoU curve: 0.50, 0.55, .., 1.00.
 pub fn iou_grid() -> Vec<f64> {
-    (0..=10).map(|i| 0.5 + 0.05 * i as f64).collect()
+    (0..=10).map(|i| f64::from(50 + 5 * i) / 100.0).collect()
 }
 
 /// Best overlaps of one ground-truth object with the top-N proposals, at each N of a grid.
@@ -350,4 +351,110 @@ pub fn proposal_table(r: &[ClassRecall], n_frames: usize) -> String {
         }
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::label::ObjectType;
+    use prop3d_geometry::{Box2d, Box3d};
+
+    fn obj(kind: ObjectType, bbox: Box2d, loc: [f64; 3], score: Option<f64>) -> Object {
+        Object {
+            kind,
+            truncated: 0.0,
+            occluded: 0,
+            alpha: 0.0,
+            bbox,
+            box3d: Box3d::new(loc, 1.5, 1.6, 4.0, 0.0),
+            score,
+        }
+    }
+
+    #[test]
+    fn recall_curve_of_a_known_list() {
+        let gt_box = Box2d::new(100.0, 100.0, 200.0, 200.0);
+        let gt = obj(ObjectType::Car, gt_box, [0.0, 1.6, 20.0], None);
+        // Ranked by score: #1 IoU 0 (elsewhere), #2 2D IoU 0.6 (x shifted by 25 px: 75/125), 3D far off,
+        // #3 2D IoU 90/110 = 0.818 (shifted by 10 px) and 3D IoU 0.6 (shifted 1.0 m along the 4 m length).
+        let s2 = 25.0;
+        let s3 = 10.0;
+        let props = vec![
+            obj(
+                ObjectType::Car,
+                Box2d::new(300.0, 100.0, 400.0, 200.0),
+                [10.0, 1.6, 20.0],
+                Some(0.9),
+            ),
+            obj(
+                ObjectType::Car,
+                Box2d::new(100.0 + s2, 100.0, 200.0 + s2, 200.0),
+                [5.0, 1.6, 20.0],
+                Some(0.8),
+            ),
+            obj(
+                ObjectType::Car,
+                Box2d::new(100.0 + s3, 100.0, 200.0 + s3, 200.0),
+                [1.0, 1.6, 20.0],
+                Some(0.7),
+            ),
+            // A pedestrian proposal on top of the car does not count for Car.
+            obj(ObjectType::Pedestrian, gt_box, [0.0, 1.6, 20.0], Some(1.0)),
+        ];
+        let frames = vec![ProposalFrame {
+            gt: vec![gt],
+            proposals: props,
+        }];
+        let r = evaluate_proposals(&frames);
+        let car = &r[0];
+        assert_eq!(car.n_gt, [1, 1, 1]);
+        let at = |v: &Vec<f64>, n: usize| v[car.count_index(n).expect("in grid")];
+        // Car needs IoU 0.7 in 2D: recalled from the third proposal on.
+        assert_eq!(at(&car.recall2d[1], 1), 0.0);
+        assert_eq!(at(&car.recall2d[1], 2), 0.0);
+        assert_eq!(at(&car.recall2d[1], 4), 1.0);
+        assert_eq!(at(&car.recall2d[1], 100), 1.0);
+        // 3D at 0.25: the third proposal has BEV IoU 3/5 and full height overlap.
+        assert_eq!(at(&car.recall3d[1], 2), 0.0);
+        assert_eq!(at(&car.recall3d[1], 4), 1.0);
+        // AR: best IoU 0 at N = 1, 0.6 at N = 2, 0.818 from N = 3: AR = 2 (best - 0.5)^+.
+        assert_eq!(at(&car.ar2d, 1), 0.0);
+        assert!((at(&car.ar2d, 2) - 0.2).abs() < 1e-12);
+        assert!((at(&car.ar2d, 4) - 2.0 * (90.0 / 110.0 - 0.5)).abs() < 1e-12);
+        // Recall vs IoU at 500 proposals: recalled up to IoU 0.8, not at 0.85.
+        for (iou, rec) in car.ious.iter().zip(&car.recall_vs_iou2d) {
+            assert_eq!(
+                *rec,
+                if *iou <= 0.8 + 1e-9 { 1.0 } else { 0.0 },
+                "iou {iou}"
+            );
+        }
+        // The object is 20 m away: bin 20-30 m.
+        assert_eq!(car.distance_n_gt[2], 1);
+        assert_eq!(car.recall_vs_distance2d[2], 1.0);
+        assert!(car.recall_vs_distance2d[0].is_nan());
+        // No pedestrian ground truth: recall 0 of 0.
+        assert_eq!(r[1].n_gt, [0, 0, 0]);
+        let j = proposal_json(&r);
+        assert_eq!(j["car"]["recall2d_at_100"], serde_json::json!(100.0));
+        assert!(
+            (j["car"]["ar_at_500"].as_f64().unwrap_or(0.0) - 200.0 * (90.0 / 110.0 - 0.5)).abs()
+                < 1e-9
+        );
+    }
+
+    #[test]
+    fn average_recall_is_the_integral() {
+        // recall(o) for best IoUs {0.6, 0.9}: 1 on [0.5, 0.6], 0.5 on (0.6, 0.9], 0 after:
+        // integral 0.1 + 0.15 = 0.25, AR = 2 * 0.25 = 0.5.
+        assert!((average_recall(&[0.6, 0.9]) - 0.5).abs() < 1e-12);
+        assert_eq!(average_recall(&[]), 0.0);
+        assert!((average_recall(&[1.0]) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn grid_contains_report_counts() {
+        let g = candidate_grid(30);
+        assert_eq!(g, vec![1, 2, 5, 10, 20, 30, 100, 500, 1000, 2000]);
+    }
 }
