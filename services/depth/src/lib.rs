@@ -9,9 +9,14 @@
 //!   sub-pixel, left-right check, speckle filter, median 3x3 and optional hole filling. [`sgm::Sgm`] is
 //!   the fast version (rayon + autovectorised u8 lanes, scratch allocated once in `new`);
 //!   [`sgm::reference`] is the plain scalar oracle.
+//! - [`cloud`]: disparity -> stereo points, Velodyne -> camera-frame LIDAR points, both cropped.
 //!
 //! Depends on: prop3d-frames, prop3d-geometry, rayon, thiserror, tracing (no iceoryx2 in the library).
 
+pub mod cli;
+pub mod cloud;
+pub mod config;
+pub mod eval;
 pub mod sgm;
 
 /// Everything that can go wrong in the depth library. Every variant names what was wrong.

@@ -45,6 +45,10 @@ pub const P2_MAX: u8 = 255 - COST_OUT_OF_VIEW;
 /// Invalid disparity marker in every disparity map this crate writes (the wire says `<= 0` is invalid).
 pub const INVALID_DISP: f32 = -1.0;
 
+/// Smallest valid disparity after post-processing (one KITTI PNG quantum): a winner at 0 is raised to
+/// it so that `<= 0` keeps meaning "no estimate".
+pub const MIN_VALID_DISP: f32 = 1.0 / 256.0;
+
 /// Which aggregation directions to use.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]

@@ -3,7 +3,7 @@
 //!
 //! [`PostProcessor::new`] allocates every buffer; [`PostProcessor::run`] allocates nothing.
 
-use super::{INVALID_DISP, SgmConfig};
+use super::{INVALID_DISP, MIN_VALID_DISP, SgmConfig};
 use rayon::prelude::*;
 
 /// Scratch for post-processing one `width x height` disparity map.
@@ -41,6 +41,13 @@ impl PostProcessor {
         }
         if cfg.fill_holes {
             fill_holes(disp, self.w, self.h);
+        }
+        // A winner at d = 0 means "farther than one quantum can tell": keep it valid under the
+        // `<= 0 is invalid` convention of the wire and of KITTI PNGs.
+        for d in disp.iter_mut() {
+            if *d >= 0.0 {
+                *d = d.max(MIN_VALID_DISP);
+            }
         }
     }
 

@@ -1,0 +1,413 @@
+//! Offline commands: `prop3d depth` (one pair -> KITTI disparity PNG + point clouds) and `prop3d
+//! depth-eval` (D1 / density on the KITTI frames with ground-truth disparity).
+
+use crate::cloud::{LidarProjector, StereoProjector};
+use crate::config::{DepthConfig, Mode};
+use crate::eval::{D1Counts, d1_counts};
+use crate::sgm::{INVALID_DISP, Sgm, SgmConfig, rgb_to_gray};
+use anyhow::{Context, bail};
+use prop3d_geometry::Calibration;
+use prop3d_kitti::Image;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// `prop3d depth`: disparity and point clouds of one frame.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Left (image_2) rectified image, PNG.
+    #[arg(long)]
+    pub left: Option<PathBuf>,
+    /// Right (image_3) rectified image, PNG.
+    #[arg(long)]
+    pub right: Option<PathBuf>,
+    /// Calibration: object layout (P2, P3, R0_rect, Tr_velo_to_cam), stereo-2015 calib_cam_to_cam, or
+    /// odometry / stereo-2012 (P0..P3; the colour pair is used).
+    #[arg(long)]
+    pub calib: PathBuf,
+    /// Output disparity, KITTI PNG (uint16, disparity * 256, 0 = invalid).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Output cloud, float32 little-endian `x y z intensity` in rectified camera coordinates: the stereo
+    /// cloud (stereo and hybrid mode) or the LIDAR cloud (lidar mode).
+    #[arg(long)]
+    pub cloud: Option<PathBuf>,
+    /// Velodyne scan (.bin) for the LIDAR cloud.
+    #[arg(long)]
+    pub velodyne: Option<PathBuf>,
+    /// Output LIDAR cloud in hybrid mode (same format as --cloud).
+    #[arg(long)]
+    pub lidar_cloud: Option<PathBuf>,
+    /// Depth configuration TOML (defaults otherwise).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Mode; default: hybrid with --velodyne and images, lidar with --velodyne only, else stereo.
+    #[arg(long, value_enum)]
+    pub mode: Option<Mode>,
+}
+
+/// Reads a calibration in any of the KITTI layouts this project uses.
+pub fn read_any_calib(path: &Path) -> anyhow::Result<Calibration> {
+    let object = prop3d_kitti::read_object_calib(path);
+    if let Ok(c) = object {
+        return Ok(c);
+    }
+    if let Ok(c) = prop3d_kitti::read_cam_to_cam_calib(path, None) {
+        return Ok(c);
+    }
+    if let Ok(c) = prop3d_kitti::read_odometry_calib(path).and_then(|o| o.color()) {
+        return Ok(c);
+    }
+    object
+        .map_err(anyhow::Error::from)
+        .with_context(|| format!("calibration {} is in no known KITTI layout", path.display()))
+}
+
+fn load_config(path: Option<&Path>) -> anyhow::Result<DepthConfig> {
+    match path {
+        Some(p) => Ok(DepthConfig::read(p)?),
+        None => Ok(DepthConfig::default()),
+    }
+}
+
+/// Reads a PNG as grey (RGB converted with [`rgb_to_gray`]).
+pub fn read_gray(path: &Path) -> anyhow::Result<(Vec<u8>, usize, usize)> {
+    let img = prop3d_kitti::read_png(path)?;
+    let (w, h) = (img.width as usize, img.height as usize);
+    let data = match img.channels {
+        1 => img.data,
+        3 => {
+            let mut g = vec![0u8; w * h];
+            rgb_to_gray(&img.data, &mut g).with_context(|| format!("image {}", path.display()))?;
+            g
+        }
+        c => bail!("image {}: {c} channels, expected 1 or 3", path.display()),
+    };
+    Ok((data, w, h))
+}
+
+/// Writes points as float32 little-endian `x y z intensity` records.
+pub fn write_cloud(path: &Path, pts: &[[f32; 4]]) -> anyhow::Result<()> {
+    let f = std::fs::File::create(path).with_context(|| format!("create {}", path.display()))?;
+    let mut w = std::io::BufWriter::new(f);
+    for p in pts {
+        for v in p {
+            w.write_all(&v.to_le_bytes())?;
+        }
+    }
+    w.flush().with_context(|| format!("write {}", path.display()))
+}
+
+/// Runs `prop3d depth`.
+pub fn run(args: &Args) -> anyhow::Result<()> {
+    let cfg = load_config(args.config.as_deref())?;
+    let calib = read_any_calib(&args.calib)?;
+    let have_images = args.left.is_some() || args.right.is_some();
+    let mode = args.mode.unwrap_or(match (have_images, args.velodyne.is_some()) {
+        (true, true) => Mode::Hybrid,
+        (false, true) => Mode::Lidar,
+        _ => Mode::Stereo,
+    });
+    let mut size = None;
+    if mode != Mode::Lidar {
+        let (Some(l), Some(r)) = (&args.left, &args.right) else {
+            bail!("{mode:?} mode needs --left and --right");
+        };
+        let (left, w, h) = read_gray(l)?;
+        let (right, rw, rh) = read_gray(r)?;
+        if (w, h) != (rw, rh) {
+            bail!(
+                "left {} is {w}x{h} but right {} is {rw}x{rh}",
+                l.display(),
+                r.display()
+            );
+        }
+        size = Some((w, h));
+        let mut sgm = Sgm::new(w, h, cfg.sgm.clone()).context("sgm config")?;
+        let mut disp = vec![INVALID_DISP; w * h];
+        let t0 = Instant::now();
+        sgm.compute(&left, &right, &mut disp).context("sgm")?;
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        let valid = disp.iter().filter(|&&d| d > 0.0).count();
+        println!(
+            "disparity {w}x{h}, {} disparities, {:?}: {:.1} ms, {:.1}% valid",
+            cfg.sgm.num_disparities,
+            sgm.isa(),
+            ms,
+            100.0 * valid as f64 / (w * h) as f64
+        );
+        if let Some(out) = &args.out {
+            let img = Image {
+                width: w as u32,
+                height: h as u32,
+                channels: 1,
+                data: disp.clone(),
+            };
+            prop3d_kitti::write_disparity_png(out, &img)?;
+            println!("wrote {}", out.display());
+        }
+        if let Some(path) = &args.cloud {
+            let proj = StereoProjector::new(&calib);
+            let mut pts = vec![[0f32; 4]; w * h];
+            let n = proj.project(&disp, w, Some(&left), &cfg.cloud, &mut pts);
+            write_cloud(path, &pts[..n])?;
+            println!("wrote {} ({n} stereo points)", path.display());
+        }
+    }
+    if mode != Mode::Stereo {
+        let Some(v) = &args.velodyne else {
+            bail!("{mode:?} mode needs --velodyne");
+        };
+        let scan = prop3d_kitti::read_velodyne(v)?;
+        // Without images the field of view is the calibration's nominal KITTI image size.
+        let (w, h) = size.unwrap_or((cfg.width as usize, cfg.height as usize));
+        let proj = LidarProjector::new(&calib);
+        let mut pts = vec![[0f32; 4]; scan.len()];
+        let n = proj.project(&scan, w, h, &cfg.cloud, &mut pts);
+        let out = if mode == Mode::Lidar {
+            &args.cloud
+        } else {
+            &args.lidar_cloud
+        };
+        match out {
+            Some(path) => {
+                write_cloud(path, &pts[..n])?;
+                println!("wrote {} ({n} of {} LIDAR points)", path.display(), scan.len());
+            }
+            None => println!("{n} of {} LIDAR points in view (no output path)", scan.len()),
+        }
+    }
+    Ok(())
+}
+
+/// Which frames `prop3d depth-eval` reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Split {
+    Train,
+    Val,
+    All,
+}
+
+/// `prop3d depth-eval`: D1 and density of the SGM on the KITTI frames with ground-truth disparity.
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    /// KITTI root (the folder with object/, stereo2015/, stereo2012/); found automatically otherwise.
+    #[arg(long)]
+    pub kitti: Option<PathBuf>,
+    /// Object frames of `stereo2015_to_object.txt` to evaluate (tune on train, report val).
+    #[arg(long, value_enum, default_value = "val")]
+    pub split: Split,
+    /// Depth configuration TOML (its [sgm] section is used).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Evaluate at most this many object frames (0 = all).
+    #[arg(long, default_value_t = 0)]
+    pub limit: usize,
+    /// Print one row per frame.
+    #[arg(long)]
+    pub per_frame: bool,
+    /// Skip the stereo2015 000000_10 / stereo2012 000070_10 extra frames.
+    #[arg(long)]
+    pub no_extra: bool,
+}
+
+/// One evaluated frame.
+#[derive(Debug, Clone)]
+pub struct EvalRow {
+    pub name: String,
+    /// With the configured post-processing (hole filling as configured).
+    pub counts: D1Counts,
+    /// Same frame without hole filling (what the matcher itself is sure of).
+    pub counts_nofill: D1Counts,
+    pub ms: f64,
+}
+
+struct Matchers {
+    cfg: SgmConfig,
+    cache: Vec<(usize, usize, Sgm, Sgm)>,
+}
+
+impl Matchers {
+    fn get(&mut self, w: usize, h: usize) -> anyhow::Result<(&mut Sgm, &mut Sgm)> {
+        let pos = match self.cache.iter().position(|c| c.0 == w && c.1 == h) {
+            Some(p) => p,
+            None => {
+                let nofill = SgmConfig {
+                    fill_holes: false,
+                    ..self.cfg.clone()
+                };
+                let a = Sgm::new(w, h, self.cfg.clone())?;
+                let b = Sgm::new(w, h, nofill)?;
+                self.cache.push((w, h, a, b));
+                self.cache.len() - 1
+            }
+        };
+        let c = &mut self.cache[pos];
+        Ok((&mut c.2, &mut c.3))
+    }
+}
+
+fn eval_pair(
+    m: &mut Matchers,
+    name: String,
+    left: &Path,
+    right: &Path,
+    gt: &Path,
+) -> anyhow::Result<EvalRow> {
+    let (l, w, h) = read_gray(left)?;
+    let (r, rw, rh) = read_gray(right)?;
+    let g = prop3d_kitti::read_disparity_png(gt)?;
+    if (rw, rh) != (w, h) || (g.width as usize, g.height as usize) != (w, h) {
+        bail!("{name}: left {w}x{h}, right {rw}x{rh} and ground truth {}x{} differ", g.width, g.height);
+    }
+    let (full, nofill) = m.get(w, h)?;
+    let mut d = vec![INVALID_DISP; w * h];
+    let t0 = Instant::now();
+    full.compute(&l, &r, &mut d).with_context(|| name.clone())?;
+    let ms = t0.elapsed().as_secs_f64() * 1e3;
+    let counts = d1_counts(&d, &g.data);
+    nofill.compute(&l, &r, &mut d).with_context(|| name.clone())?;
+    let counts_nofill = d1_counts(&d, &g.data);
+    Ok(EvalRow {
+        name,
+        counts,
+        counts_nofill,
+        ms,
+    })
+}
+
+/// Evaluates the object frames of `split` (and the two extra stereo frames unless `extra` is false).
+/// Returns `(object rows, extra rows)`.
+pub fn evaluate(
+    root: &Path,
+    cfg: &SgmConfig,
+    split: Split,
+    limit: usize,
+    extra: bool,
+) -> anyhow::Result<(Vec<EvalRow>, Vec<EvalRow>)> {
+    let list = root.join("object/stereo2015_to_object.txt");
+    let text = std::fs::read_to_string(&list).with_context(|| format!("read {}", list.display()))?;
+    let mut m = Matchers {
+        cfg: cfg.clone(),
+        cache: Vec::new(),
+    };
+    let obj = root.join("object/training");
+    let mut rows = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        if line.starts_with('#') || line.trim().is_empty() {
+            continue;
+        }
+        let f: Vec<&str> = line.split_whitespace().collect();
+        let [stereo_id, id, s] = f.as_slice() else {
+            bail!("{}:{}: expected `stereo_id object_id split`", list.display(), i + 1);
+        };
+        let keep = match split {
+            Split::All => true,
+            Split::Train => *s == "train",
+            Split::Val => *s == "val",
+        };
+        if !keep {
+            continue;
+        }
+        if limit > 0 && rows.len() >= limit {
+            break;
+        }
+        let png = format!("{id}.png");
+        rows.push(eval_pair(
+            &mut m,
+            format!("object {id} ({stereo_id}, {s})"),
+            &obj.join("image_2").join(&png),
+            &obj.join("image_3").join(&png),
+            &obj.join("disp_occ_0").join(&png),
+        )?);
+    }
+    let mut extras = Vec::new();
+    if extra {
+        let s15 = root.join("stereo2015");
+        extras.push(eval_pair(
+            &mut m,
+            "stereo2015 000000_10".into(),
+            &s15.join("image_2/000000_10.png"),
+            &s15.join("image_3/000000_10.png"),
+            &s15.join("disp_occ_0/000000_10.png"),
+        )?);
+        let s12 = root.join("stereo2012");
+        extras.push(eval_pair(
+            &mut m,
+            "stereo2012 000070_10".into(),
+            &s12.join("image_0/000070_10.png"),
+            &s12.join("image_1/000070_10.png"),
+            &s12.join("disp_occ/000070_10.png"),
+        )?);
+    }
+    Ok((rows, extras))
+}
+
+fn print_row(name: &str, n: usize, c: &D1Counts, nf: &D1Counts, ms: f64) {
+    println!(
+        "| {name} | {n} | {:.2} | {:.1} | {:.2} | {:.2} | {:.1} | {:.2} | {ms:.1} |",
+        c.d1(),
+        c.density(),
+        c.epe(),
+        nf.d1(),
+        nf.density(),
+        nf.d1_estimated(),
+    );
+}
+
+/// Runs `prop3d depth-eval`.
+pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
+    let cfg = load_config(args.config.as_deref())?;
+    let root = match &args.kitti {
+        Some(p) => p.clone(),
+        None => prop3d_kitti::kitti_root()
+            .context("KITTI data not found (pass --kitti or set PROP3D_KITTI)")?,
+    };
+    let (rows, extras) = evaluate(&root, &cfg.sgm, args.split, args.limit, !args.no_extra)?;
+    println!(
+        "SGM: {} disparities, {:?} paths, P1 {} P2 {} (gamma {}), uniqueness {}%, LR {}, speckle {}/{}, \
+         median {}, fill {}",
+        cfg.sgm.num_disparities,
+        cfg.sgm.paths,
+        cfg.sgm.p1,
+        cfg.sgm.p2,
+        cfg.sgm.p2_gamma,
+        cfg.sgm.uniqueness,
+        cfg.sgm.lr_max_diff,
+        cfg.sgm.speckle_size,
+        cfg.sgm.speckle_range,
+        cfg.sgm.median,
+        cfg.sgm.fill_holes
+    );
+    println!(
+        "| frames | n | D1 % | density % | EPE px | D1 % (no fill) | density % (no fill) | D1 % of estimated (no fill) | ms/frame |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    let mut all = D1Counts::default();
+    let mut all_nf = D1Counts::default();
+    let mut ms = 0.0;
+    for r in &rows {
+        if args.per_frame {
+            print_row(&r.name, 1, &r.counts, &r.counts_nofill, r.ms);
+        }
+        all.add(&r.counts);
+        all_nf.add(&r.counts_nofill);
+        ms += r.ms;
+    }
+    let split = format!("object {:?} split (pixel-weighted)", args.split).to_lowercase();
+    if !rows.is_empty() {
+        print_row(&split, rows.len(), &all, &all_nf, ms / rows.len() as f64);
+        let mean = |f: fn(&EvalRow) -> f64| rows.iter().map(f).sum::<f64>() / rows.len() as f64;
+        println!(
+            "| object {:?} split (mean of frames) | {} | {:.2} | | | {:.2} | | | |",
+            args.split,
+            rows.len(),
+            mean(|r| r.counts.d1()),
+            mean(|r| r.counts_nofill.d1())
+        );
+    }
+    for r in &extras {
+        print_row(&r.name, 1, &r.counts, &r.counts_nofill, r.ms);
+    }
+    Ok(())
+}

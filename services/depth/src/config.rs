@@ -1,0 +1,104 @@
+//! The depth stage's configuration (TOML, `deploy/config/depth.toml`; every key has a default here).
+
+use crate::cloud::CloudConfig;
+use crate::sgm::SgmConfig;
+use std::path::{Path, PathBuf};
+
+/// Which clouds the stage produces (paper Sec. "Stereo vs LIDAR").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// SGM disparity + stereo cloud from `StereoFrame`s.
+    Stereo,
+    /// LIDAR cloud from `LidarScan`s.
+    Lidar,
+    /// Both, paired by frame id: disparity + stereo cloud for road classification, LIDAR cloud for the
+    /// plane fit and the proposal potentials.
+    Hybrid,
+}
+
+/// The whole depth configuration.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DepthConfig {
+    pub mode: Mode,
+    pub sgm: SgmConfig,
+    pub cloud: CloudConfig,
+    /// Width and height the daemon accepts (frames of another size are rejected and counted).
+    pub width: u32,
+    pub height: u32,
+}
+
+impl Default for DepthConfig {
+    fn default() -> Self {
+        Self {
+            mode: Mode::Stereo,
+            sgm: SgmConfig::default(),
+            cloud: CloudConfig::default(),
+            width: 1242,
+            height: 375,
+        }
+    }
+}
+
+/// Why a configuration file was rejected.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("config {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("config {path}: {source}")]
+    Parse {
+        path: PathBuf,
+        source: Box<toml::de::Error>,
+    },
+    #[error("config {path}: {source}")]
+    Invalid {
+        path: PathBuf,
+        source: crate::DepthError,
+    },
+}
+
+impl DepthConfig {
+    /// Parses TOML text; `path` names the file in errors. Unknown keys are errors naming the key.
+    pub fn parse(path: &Path, text: &str) -> Result<Self, ConfigError> {
+        let cfg: DepthConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: path.to_path_buf(),
+            source: Box::new(e),
+        })?;
+        cfg.sgm.validate().map_err(|source| ConfigError::Invalid {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Ok(cfg)
+    }
+
+    /// Reads and parses a TOML file.
+    pub fn read(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(path, &text)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_partial_config_and_names_unknown_keys() {
+        let p = Path::new("depth.toml");
+        let cfg = DepthConfig::parse(p, "mode = \"hybrid\"\n[sgm]\np1 = 8\n").expect("valid");
+        assert_eq!(cfg.mode, Mode::Hybrid);
+        assert_eq!(cfg.sgm.p1, 8);
+        assert_eq!(cfg.sgm.p2, SgmConfig::default().p2);
+        let err = DepthConfig::parse(p, "[sgm]\np3 = 1\n").expect_err("unknown key");
+        assert!(err.to_string().contains("p3"), "{err}");
+        let err = DepthConfig::parse(p, "[sgm]\np2 = 250\n").expect_err("bad value");
+        assert!(err.to_string().contains("p2"), "{err}");
+    }
+}
