@@ -372,7 +372,7 @@ pub fn train(args: &TrainArgs) -> Result<TrainReport> {
         final_loss,
     };
     println!(
-        "trained on {} superpixels ({} road) from {} frames in {:.1} s: loss {:.4}, train accuracy {:.3}; \
+        "trained on {} superpixels ({} road) from {} frames in {:.1} s ({t_collect:.1} s SGM + features): loss {:.4}, train accuracy {:.3}; \
          held out {} superpixels ({} road) from {} val frames: accuracy {:.3}, road recall {:.3}, precision {:.3}",
         report.train.y.len(),
         report.train.positives(),
@@ -501,6 +501,9 @@ pub struct EvalArgs {
     /// Only the LIDAR rows on 000000-000009 (no SGM).
     #[arg(long)]
     pub lidar_only: bool,
+    /// Print every frame's errors.
+    #[arg(long)]
+    pub verbose: bool,
 }
 
 /// Errors of one (set, mode, reference) combination over its frames.
@@ -615,6 +618,13 @@ pub fn eval(args: &EvalArgs) -> Result<Vec<EvalRow>> {
         let reference = prop3d_kitti::read_plane(&obj.join("planes").join(format!("{id}.txt")))?;
         let reference = crate::plane::normalise(reference).context("degenerate reference plane")?;
         vs_planes.add(&out.plane, &reference);
+        if args.verbose {
+            let (a, h) = data::errors(&out.plane, &reference);
+            println!(
+                "{id} lidar vs planes/: {a:.2} deg {h:.3} m  fit {:?} ref {reference:?}",
+                out.plane
+            );
+        }
         if let Some((oracle, _)) = data::oracle_plane(&label_path(&obj, &id), args.min_objects)? {
             vs_oracle.add(&out.plane, &oracle);
         }
@@ -665,6 +675,10 @@ pub fn eval(args: &EvalArgs) -> Result<Vec<EvalRow>> {
                 row.fallbacks += fb;
                 if let Some((o, _)) = &oracle {
                     row.add(&out.plane, o);
+                    if args.verbose {
+                        let (a, h) = data::errors(&out.plane, o);
+                        println!("{id} {mode:?} vs oracle: {a:.2} deg {h:.3} m");
+                    }
                 }
                 k += 1;
                 if mode != Mode::Lidar {
@@ -673,6 +687,13 @@ pub fn eval(args: &EvalArgs) -> Result<Vec<EvalRow>> {
                     row.fallbacks += fb;
                     if lidar_out.flags & crate::FLAG_VALID != 0 {
                         row.add(&out.plane, &lidar_out.plane);
+                        if args.verbose {
+                            let (a, h) = data::errors(&out.plane, &lidar_out.plane);
+                            println!(
+                                "{id} {mode:?} vs lidar: {a:.2} deg {h:.3} m  road sp {}",
+                                out.n_road_superpixels
+                            );
+                        }
                     }
                     k += 1;
                 }

@@ -151,8 +151,10 @@ impl Default for GroundConfig {
     fn default() -> Self {
         Self {
             slic: SlicConfig::default(),
+            // Stereo threshold and region tuned on the 58 train-split stereo2015 frames against the
+            // LIDAR fit (docs/evaluation.md).
             stereo_ransac: RansacConfig {
-                inlier_threshold_m: 0.12,
+                inlier_threshold_m: 0.08,
                 ..RansacConfig::default()
             },
             lidar_ransac: RansacConfig {
@@ -165,10 +167,12 @@ impl Default for GroundConfig {
                 max_z_m: 30.0,
                 max_abs_x_m: 12.0,
             },
+            // Tuned on the train-split frames 000000/3/7/9 against planes/ (docs/evaluation.md): a
+            // corridor 8 m either side keeps kerbs, pavements and banks out of the fit.
             lidar_region: Region {
                 min_z_m: 3.0,
                 max_z_m: 40.0,
-                max_abs_x_m: 15.0,
+                max_abs_x_m: 8.0,
             },
             max_lidar_points: 160_000,
         }

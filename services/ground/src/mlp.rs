@@ -222,7 +222,7 @@ const O_W2: usize = O_B1 + HIDDEN;
 const O_B2: usize = O_W2 + HIDDEN;
 
 /// Weighted mean binary cross-entropy plus `l2 / 2 * |W|^2` (weights only), and its gradient.
-/// `x` are standardised features, `y` in {0, 1}, `w` per-sample weights.
+/// `x` are standardised features, `y` in {0, 1}, `w` per-sample weights. Scalar reference.
 pub fn loss_and_grad(
     p: &Params,
     x: &[[f64; FEATURE_DIM]],
@@ -231,9 +231,55 @@ pub fn loss_and_grad(
     l2: f64,
     grad: &mut [f64],
 ) -> f64 {
-    let p = &p.0;
     grad.iter_mut().for_each(|g| *g = 0.0);
     let wsum: f64 = w.iter().sum::<f64>().max(1e-12);
+    let loss = data_term(&p.0, x, y, w, wsum, grad);
+    loss + regulariser(&p.0, l2, grad)
+}
+
+/// [`loss_and_grad`] in parallel over fixed chunks of samples, summed in chunk order: the result does
+/// not depend on the number of threads.
+pub fn loss_and_grad_par(
+    p: &Params,
+    x: &[[f64; FEATURE_DIM]],
+    y: &[f64],
+    w: &[f64],
+    l2: f64,
+    grad: &mut [f64],
+) -> f64 {
+    use rayon::prelude::*;
+    const CHUNK: usize = 1024;
+    let wsum: f64 = w.iter().sum::<f64>().max(1e-12);
+    let parts: Vec<(f64, Vec<f64>)> = x
+        .par_chunks(CHUNK)
+        .zip(y.par_chunks(CHUNK))
+        .zip(w.par_chunks(CHUNK))
+        .map(|((xc, yc), wc)| {
+            let mut g = vec![0.0; N_PARAMS];
+            let l = data_term(&p.0, xc, yc, wc, wsum, &mut g);
+            (l, g)
+        })
+        .collect();
+    grad.iter_mut().for_each(|g| *g = 0.0);
+    let mut loss = 0.0;
+    for (l, g) in &parts {
+        loss += l;
+        for (a, b) in grad.iter_mut().zip(g) {
+            *a += b;
+        }
+    }
+    loss + regulariser(&p.0, l2, grad)
+}
+
+/// Sum over samples of `w * bce / wsum`, gradient added into `grad`.
+fn data_term(
+    p: &[f64],
+    x: &[[f64; FEATURE_DIM]],
+    y: &[f64],
+    w: &[f64],
+    wsum: f64,
+    grad: &mut [f64],
+) -> f64 {
     let mut loss = 0.0;
     let mut hid = [0.0f64; HIDDEN];
     for ((xi, &yi), &wi) in x.iter().zip(y).zip(w) {
@@ -261,6 +307,10 @@ pub fn loss_and_grad(
             }
         }
     }
+    loss / wsum
+}
+
+fn regulariser(p: &[f64], l2: f64, grad: &mut [f64]) -> f64 {
     let mut reg = 0.0;
     for i in 0..O_B1 {
         reg += p[i] * p[i];
@@ -270,7 +320,7 @@ pub fn loss_and_grad(
         reg += p[O_W2 + j] * p[O_W2 + j];
         grad[O_W2 + j] += l2 * p[O_W2 + j];
     }
-    loss / wsum + 0.5 * l2 * reg
+    0.5 * l2 * reg
 }
 
 /// Training settings.
@@ -349,7 +399,7 @@ pub fn train(
     let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8);
     let mut loss = 0.0;
     for t in 1..=cfg.epochs {
-        loss = loss_and_grad(&p, &xs, &yf, &w, cfg.l2, &mut g);
+        loss = loss_and_grad_par(&p, &xs, &yf, &w, cfg.l2, &mut g);
         let (c1, c2) = (1.0 - b1.powi(t as i32), 1.0 - b2.powi(t as i32));
         for i in 0..N_PARAMS {
             m1[i] = b1 * m1[i] + (1.0 - b1) * g[i];
@@ -416,6 +466,19 @@ mod tests {
             max_rel = max_rel.max(rel);
         }
         assert!(max_rel < 1e-5, "max relative gradient error {max_rel}");
+    }
+
+    #[test]
+    fn parallel_loss_matches_the_scalar_reference() {
+        let (x, y, w) = data(3000, 2);
+        let p = Params::init(8);
+        let (mut g1, mut g2) = (vec![0.0; N_PARAMS], vec![0.0; N_PARAMS]);
+        let l1 = loss_and_grad(&p, &x, &y, &w, 1e-3, &mut g1);
+        let l2 = loss_and_grad_par(&p, &x, &y, &w, 1e-3, &mut g2);
+        assert!((l1 - l2).abs() < 1e-12 * l1.abs().max(1.0));
+        for (a, b) in g1.iter().zip(&g2) {
+            assert!((a - b).abs() < 1e-12 * a.abs().max(1e-3), "{a} vs {b}");
+        }
     }
 
     #[test]

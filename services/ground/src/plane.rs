@@ -309,7 +309,10 @@ pub fn ransac_plane(
     let stride = n.div_ceil(cfg.max_score_points.max(1) as usize).max(1);
     let min_up = cfg.max_hypothesis_tilt_deg.to_radians().cos();
     let thr = cfg.inlier_threshold_m;
-    let mut best: Option<([f32; 4], u32)> = None;
+    // MSAC: each hypothesis costs sum(min(e^2, t^2)) over the scoring points (lower is better); less
+    // sensitive to the threshold than counting inliers, so the chosen plane varies less between seeds.
+    let thr2 = thr * thr;
+    let mut best: Option<([f32; 4], f32)> = None;
     for _ in 0..cfg.iterations {
         let (i, j, k) = (rng.below(n), rng.below(n), rng.below(n));
         if i == j || j == k || i == k {
@@ -324,16 +327,15 @@ pub fn ransac_plane(
         {
             continue;
         }
-        let mut count = 0u32;
+        let mut cost = 0.0f32;
         let mut idx = 0;
         while idx < n {
-            if dist(&h, &points[idx]).abs() < thr {
-                count += 1;
-            }
+            let e = dist(&h, &points[idx]);
+            cost += (e * e).min(thr2);
             idx += stride;
         }
-        if best.is_none_or(|(_, c)| count > c) {
-            best = Some((h, count));
+        if best.is_none_or(|(_, c)| cost < c) {
+            best = Some((h, cost));
         }
     }
     let (hyp, _) = best.ok_or(GateReject::NoHypothesis)?;
