@@ -29,7 +29,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::Error;
-use crate::integral::{add_block_carries, add_plane, build_slab_prefix};
+use crate::integral::{add_plane, build_slab_prefix};
+use crate::sweep::MAX_NZ;
 
 /// Fixed-point scale of the height prior in its accumulator (`H = q / HEIGHT_PRIOR_SCALE`).
 pub const HEIGHT_PRIOR_SCALE: f32 = 4096.0;
@@ -58,15 +59,16 @@ impl Default for GridSpec {
     fn default() -> Self {
         // x: +-40 m holds all but 3 of the 34 856 labelled Car/Ped/Cyc boxes of the KITTI training set
         // (their |x| exceeds 40 m only beyond z = 46 m); z: 0..70.4 m (352 voxels).
-        // Layers: -1.2 m .. +3.6 m around the road.
+        // Layers: -0.8 m .. +2.8 m around the road: room for the tallest template (2.07 m), the
+        // +-sigma_road planes (one layer) and the 0.6 m growth of the contrast box.
         Self {
             voxel_m: 0.2,
             x_min: -40.0,
             x_max: 40.0,
             z_min: 0.0,
             z_max: 70.4,
-            below_road_layers: 6,
-            layers: 24,
+            below_road_layers: 4,
+            layers: 18,
             depth_downsample: 2,
         }
     }
@@ -115,6 +117,9 @@ impl GridSpec {
         };
         if nx == 0 || nz == 0 || d.voxels() > 64 << 20 {
             return Err(bad("grid", "between 1 and 64 Mi voxels"));
+        }
+        if nz > MAX_NZ {
+            return Err(bad("grid.z_max", "at most 2048 voxels along z"));
         }
         Ok(d)
     }
@@ -274,10 +279,8 @@ pub struct VoxelGrids {
     depth: Vec<f32>,
     depth_w: usize,
     depth_h: usize,
-    /// Accumulators, `[slab x: nx+1][volume: nv][l: nl+1][z: nz+1]`.
+    /// Accumulators, `[volume: nv][x: nx+1][l: nl+1][z: nz+1]`.
     integral: Vec<u32>,
-    carry: Vec<u32>,
-    blocks: usize,
     camera: Option<Camera>,
     plane: Option<RoadPlane>,
 }
@@ -312,7 +315,6 @@ impl VoxelGrids {
         let depth_w = (max_width as usize).div_ceil(ds);
         let depth_h = (max_height as usize).div_ceil(ds);
         let slab = nv * (dims.nl + 1) * (dims.nz + 1);
-        let blocks = (rayon::current_num_threads() * 2).clamp(1, dims.nx + 1);
         Ok(Self {
             occ: vec![0; dims.voxels()],
             occupied: Vec::with_capacity(dims.voxels().min(1 << 20)),
@@ -320,8 +322,6 @@ impl VoxelGrids {
             depth_w,
             depth_h,
             integral: vec![0; (dims.nx + 1) * slab],
-            carry: vec![0; slab * blocks],
-            blocks,
             spec,
             dims,
             priors: priors.to_vec(),
@@ -382,7 +382,7 @@ impl VoxelGrids {
     #[inline]
     pub fn row(&self, vol: usize, x: usize, l: usize) -> &[u32] {
         let nz1 = self.dims.nz + 1;
-        let start = ((x * self.nv + vol) * (self.dims.nl + 1) + l) * nz1;
+        let start = ((vol * (self.dims.nx + 1) + x) * (self.dims.nl + 1) + l) * nz1;
         &self.integral[start..start + nz1]
     }
 
@@ -558,13 +558,12 @@ impl VoxelGrids {
         Some((i0, i1, j0, j1, wmin))
     }
 
-    /// Fills every volume slab by slab and builds the accumulators (blocked parallel scan along x).
+    /// Fills every volume and builds its accumulator: volumes in parallel, each slab by slab along x
+    /// (2D prefix of the slab, then the previous slab added while it is still in cache).
     fn build_accumulators(&mut self, plane: RoadPlane, cam: Camera) {
         let Dims { nx, nl, nz } = self.dims;
-        let nv = self.nv;
         let vplane = (nl + 1) * (nz + 1);
-        let slab_len = nv * vplane;
-        let per = (nx + 1).div_ceil(self.blocks);
+        let vol_len = (nx + 1) * vplane;
         let spec = &self.spec;
         let occ = &self.occ;
         let prior_q = &self.prior_q;
@@ -573,64 +572,80 @@ impl VoxelGrids {
         let dh = (cam.height as usize).div_ceil(spec.depth_downsample as usize);
         let depth = &self.depth[..dw * dh];
         let (img_w, img_h) = (cam.width as f32, cam.height as f32);
-        let n_priors = nv - VOL_HEIGHT;
+        let s = spec.voxel_m;
+        let rectified = cam.p2[1] == 0.0 && cam.p2[8] == 0.0 && cam.p2[9] == 0.0;
         self.integral
-            .par_chunks_mut(per * slab_len)
+            .par_chunks_mut(vol_len)
             .enumerate()
-            .for_each(|(b, block)| {
-                let nslabs = block.len() / slab_len;
-                for k in 0..nslabs {
-                    let (done, todo) = block.split_at_mut(k * slab_len);
-                    let slab = &mut todo[..slab_len];
-                    let sx = b * per + k;
-                    if sx == 0 {
-                        slab.iter_mut().for_each(|v| *v = 0);
-                    } else {
-                        let ix = sx - 1;
-                        let s = spec.voxel_m;
-                        let xc = spec.x_min + (ix as f32 + 0.5) * s;
-                        let (occ_plane, rest) = slab.split_at_mut(vplane);
-                        let (nf_plane, h_planes) = rest.split_at_mut(vplane);
-                        for l in 0..nl {
-                            let hl = spec.layer_center_height(l);
-                            let orow = &occ[(ix * nl + l) * nz..(ix * nl + l + 1) * nz];
-                            let dst = (l + 1) * (nz + 1) + 1;
-                            for (iz, &o) in orow.iter().enumerate() {
-                                let zc = spec.z_min + (iz as f32 + 0.5) * s;
-                                let yc = plane.y_at(xc, zc) - hl;
-                                let occupied = o != 0;
-                                let (u, v, w) = cam.project(xc, yc, zc);
-                                let inside = w > 0.1
-                                    && u >= 0.0
-                                    && u < img_w
-                                    && v >= 0.0
-                                    && v < img_h;
-                                let free = !occupied && inside && {
-                                    let pi = ((v / ds) as usize).min(dh - 1) * dw
-                                        + ((u / ds) as usize).min(dw - 1);
-                                    w < depth[pi]
-                                };
-                                occ_plane[dst + iz] = o as u32;
-                                nf_plane[dst + iz] = (!free) as u32;
+            .for_each(|(vol, data)| {
+                data[..vplane].iter_mut().for_each(|v| *v = 0);
+                // Per-column road height and projection (free-space volume only).
+                let mut col_y = [0f32; MAX_NZ];
+                let mut col_u = [0f32; MAX_NZ];
+                let mut col_w = [0f32; MAX_NZ];
+                let mut col_iw = [0f32; MAX_NZ];
+                for ix in 0..nx {
+                    let (done, todo) = data.split_at_mut((ix + 1) * vplane);
+                    let slab = &mut todo[..vplane];
+                    let xc = spec.x_min + (ix as f32 + 0.5) * s;
+                    if vol == VOL_NOT_FREE {
+                        for iz in 0..nz {
+                            let zc = spec.z_min + (iz as f32 + 0.5) * s;
+                            col_y[iz] = plane.y_at(xc, zc);
+                            let (u, _, w) = cam.project(xc, col_y[iz], zc);
+                            col_u[iz] = u;
+                            col_w[iz] = w;
+                            col_iw[iz] = 1.0 / w;
+                        }
+                    }
+                    for l in 0..nl {
+                        let orow = &occ[(ix * nl + l) * nz..(ix * nl + l + 1) * nz];
+                        let dst = &mut slab[(l + 1) * (nz + 1) + 1..(l + 2) * (nz + 1)];
+                        match vol {
+                            VOL_OCC => {
+                                for (d, &o) in dst.iter_mut().zip(orow) {
+                                    *d = o as u32;
+                                }
                             }
-                            for p in 0..n_priors {
-                                let q = prior_q[p * nl + l];
-                                let hrow = &mut h_planes[p * vplane + dst..p * vplane + dst + nz];
-                                for (d, &o) in hrow.iter_mut().zip(orow) {
+                            VOL_NOT_FREE => {
+                                let hl = spec.layer_center_height(l);
+                                let p = &cam.p2;
+                                for iz in 0..nz {
+                                    let zc = spec.z_min + (iz as f32 + 0.5) * s;
+                                    let yc = col_y[iz] - hl;
+                                    // Same arithmetic as `Camera::project`; u and w do not depend on y
+                                    // for a rectified P2, so they come from the column.
+                                    let (u, v, w) = if rectified {
+                                        let v = (p[4] * xc + p[5] * yc + p[6] * zc + p[7]) * col_iw[iz];
+                                        (col_u[iz], v, col_w[iz])
+                                    } else {
+                                        cam.project(xc, yc, zc)
+                                    };
+                                    let inside = w > 0.1
+                                        && u >= 0.0
+                                        && u < img_w
+                                        && v >= 0.0
+                                        && v < img_h;
+                                    let free = orow[iz] == 0 && inside && {
+                                        let pi = ((v / ds) as usize).min(dh - 1) * dw
+                                            + ((u / ds) as usize).min(dw - 1);
+                                        w < depth[pi]
+                                    };
+                                    dst[iz] = (!free) as u32;
+                                }
+                            }
+                            _ => {
+                                let q = prior_q[(vol - VOL_HEIGHT) * nl + l];
+                                for (d, &o) in dst.iter_mut().zip(orow) {
                                     *d = q * o as u32;
                                 }
                             }
                         }
-                        for vp in slab.chunks_mut(vplane) {
-                            build_slab_prefix(vp, nl, nz);
-                        }
                     }
-                    if k > 0 {
-                        add_plane(slab, &done[(k - 1) * slab_len..]);
-                    }
+                    build_slab_prefix(slab, nl, nz);
+                    add_plane(slab, &done[ix * vplane..]);
                 }
             });
-        add_block_carries(&mut self.integral, slab_len, per, &mut self.carry);
     }
 
     /// Scalar reference of the voxel values (for tests): `(P, 1-F, H_k...)` of voxel `(x, l, z)` after a

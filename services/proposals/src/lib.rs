@@ -14,12 +14,18 @@
 
 use std::path::PathBuf;
 
+pub mod cli;
 pub mod grid;
 pub mod integral;
 pub mod model;
 pub mod nms;
+pub mod offline;
+pub mod priors;
+pub mod ssvm;
 pub mod stage;
 pub mod sweep;
+pub mod templates;
+pub mod train;
 
 pub use grid::{Camera, GridSpec, HeightPrior, RoadPlane, VoxelGrids};
 pub use model::{ProposalModel, Variant};

@@ -27,14 +27,22 @@ pub fn iou2d(a: &[f32; 4], b: &[f32; 4]) -> f32 {
 }
 
 /// Greedy NMS state for up to `capacity` kept boxes over a `width x height` image. Allocated once.
+///
+/// Buckets are 4D: centre cell (x, y) and log-width / log-height bins of `ln(1/delta)`, since
+/// IoU >= delta also needs `delta <= w2/w1 <= 1/delta` (and the same for heights), so a query visits
+/// the neighbouring size bins only.
 #[derive(Debug)]
 pub struct Nms {
     delta: f32,
     capacity: usize,
     cw: usize,
     ch: usize,
+    nsw: usize,
+    nsh: usize,
+    log_step: f32,
     head: Vec<u32>,
     next: Vec<u32>,
+    cell_of: Vec<u32>,
     boxes: Vec<[f32; 4]>,
 }
 
@@ -42,21 +50,38 @@ impl Nms {
     pub fn new(delta: f32, capacity: usize, width: u32, height: u32) -> Self {
         let cw = ((width as f32 / CELL_PX).ceil() as usize).max(1);
         let ch = ((height as f32 / CELL_PX).ceil() as usize).max(1);
+        // Size bucketing needs delta > 1/2 (then matching sizes are at most one bin apart).
+        let log_step = if delta > 0.5 { (1.0 / delta).ln() } else { f32::INFINITY };
+        let bins = |side: u32| {
+            if log_step.is_finite() {
+                ((side.max(2) as f32).ln() / log_step) as usize + 2
+            } else {
+                1
+            }
+        };
+        let (nsw, nsh) = (bins(width), bins(height));
         Self {
             delta,
             capacity,
             cw,
             ch,
-            head: vec![NONE; cw * ch],
+            nsw,
+            nsh,
+            log_step,
+            head: vec![NONE; cw * ch * nsw * nsh],
             next: Vec::with_capacity(capacity),
+            cell_of: Vec::with_capacity(capacity),
             boxes: Vec::with_capacity(capacity),
         }
     }
 
     /// Forgets every kept box.
     pub fn clear(&mut self) {
-        self.head.iter_mut().for_each(|h| *h = NONE);
+        for &c in &self.cell_of {
+            self.head[c as usize] = NONE;
+        }
         self.next.clear();
+        self.cell_of.clear();
         self.boxes.clear();
     }
 
@@ -76,35 +101,57 @@ impl Nms {
         (cx, cy)
     }
 
+    #[inline]
+    fn size_bin(&self, side: f32, n: usize) -> usize {
+        if self.log_step.is_finite() {
+            ((side.max(1.0).ln() / self.log_step) as usize).min(n - 1)
+        } else {
+            0
+        }
+    }
+
+    #[inline]
+    fn index(&self, cx: usize, cy: usize, sw: usize, sh: usize) -> usize {
+        ((sh * self.nsw + sw) * self.ch + cy) * self.cw + cx
+    }
+
     /// Offers the next-best box; returns whether it was kept.
     pub fn offer(&mut self, b: [f32; 4]) -> bool {
         if self.is_full() || !(b[2] > b[0] && b[3] > b[1]) {
             return false;
         }
+        let (w, h) = (b[2] - b[0], b[3] - b[1]);
         let (mx, my) = (0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3]));
         let (c0, c1) = if self.delta > 0.5 {
-            let rx = (1.0 - self.delta) * (b[2] - b[0]);
-            let ry = (1.0 - self.delta) * (b[3] - b[1]);
+            let rx = (1.0 - self.delta) * w;
+            let ry = (1.0 - self.delta) * h;
             (self.cell(mx - rx, my - ry), self.cell(mx + rx, my + ry))
         } else {
             ((0, 0), (self.cw - 1, self.ch - 1))
         };
-        for cy in c0.1..=c1.1 {
-            for cx in c0.0..=c1.0 {
-                let mut k = self.head[cy * self.cw + cx];
-                while k != NONE {
-                    if iou2d(&self.boxes[k as usize], &b) >= self.delta {
-                        return false;
+        let (bw, bh) = (self.size_bin(w, self.nsw), self.size_bin(h, self.nsh));
+        for sh in bh.saturating_sub(1)..=(bh + 1).min(self.nsh - 1) {
+            for sw in bw.saturating_sub(1)..=(bw + 1).min(self.nsw - 1) {
+                for cy in c0.1..=c1.1 {
+                    for cx in c0.0..=c1.0 {
+                        let mut k = self.head[self.index(cx, cy, sw, sh)];
+                        while k != NONE {
+                            if iou2d(&self.boxes[k as usize], &b) >= self.delta {
+                                return false;
+                            }
+                            k = self.next[k as usize];
+                        }
                     }
-                    k = self.next[k as usize];
                 }
             }
         }
         let (cx, cy) = self.cell(mx, my);
+        let cell = self.index(cx, cy, bw, bh);
         let id = self.boxes.len() as u32;
         self.boxes.push(b);
-        self.next.push(self.head[cy * self.cw + cx]);
-        self.head[cy * self.cw + cx] = id;
+        self.next.push(self.head[cell]);
+        self.cell_of.push(cell as u32);
+        self.head[cell] = id;
         true
     }
 }

@@ -41,7 +41,7 @@ impl Default for StageConfig {
             k: 2000,
             nms_delta: 0.75,
             variant: Variant::ClassDependent,
-            select_factor: 12,
+            select_factor: 40,
         }
     }
 }
@@ -60,25 +60,33 @@ pub struct ProcessStats {
     pub t_grids_s: f64,
     pub t_score_s: f64,
     pub t_nms_s: f64,
+    /// Summed over groups (which run in parallel): histogram and band collection passes.
+    pub t_hist_s: f64,
+    pub t_collect_s: f64,
 }
 
-/// A candidate slot: template at an orientation on a plane.
+/// A candidate slot: a group's template at an orientation on a plane.
 #[derive(Debug, Clone, Copy)]
-struct Slot {
-    template: usize,
-    orient: usize,
-    shape: Option<BoxShape>,
+pub struct Slot {
+    pub group: usize,
+    pub template: usize,
+    pub orient: usize,
+    /// `None` when the template does not fit the grid.
+    pub shape: Option<BoxShape>,
 }
 
 #[derive(Debug)]
 struct GroupState {
     templates: Vec<Template>,
     weights: Weights,
+    /// Height-prior volume of the group.
     prior: usize,
-    slots: Vec<Slot>,
-    /// First energy row of the group in the stage's energy buffer.
-    row0: usize,
+    /// The group's slots `slots[s0..s1]`.
+    s0: usize,
+    s1: usize,
     hist: Vec<u32>,
+    /// Write offsets of the counting sort, per bin.
+    offs: Vec<u32>,
     cand: Vec<(f32, u32)>,
     nms: Nms,
 }
@@ -89,13 +97,14 @@ pub struct ProposalStage {
     cfg: StageConfig,
     grids: VoxelGrids,
     groups: Vec<GroupState>,
-    sigma_road_m: f32,
+    slots: Vec<Slot>,
+    /// Energies `[x][slot][z]`: one row per (x, slot); candidate id = row * nz + z.
     energies: Vec<f32>,
     row_range: Vec<(f32, f32)>,
     grow: usize,
 }
 
-/// One decoded candidate of a group.
+/// One decoded candidate.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CandidateBox {
     pub class: u32,
@@ -133,49 +142,49 @@ impl ProposalStage {
                 reason: "must be >= 1",
             });
         }
-        if model.groups.is_empty() {
+        if model.groups.is_empty() || model.groups.len() > MAX_GROUPS {
             return Err(Error::BadConfig {
                 field: "model",
-                reason: "no template groups",
+                reason: "1 to 8 template groups",
             });
         }
         let priors: Vec<_> = model.groups.iter().map(|g| g.prior).collect();
         let grids = VoxelGrids::new(cfg.grid.clone(), &priors, max_width, max_height)?;
         let d = grids.dims();
-        if d.nz > sweep::MAX_NZ {
-            return Err(Error::BadConfig {
-                field: "grid.z_max",
-                reason: "at most 2048 voxels along z",
-            });
-        }
         let sigma_layers = sigma_layers(model.sigma_road_m, cfg.grid.voxel_m);
         let mut groups = Vec::with_capacity(model.groups.len());
-        let mut rows = 0;
+        let mut slots = Vec::new();
         for (gi, g) in model.groups.iter().enumerate() {
-            let mut slots = Vec::new();
+            let s0 = slots.len();
             for (ti, t) in g.templates.iter().enumerate() {
                 for orient in 0..ORIENTATIONS.len() {
                     for plane in 0..PLANES {
-                        let shape = sweep::box_shape(&grids, t, orient, plane, sigma_layers);
                         slots.push(Slot {
+                            group: gi,
                             template: ti,
                             orient,
-                            shape,
+                            shape: sweep::box_shape(&grids, t, orient, plane, sigma_layers),
                         });
                     }
                 }
             }
-            let row0 = rows;
-            rows += slots.len() * d.nx;
             groups.push(GroupState {
                 templates: g.templates.clone(),
                 weights: g.weights,
                 prior: gi,
-                slots,
-                row0,
+                s0,
+                s1: slots.len(),
                 hist: vec![0; BINS],
+                offs: vec![0; BINS],
                 cand: Vec::with_capacity(cfg.k * cfg.select_factor * 2),
                 nms: Nms::new(cfg.nms_delta, cfg.k, max_width, max_height),
+            });
+        }
+        let rows = d.nx * slots.len();
+        if rows * d.nz > u32::MAX as usize {
+            return Err(Error::BadConfig {
+                field: "grid",
+                reason: "more than 2^32 candidates",
             });
         }
         let grow = sweep::grow_voxels(cfg.grid.voxel_m);
@@ -184,7 +193,7 @@ impl ProposalStage {
             row_range: vec![(f32::INFINITY, f32::NEG_INFINITY); rows],
             grids,
             groups,
-            sigma_road_m: model.sigma_road_m,
+            slots,
             grow,
             cfg,
         })
@@ -209,6 +218,16 @@ impl ProposalStage {
         self.groups.len()
     }
 
+    /// All candidate slots; group `g` owns `group_slots(g)`.
+    pub fn slots(&self) -> &[Slot] {
+        &self.slots
+    }
+
+    /// The slot range of group `g`.
+    pub fn group_slots(&self, g: usize) -> std::ops::Range<usize> {
+        self.groups.get(g).map(|s| s.s0..s.s1).unwrap_or(0..0)
+    }
+
     /// Replaces the weights of group `g` (learning).
     pub fn set_weights(&mut self, g: usize, w: Weights) {
         if let Some(gs) = self.groups.get_mut(g) {
@@ -216,51 +235,67 @@ impl ProposalStage {
         }
     }
 
-    /// Energies of the last frame of group `g`, indexed by candidate id (`+inf` = not sampled).
-    pub fn energies(&self, g: usize) -> &[f32] {
-        let gs = &self.groups[g];
-        let nx = self.grids.dims().nx;
+    /// Candidate id of `(slot, ix, iz)`.
+    pub fn candidate_id(&self, slot: usize, ix: usize, iz: usize) -> usize {
+        (ix * self.slots.len() + slot) * self.grids.dims().nz + iz
+    }
+
+    /// `(slot, ix, iz)` of a candidate id.
+    pub fn candidate_position(&self, id: usize) -> (usize, usize, usize) {
         let nz = self.grids.dims().nz;
-        &self.energies[gs.row0 * nz..(gs.row0 + gs.slots.len() * nx) * nz]
+        let r = id / nz;
+        (r % self.slots.len(), r / self.slots.len(), id % nz)
     }
 
-    /// Shape and position `(shape, ix, iz)` of candidate `id` of group `g`.
-    pub fn candidate_shape(&self, g: usize, id: usize) -> Option<(BoxShape, usize, usize, usize)> {
+    /// Energy of candidate `id` in the last scored frame (`+inf` = not sampled).
+    pub fn energy_of(&self, id: usize) -> f32 {
+        self.energies.get(id).copied().unwrap_or(f32::INFINITY)
+    }
+
+    /// Calls `f(id, energy)` for every sampled candidate of group `g` in the last scored frame.
+    pub fn for_each_candidate(&self, g: usize, mut f: impl FnMut(usize, f32)) {
+        let nz = self.grids.dims().nz;
+        let ns = self.slots.len();
+        for s in self.group_slots(g) {
+            for ix in 0..self.grids.dims().nx {
+                let r = ix * ns + s;
+                if self.row_range[r].0 == f32::INFINITY {
+                    continue;
+                }
+                for (iz, &e) in self.energies[r * nz..(r + 1) * nz].iter().enumerate() {
+                    if e < f32::INFINITY {
+                        f(r * nz + iz, e);
+                    }
+                }
+            }
+        }
+    }
+
+    /// The potentials of candidate `id` (scalar reference path); `None` for an empty box.
+    pub fn candidate_features(&self, id: usize) -> Option<[f32; 4]> {
+        let (s, ix, iz) = self.candidate_position(id);
+        let sl = self.slots.get(s)?;
+        let sh = sl.shape?;
         let d = self.grids.dims();
-        let gs = self.groups.get(g)?;
-        let slot = id / (d.nx * d.nz);
-        let rem = id % (d.nx * d.nz);
-        let sl = gs.slots.get(slot)?;
-        Some((sl.shape?, sl.template, rem / d.nz, rem % d.nz))
-    }
-
-    /// The potentials of candidate `id` of group `g` (scalar reference path).
-    pub fn candidate_features(&self, g: usize, id: usize) -> Option<[f32; 4]> {
-        let (sh, _, ix, iz) = self.candidate_shape(g, id)?;
-        sweep::features(&self.grids, self.groups[g].prior, &sh, ix, iz, self.grow)
-    }
-
-    /// The potentials of an arbitrary voxel box (training targets), `None` if empty or out of the grid.
-    pub fn shape_features(&self, g: usize, sh: &BoxShape, ix: usize, iz: usize) -> Option<[f32; 4]> {
-        let d = self.grids.dims();
-        if ix + sh.lx > d.nx || iz + sh.lz > d.nz || sh.l0 + sh.lh > d.nl {
+        if ix + sh.lx > d.nx || iz + sh.lz > d.nz {
             return None;
         }
-        sweep::features(&self.grids, self.groups.get(g)?.prior, sh, ix, iz, self.grow)
+        sweep::features(&self.grids, self.groups[sl.group].prior, &sh, ix, iz, self.grow)
     }
 
-    /// The KITTI box of candidate `id` of group `g` (needs a processed frame).
-    pub fn candidate_box(&self, g: usize, id: usize) -> Option<CandidateBox> {
-        let (sh, t, ix, iz) = self.candidate_shape(g, id)?;
-        let gs = &self.groups[g];
-        let orient = gs.slots[id / (self.grids.dims().nx * self.grids.dims().nz)].orient;
+    /// The KITTI box of candidate `id` (needs a scored frame).
+    pub fn candidate_box(&self, id: usize) -> Option<CandidateBox> {
+        let (s, ix, iz) = self.candidate_position(id);
+        let sl = self.slots.get(s)?;
+        let sh = sl.shape?;
         let (plane, _) = self.grids.frame_geometry()?;
+        let g = &self.groups[sl.group];
         Some(decode(
             self.grids.spec(),
             plane,
-            &gs.templates[t],
-            t,
-            orient,
+            &g.templates[sl.template],
+            sl.template,
+            sl.orient,
             &sh,
             ix,
             iz,
@@ -279,42 +314,41 @@ impl ProposalStage {
         let build = self.grids.build(points, plane, camera)?;
         let t1 = std::time::Instant::now();
         let d = self.grids.dims();
+        let ns = self.slots.len();
         let grids = &self.grids;
         let groups = &self.groups;
+        let slots = &self.slots;
         let grow = self.grow;
-        // Row -> (group, slot, ix): groups are contiguous and in order.
+        // One task per x: all slots of all groups, so the accumulator slabs a task reads are shared by
+        // every slot and stay in cache.
         self.energies
-            .par_chunks_mut(d.nz)
-            .zip(self.row_range.par_iter_mut())
+            .par_chunks_mut(ns * d.nz)
+            .zip(self.row_range.par_chunks_mut(ns))
             .enumerate()
-            .for_each(|(r, (out, range))| {
-                let gi = groups
-                    .iter()
-                    .rposition(|g| g.row0 <= r)
-                    .unwrap_or_default();
-                let g = &groups[gi];
-                let local = r - g.row0;
-                let (slot, ix) = (local / d.nx, local % d.nx);
-                let Some(shape) = g.slots.get(slot).and_then(|s| s.shape) else {
-                    out.iter_mut().for_each(|e| *e = f32::INFINITY);
-                    *range = (f32::INFINITY, f32::NEG_INFINITY);
-                    return;
-                };
-                let first_iz = if shape.plane == 0 {
-                    0
-                } else {
-                    sweep::far_start(grids, &shape, ix)
-                };
-                let job = RowJob {
-                    grids,
-                    prior: g.prior,
-                    shape,
-                    ix,
-                    grow,
-                    weights: g.weights,
-                    first_iz,
-                };
-                *range = sweep::sweep_row(&job, out);
+            .for_each(|(ix, (rows, ranges))| {
+                for ((sl, out), range) in slots.iter().zip(rows.chunks_mut(d.nz)).zip(ranges) {
+                    let Some(shape) = sl.shape else {
+                        out.iter_mut().for_each(|e| *e = f32::INFINITY);
+                        *range = (f32::INFINITY, f32::NEG_INFINITY);
+                        continue;
+                    };
+                    let g = &groups[sl.group];
+                    let first_iz = if shape.plane == 0 {
+                        0
+                    } else {
+                        sweep::far_start(grids, &shape, ix)
+                    };
+                    let job = RowJob {
+                        grids,
+                        prior: g.prior,
+                        shape,
+                        ix,
+                        grow,
+                        weights: g.weights,
+                        first_iz,
+                    };
+                    *range = sweep::sweep_row(&job, out);
+                }
             });
         let t2 = std::time::Instant::now();
         Ok(ProcessStats {
@@ -343,52 +377,78 @@ impl ProposalStage {
             });
         };
         let d = self.grids.dims();
-        let k = self.cfg.k;
-        let factor = self.cfg.select_factor;
-        let energies = &self.energies;
-        let row_range = &self.row_range;
-        let spec = self.grids.spec();
         let n_groups = self.groups.len();
-        let per_group = out.len() / n_groups.max(1);
-        let results: Vec<(usize, usize, usize)> = Vec::new();
-        let _ = results;
-        let mut counts = [(0usize, 0usize, 0usize); 8];
-        let chunk = per_group.min(k);
+        let chunk = (out.len() / n_groups).min(self.cfg.k);
         if chunk == 0 {
             return Ok((0, stats));
         }
-        // Groups in parallel; each writes its own chunk of `out`.
-        let mut outs: [&mut [Proposal]; 8] = Default::default();
+        let ctx = RankCtx {
+            energies: &self.energies,
+            row_range: &self.row_range,
+            slots: &self.slots,
+            spec: self.grids.spec(),
+            plane,
+            cam: camera,
+            nx: d.nx,
+            nz: d.nz,
+            k: chunk,
+            factor: self.cfg.select_factor,
+        };
+        let mut counts = [RankCounts::default(); MAX_GROUPS];
+        let mut outs: [&mut [Proposal]; MAX_GROUPS] = Default::default();
         let mut rest = &mut out[..];
-        for o in outs.iter_mut().take(n_groups.min(8)) {
-            let (a, b) = rest.split_at_mut(chunk.min(rest.len()));
+        for o in outs.iter_mut().take(n_groups) {
+            let (a, b) = rest.split_at_mut(chunk);
             *o = a;
             rest = b;
         }
+        // Groups in parallel, each into its own chunk of `out`.
         self.groups
             .par_iter_mut()
             .zip(outs.par_iter_mut())
             .zip(counts.par_iter_mut())
-            .for_each(|((g, o), c)| {
-                let rows = g.slots.len() * d.nx;
-                let e = &energies[g.row0 * d.nz..(g.row0 + rows) * d.nz];
-                let rr = &row_range[g.row0..g.row0 + rows];
-                *c = rank_and_suppress(g, e, rr, spec, plane, camera, d.nx * d.nz, k, factor, o);
-            });
+            .for_each(|((g, o), c)| *c = rank_and_suppress(g, &ctx, o));
         let mut written = 0;
-        for (gi, c) in counts.iter().enumerate().take(n_groups.min(8)) {
-            stats.scored += c.0;
-            stats.offered += c.1;
-            stats.written += c.2;
-            // Compact: group gi's proposals start at gi * chunk.
+        for (gi, c) in counts.iter().enumerate().take(n_groups) {
+            stats.scored += c.scored;
+            stats.offered += c.offered;
+            stats.t_hist_s += c.t_hist_s;
+            stats.t_collect_s += c.t_collect_s;
             if gi * chunk != written {
-                out.copy_within(gi * chunk..gi * chunk + c.2, written);
+                out.copy_within(gi * chunk..gi * chunk + c.written, written);
             }
-            written += c.2;
+            written += c.written;
         }
+        stats.written = written;
         stats.t_nms_s = t2.elapsed().as_secs_f64();
         Ok((written, stats))
     }
+}
+
+/// Most groups a stage supports.
+pub const MAX_GROUPS: usize = 8;
+
+#[derive(Debug, Clone, Copy, Default)]
+struct RankCounts {
+    scored: usize,
+    offered: usize,
+    written: usize,
+    t_hist_s: f64,
+    t_collect_s: f64,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct RankCtx<'a> {
+    energies: &'a [f32],
+    row_range: &'a [(f32, f32)],
+    slots: &'a [Slot],
+    spec: &'a GridSpec,
+    plane: RoadPlane,
+    cam: Camera,
+    nx: usize,
+    nz: usize,
+    k: usize,
+    factor: usize,
 }
 
 /// sigma_road in layers, at least one (the far planes must differ from the road plane).
@@ -453,28 +513,21 @@ pub fn project_box(c: &CandidateBox, cam: &Camera) -> Option<[f32; 4]> {
     (b[2] > b[0] && b[3] > b[1]).then_some(b)
 }
 
-/// Histogram ranking + band collection + greedy NMS for one group. Returns (scored, offered, written).
-#[allow(clippy::too_many_arguments)]
-fn rank_and_suppress(
-    g: &mut GroupState,
-    energies: &[f32],
-    row_range: &[(f32, f32)],
-    spec: &GridSpec,
-    plane: RoadPlane,
-    cam: Camera,
-    slot_len: usize,
-    k: usize,
-    factor: usize,
-    out: &mut [Proposal],
-) -> (usize, usize, usize) {
+/// Histogram ranking + band collection + greedy NMS for one group.
+fn rank_and_suppress(g: &mut GroupState, c: &RankCtx<'_>, out: &mut [Proposal]) -> RankCounts {
+    let t0 = std::time::Instant::now();
+    let mut counts = RankCounts::default();
     g.nms.clear();
-    let (lo, hi) = row_range
-        .iter()
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |a, r| {
-            (a.0.min(r.0), a.1.max(r.1))
-        });
+    let ns = c.slots.len();
+    let nz = c.nz;
+    // The group's rows, in (x, slot) order.
+    let (s0, s1, nx) = (g.s0, g.s1, c.nx);
+    let group_rows = move || (0..nx).flat_map(move |ix| (s0..s1).map(move |s| ix * ns + s));
+    let (lo, hi) = group_rows()
+        .map(|r| c.row_range[r])
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |a, r| (a.0.min(r.0), a.1.max(r.1)));
     if lo == f32::INFINITY {
-        return (0, 0, 0);
+        return counts;
     }
     let scale = if hi > lo {
         (BINS as f32 - 0.5) / (hi - lo)
@@ -483,80 +536,101 @@ fn rank_and_suppress(
     };
     let bin = |e: f32| (((e - lo) * scale) as usize).min(BINS - 1);
     g.hist.iter_mut().for_each(|h| *h = 0);
-    let mut scored = 0usize;
-    for &e in energies {
-        if e < f32::INFINITY {
-            g.hist[bin(e)] += 1;
-            scored += 1;
+    for r in group_rows() {
+        if c.row_range[r].0 == f32::INFINITY {
+            continue;
+        }
+        for &e in &c.energies[r * nz..(r + 1) * nz] {
+            if e < f32::INFINITY {
+                g.hist[bin(e)] += 1;
+                counts.scored += 1;
+            }
         }
     }
-    let nz = energies.len() / row_range.len().max(1);
-    let _ = nz;
-    let limit = k.min(out.len());
-    let mut offered = 0usize;
-    let mut written = 0usize;
+    let t1 = std::time::Instant::now();
+    counts.t_hist_s = (t1 - t0).as_secs_f64();
+    let limit = c.k.min(out.len());
     let mut b0 = 0usize;
-    let target = (factor * k).max(1);
-    while written < limit && b0 < BINS {
+    let mut target = (c.factor * c.k).max(1);
+    while counts.written < limit && b0 < BINS {
+        let tc = std::time::Instant::now();
+        // The band [b0, b1): the lowest bins holding at least `target` candidates.
         let mut b1 = b0;
         let mut n = 0usize;
-        while b1 < BINS && (n < target || n == 0) {
+        while b1 < BINS && n < target {
+            g.offs[b1] = n as u32;
             n += g.hist[b1] as usize;
             b1 += 1;
         }
         if n == 0 {
             break;
         }
+        // Counting sort of the band by bin (rows whose energy range misses the band are skipped).
         g.cand.clear();
-        // Rows whose range misses the band are skipped whole.
-        let row_len = energies.len() / row_range.len();
-        let band_lo = lo + b0 as f32 / scale.max(f32::MIN_POSITIVE);
-        let _ = band_lo;
-        for (r, (row, rr)) in energies.chunks(row_len).zip(row_range).enumerate() {
+        g.cand.resize(n, (0.0, 0));
+        for r in group_rows() {
+            let rr = c.row_range[r];
             if rr.0 == f32::INFINITY || bin(rr.0) >= b1 || bin(rr.1) < b0 {
                 continue;
             }
-            for (i, &e) in row.iter().enumerate() {
+            for (i, &e) in c.energies[r * nz..(r + 1) * nz].iter().enumerate() {
                 if e < f32::INFINITY {
                     let b = bin(e);
                     if b >= b0 && b < b1 {
-                        g.cand.push((e, (r * row_len + i) as u32));
+                        let o = &mut g.offs[b];
+                        g.cand[*o as usize] = (e, (r * nz + i) as u32);
+                        *o += 1;
                     }
                 }
             }
         }
-        g.cand
-            .sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        for &(e, id) in &g.cand {
-            let id = id as usize;
-            let slot = id / slot_len;
-            let rem = id % slot_len;
-            let row_len_z = row_len;
-            let (ix, iz) = (rem / row_len_z, rem % row_len_z);
-            let sl = g.slots[slot];
-            let Some(sh) = sl.shape else { continue };
-            let c = decode(spec, plane, &g.templates[sl.template], sl.template, sl.orient, &sh, ix, iz);
-            let Some(b2) = project_box(&c, &cam) else {
-                continue;
-            };
-            offered += 1;
-            if g.nms.offer(b2) {
-                out[written] = Proposal {
-                    class: c.class,
-                    template: c.template,
-                    location: c.location,
-                    size: c.size,
-                    yaw: c.yaw,
-                    energy: e,
-                    bbox2d: b2,
+        counts.t_collect_s += tc.elapsed().as_secs_f64();
+        // Bins in order, each sorted only when NMS reaches it.
+        let mut start = 0usize;
+        'bins: for b in b0..b1 {
+            let end = start + g.hist[b] as usize;
+            let bin_c = &mut g.cand[start..end];
+            start = end;
+            bin_c.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            for &(e, id) in bin_c.iter() {
+                let id = id as usize;
+                let r = id / nz;
+                let (ix, iz) = (r / ns, id % nz);
+                let sl = c.slots[r % ns];
+                let Some(sh) = sl.shape else { continue };
+                let cb = decode(
+                    c.spec,
+                    c.plane,
+                    &g.templates[sl.template],
+                    sl.template,
+                    sl.orient,
+                    &sh,
+                    ix,
+                    iz,
+                );
+                let Some(b2) = project_box(&cb, &c.cam) else {
+                    continue;
                 };
-                written += 1;
-                if written >= limit {
-                    break;
+                counts.offered += 1;
+                if g.nms.offer(b2) {
+                    out[counts.written] = Proposal {
+                        class: cb.class,
+                        template: cb.template,
+                        location: cb.location,
+                        size: cb.size,
+                        yaw: cb.yaw,
+                        energy: e,
+                        bbox2d: b2,
+                    };
+                    counts.written += 1;
+                    if counts.written >= limit {
+                        break 'bins;
+                    }
                 }
             }
         }
         b0 = b1;
+        target = target.saturating_mul(2);
     }
-    (scored, offered, written)
+    counts
 }

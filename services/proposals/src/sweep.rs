@@ -171,42 +171,43 @@ pub fn grow_voxels(voxel_m: f32) -> usize {
     (GROW_M / voxel_m).round() as usize
 }
 
-/// `out[i] = C(min(i + lz + pad, nz)) - C(i - pad clamped at 0)` for `i in 0..out.len()`, where
+/// `out[k] = C(min(i + lz + pad, nz)) - C(i - pad clamped at 0)` for `i = i0 + k`, where
 /// `C(z) = r[0][z] - r[1][z] - r[2][z] + r[3][z]`: box sums along z of a window `lz` long grown by `pad`
 /// on both sides. The interior loop has no clamps and vectorises.
 #[inline]
-fn window_sums(r: [&[u32]; 4], lz: usize, pad: usize, nz: usize, out: &mut [u32]) {
+fn window_sums(r: [&[u32]; 4], lz: usize, pad: usize, nz: usize, i0: usize, out: &mut [u32]) {
     let c = |z: usize| {
         r[0][z]
             .wrapping_sub(r[1][z])
             .wrapping_sub(r[2][z])
             .wrapping_add(r[3][z])
     };
-    let n = out.len();
+    let m = out.len();
+    let n_total = nz + 1 - lz;
     let edge = |i: usize| c((i + lz + pad).min(nz)).wrapping_sub(c(i.saturating_sub(pad)));
-    let lo = pad.min(n);
-    let hi = n.saturating_sub(pad).max(lo);
-    for (i, o) in out[..lo].iter_mut().enumerate() {
-        *o = edge(i);
+    let lo = pad.max(i0).min(i0 + m);
+    let hi = n_total.saturating_sub(pad).min(i0 + m).max(lo);
+    for i in i0..lo {
+        out[i - i0] = edge(i);
     }
     if hi > lo {
-        let m = hi - lo;
-        let a = lo + lz + pad; // upper index for i = lo
-        let b = lo - pad; // lower index for i = lo
+        let len = hi - lo;
+        let a = lo + lz + pad;
+        let b = lo - pad;
         let (ah, bh, ch, dh) = (
-            &r[0][a..a + m],
-            &r[1][a..a + m],
-            &r[2][a..a + m],
-            &r[3][a..a + m],
+            &r[0][a..a + len],
+            &r[1][a..a + len],
+            &r[2][a..a + len],
+            &r[3][a..a + len],
         );
         let (al, bl, cl, dl) = (
-            &r[0][b..b + m],
-            &r[1][b..b + m],
-            &r[2][b..b + m],
-            &r[3][b..b + m],
+            &r[0][b..b + len],
+            &r[1][b..b + len],
+            &r[2][b..b + len],
+            &r[3][b..b + len],
         );
-        let o = &mut out[lo..hi];
-        for k in 0..m {
+        let o = &mut out[lo - i0..hi - i0];
+        for k in 0..len {
             let up = ah[k]
                 .wrapping_sub(bh[k])
                 .wrapping_sub(ch[k])
@@ -218,10 +219,13 @@ fn window_sums(r: [&[u32]; 4], lz: usize, pad: usize, nz: usize, out: &mut [u32]
             o[k] = up.wrapping_sub(dn);
         }
     }
-    for i in hi..n {
-        out[i] = edge(i);
+    for i in hi..i0 + m {
+        out[i - i0] = edge(i);
     }
 }
+
+/// Positions per chunk of a sweep (scratch on the stack, hot in L1).
+const CHUNK: usize = 64;
 
 /// One row of candidates to sweep.
 #[derive(Debug, Clone, Copy)]
@@ -249,6 +253,7 @@ pub fn sweep_row(job: &RowJob<'_>, out: &mut [f32]) -> (f32, f32) {
     let n = d.nz + 1 - sh.lz;
     let (x0, x1, l0, l1) = (job.ix, job.ix + sh.lx, sh.l0, sh.l0 + sh.lh);
     let vh = VOL_HEIGHT + job.prior;
+    debug_assert!(vh < g.volumes());
     let rows = |vol: usize, x0: usize, x1: usize, l0: usize, l1: usize| {
         [
             g.row(vol, x1, l1),
@@ -257,37 +262,43 @@ pub fn sweep_row(job: &RowJob<'_>, out: &mut [f32]) -> (f32, f32) {
             g.row(vol, x0, l0),
         ]
     };
-    let mut sp = [0u32; MAX_NZ + 1];
-    let mut snf = [0u32; MAX_NZ + 1];
-    let mut sh_in = [0u32; MAX_NZ + 1];
-    let mut sh_gr = [0u32; MAX_NZ + 1];
-    window_sums(rows(VOL_OCC, x0, x1, l0, l1), sh.lz, 0, d.nz, &mut sp[..n]);
-    window_sums(rows(VOL_NOT_FREE, x0, x1, l0, l1), sh.lz, 0, d.nz, &mut snf[..n]);
-    window_sums(rows(vh, x0, x1, l0, l1), sh.lz, 0, d.nz, &mut sh_in[..n]);
     let gw = job.grow;
     let (gx0, gx1) = (x0.saturating_sub(gw), (x1 + gw).min(d.nx));
     let (gl0, gl1) = (l0.saturating_sub(gw), (l1 + gw).min(d.nl));
-    window_sums(rows(vh, gx0, gx1, gl0, gl1), sh.lz, gw, d.nz, &mut sh_gr[..n]);
+    let r_occ = rows(VOL_OCC, x0, x1, l0, l1);
+    let r_nf = rows(VOL_NOT_FREE, x0, x1, l0, l1);
+    let r_h = rows(vh, x0, x1, l0, l1);
+    let r_hg = rows(vh, gx0, gx1, gl0, gl1);
     let inv = 1.0 / sh.voxels() as f32;
     let w = job.weights;
     let (w0, w1, w2, w3) = (w[0] * inv, w[1] * inv, w[2] * inv / HEIGHT_PRIOR_SCALE, w[3]);
     let eps = HTC_EPS_VOXELS * HEIGHT_PRIOR_SCALE;
-    let (o, sp, snf, shi, shg) = (&mut out[..n], &sp[..n], &snf[..n], &sh_in[..n], &sh_gr[..n]);
-    for k in 0..n {
-        let h = shi[k] as f32;
-        let shell = shg[k].wrapping_sub(shi[k]) as f32;
-        let e = w0 * sp[k] as f32 + w1 * snf[k] as f32 + w2 * h + w3 * h / (shell + eps);
-        o[k] = if sp[k] == 0 { f32::INFINITY } else { e };
-    }
-    let first = job.first_iz.min(n);
-    o[..first].iter_mut().for_each(|e| *e = f32::INFINITY);
     let mut lo = f32::INFINITY;
     let mut hi = f32::NEG_INFINITY;
-    for &e in o.iter() {
-        if e < f32::INFINITY {
-            lo = lo.min(e);
-            hi = hi.max(e);
+    let mut i0 = job.first_iz.min(n);
+    while i0 < n {
+        let m = CHUNK.min(n - i0);
+        let mut sp = [0u32; CHUNK];
+        let mut snf = [0u32; CHUNK];
+        let mut shi = [0u32; CHUNK];
+        let mut shg = [0u32; CHUNK];
+        window_sums(r_occ, sh.lz, 0, d.nz, i0, &mut sp[..m]);
+        window_sums(r_nf, sh.lz, 0, d.nz, i0, &mut snf[..m]);
+        window_sums(r_h, sh.lz, 0, d.nz, i0, &mut shi[..m]);
+        window_sums(r_hg, sh.lz, gw, d.nz, i0, &mut shg[..m]);
+        let o = &mut out[i0..i0 + m];
+        for k in 0..m {
+            let h = shi[k] as f32;
+            let shell = shg[k].wrapping_sub(shi[k]) as f32;
+            let e = w0 * sp[k] as f32 + w1 * snf[k] as f32 + w2 * h + w3 * h / (shell + eps);
+            let e = if sp[k] == 0 { f32::INFINITY } else { e };
+            o[k] = e;
+            if e < f32::INFINITY {
+                lo = lo.min(e);
+                hi = hi.max(e);
+            }
         }
+        i0 += m;
     }
     (lo, hi)
 }

@@ -1,0 +1,57 @@
+//! Phase timings of the stage on one real frame, minimum over repetitions (robust on a busy machine):
+//! `cargo run --release -p prop3d-proposals --example profile -- [ID] [REPS]`.
+
+use prop3d_frames::Proposal;
+use prop3d_proposals::offline::crop_to_image;
+use prop3d_proposals::{Camera, ProposalModel, ProposalStage, StageConfig, Variant};
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let id = args.get(1).map(String::as_str).unwrap_or("000001");
+    let reps: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(10);
+    let root = prop3d_kitti::kitti_root()
+        .ok_or_else(|| anyhow::anyhow!("no kitti"))?
+        .join("object/training");
+    let layout = prop3d_kitti::ObjectLayout::new(&root);
+    let calib = prop3d_kitti::read_object_calib(&layout.calib(id))?;
+    let velo = prop3d_kitti::read_velodyne(&layout.velodyne(id))?;
+    let mut rect = vec![[0f32; 4]; velo.len()];
+    calib.velo_points_to_rect(&velo, &mut rect);
+    let points = crop_to_image(&calib, &rect, 1242, 375);
+    let plane = prop3d_kitti::read_plane(&layout.planes(id))?.map(|v| v as f32);
+    let cam = Camera::new(&calib.to_arrays().0, 1242, 375)?;
+    let model = ProposalModel::load(
+        &prop3d_proposals::model::default_model_dir(),
+        Variant::ClassDependent,
+    )?;
+    let mut stage = ProposalStage::new(StageConfig::default(), &model, 1242, 376)?;
+    let mut out = vec![Proposal::default(); stage.max_output()];
+    let mut best = [f64::INFINITY; 6];
+    for _ in 0..reps {
+        let t = std::time::Instant::now();
+        let (_, s) = stage.process(&points, plane, cam, &mut out)?;
+        let total = t.elapsed().as_secs_f64();
+        for (b, v) in best.iter_mut().zip([
+            total,
+            s.t_grids_s,
+            s.t_score_s,
+            s.t_nms_s,
+            s.t_hist_s,
+            s.t_collect_s,
+        ]) {
+            *b = b.min(v);
+        }
+    }
+    println!(
+        "{id}: {} points, threads {}: min over {reps}: total {:.1} ms, grids {:.1}, scoring {:.1}, rank+nms {:.1} (hist {:.1}, collect {:.1} summed over groups)",
+        points.len(),
+        rayon::current_num_threads(),
+        best[0] * 1e3,
+        best[1] * 1e3,
+        best[2] * 1e3,
+        best[3] * 1e3,
+        best[4] * 1e3,
+        best[5] * 1e3
+    );
+    Ok(())
+}
