@@ -331,6 +331,7 @@ pub fn train(args: &TrainArgs) -> Result<TrainReport> {
             train.positives()
         );
     }
+    let t_collect = t0.elapsed().as_secs_f64();
     let tcfg = TrainConfig {
         epochs: args.epochs,
         seed: args.seed,
