@@ -47,56 +47,65 @@ pub fn convex_polygon_area(p: &[[f64; 2]]) -> f64 {
 pub fn convex_polygon_intersection(a: &[[f64; 2]], b: &[[f64; 2]]) -> f64 {
     let a = &a[..a.len().min(MAX_POLY)];
     let b = &b[..b.len().min(MAX_POLY)];
-    if a.len() < 3 || b.len() < 3 {
+    clip_area::<CAP>(a, b)
+}
+
+/// Sutherland-Hodgman clipping of convex `subject` by convex `clip` in two ping-pong stack buffers of
+/// `N` vertices (`N >= subject.len() + clip.len()` suffices for convex inputs); returns the area.
+fn clip_area<const N: usize>(subject: &[[f64; 2]], clip: &[[f64; 2]]) -> f64 {
+    if subject.len() < 3 || clip.len() < 3 || subject.len() > N {
         return 0.0;
     }
-    let mut cur = [[0.0f64; 2]; CAP];
-    let mut nxt = [[0.0f64; 2]; CAP];
-    let mut n = a.len();
-    cur[..n].copy_from_slice(a);
+    let mut buf = [[[0.0f64; 2]; N]; 2];
+    let mut n = subject.len();
+    buf[0][..n].copy_from_slice(subject);
     // Clip polygon must be counter-clockwise so that "inside" is to the left of each edge.
-    let orient = if signed_area(b) >= 0.0 { 1.0 } else { -1.0 };
-    let m = b.len();
+    let orient = if signed_area(clip) >= 0.0 { 1.0 } else { -1.0 };
+    let m = clip.len();
+    let mut cur = 0;
     for i in 0..m {
-        let e0 = b[i];
-        let e1 = b[(i + 1) % m];
-        let ex = e1[0] - e0[0];
-        let ey = e1[1] - e0[1];
-        let side = |p: [f64; 2]| orient * (ex * (p[1] - e0[1]) - ey * (p[0] - e0[0]));
+        let e0 = clip[i];
+        let e1 = clip[(i + 1) % m];
+        let ex = orient * (e1[0] - e0[0]);
+        let ey = orient * (e1[1] - e0[1]);
+        let (src, dst) = if cur == 0 {
+            let (x, y) = buf.split_at_mut(1);
+            (&x[0], &mut y[0])
+        } else {
+            let (x, y) = buf.split_at_mut(1);
+            (&y[0], &mut x[0])
+        };
+        let side = |p: [f64; 2]| ex * (p[1] - e0[1]) - ey * (p[0] - e0[0]);
         let mut k = 0;
-        for j in 0..n {
-            let p = cur[j];
-            let q = cur[(j + 1) % n];
-            let sp = side(p);
+        let mut p = src[n - 1];
+        let mut sp = side(p);
+        for &q in &src[..n] {
             let sq = side(q);
-            if sp >= 0.0 {
-                if k < CAP {
-                    nxt[k] = p;
-                    k += 1;
-                }
-                if sq < 0.0 && k < CAP {
-                    let t = sp / (sp - sq);
-                    nxt[k] = [p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])];
-                    k += 1;
-                }
-            } else if sq >= 0.0 && k < CAP {
+            if (sp >= 0.0) != (sq >= 0.0) && k < N {
                 let t = sp / (sp - sq);
-                nxt[k] = [p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])];
+                dst[k] = [p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])];
                 k += 1;
             }
+            if sq >= 0.0 && k < N {
+                dst[k] = q;
+                k += 1;
+            }
+            p = q;
+            sp = sq;
         }
         n = k;
         if n < 3 {
             return 0.0;
         }
-        std::mem::swap(&mut cur, &mut nxt);
+        cur ^= 1;
     }
-    convex_polygon_area(&cur[..n])
+    convex_polygon_area(&buf[cur][..n])
 }
 
 /// Intersection area of the bird's-eye-view footprints (rotated rectangles in the x-z plane).
 pub fn bev_intersection(a: &Box3d, b: &Box3d) -> f64 {
-    convex_polygon_intersection(&a.bev_corners(), &b.bev_corners())
+    // A quadrilateral clipped by four half-planes has at most 8 vertices.
+    clip_area::<8>(&a.bev_corners(), &b.bev_corners())
 }
 
 /// Bird's-eye-view IoU of two boxes. 0 if the union is empty.
@@ -127,6 +136,53 @@ pub fn box3d_iou(a: &Box3d, b: &Box3d) -> f64 {
     let inter = box3d_intersection(a, b);
     let union = a.volume() + b.volume() - inter;
     if union > 0.0 { inter / union } else { 0.0 }
+}
+
+/// Radius of the circle around a box's footprint (half its BEV diagonal).
+fn bev_radius(b: &Box3d) -> f64 {
+    0.5 * (b.l * b.l + b.w * b.w).sqrt()
+}
+
+/// 3D IoU of `a` with each of `others`, written to `out` (`out.len()` must be at least `others.len()`;
+/// extra entries are untouched). Pairs whose footprint circles or vertical extents do not meet are 0
+/// without clipping, which makes the common case (a box against many far-away boxes) cheap. Agrees
+/// exactly with [`box3d_iou`].
+pub fn box3d_iou_one_to_many(a: &Box3d, others: &[Box3d], out: &mut [f64]) {
+    let ra = bev_radius(a);
+    let ca = a.bev_corners();
+    for (b, o) in others.iter().zip(out.iter_mut()) {
+        let dx = a.location[0] - b.location[0];
+        let dz = a.location[2] - b.location[2];
+        let reach = ra + bev_radius(b);
+        let v = vertical_overlap(a, b);
+        *o = if dx * dx + dz * dz >= reach * reach || v <= 0.0 {
+            0.0
+        } else {
+            // Same arithmetic as `box3d_iou`, with the corners of `a` computed once.
+            let inter = clip_area::<8>(&ca, &b.bev_corners()) * v;
+            let union = a.volume() + b.volume() - inter;
+            if union > 0.0 { inter / union } else { 0.0 }
+        };
+    }
+}
+
+/// Bird's-eye-view IoU of `a` with each of `others`, with the same early rejection as
+/// [`box3d_iou_one_to_many`]. Agrees exactly with [`bev_iou`].
+pub fn bev_iou_one_to_many(a: &Box3d, others: &[Box3d], out: &mut [f64]) {
+    let ra = bev_radius(a);
+    let ca = a.bev_corners();
+    for (b, o) in others.iter().zip(out.iter_mut()) {
+        let dx = a.location[0] - b.location[0];
+        let dz = a.location[2] - b.location[2];
+        let reach = ra + bev_radius(b);
+        *o = if dx * dx + dz * dz >= reach * reach {
+            0.0
+        } else {
+            let inter = clip_area::<8>(&ca, &b.bev_corners());
+            let union = a.l * a.w + b.l * b.w - inter;
+            if union > 0.0 { inter / union } else { 0.0 }
+        };
+    }
 }
 
 #[cfg(test)]
@@ -219,6 +275,20 @@ mod tests {
                 let i = box2d_iou(&a2, &b2);
                 prop_assert!((0.0..=1.0).contains(&i));
                 prop_assert!((i - box2d_iou(&b2, &a2)).abs() < 1e-12);
+            }
+        }
+
+        #[test]
+        fn one_to_many_matches_scalar(a in arb_box(), bs in proptest::collection::vec(arb_box(), 1..20), dx in -2.0..2.0f64, dr in -1.0..1.0f64) {
+            let mut bs = bs;
+            bs.push(near(&a, dx, 0.5, dr));
+            let mut o3 = vec![-1.0; bs.len()];
+            let mut ob = vec![-1.0; bs.len()];
+            box3d_iou_one_to_many(&a, &bs, &mut o3);
+            bev_iou_one_to_many(&a, &bs, &mut ob);
+            for (i, b) in bs.iter().enumerate() {
+                prop_assert_eq!(o3[i], box3d_iou(&a, b));
+                prop_assert_eq!(ob[i], bev_iou(&a, b));
             }
         }
 

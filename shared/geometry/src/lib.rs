@@ -18,8 +18,9 @@ mod plane;
 pub use box3d::{Box2d, Box3d, normalize_angle};
 pub use calib::{Calibration, GeometryError};
 pub use iou::{
-    bev_intersection, bev_iou, box2d_intersection, box2d_iou, box3d_intersection, box3d_iou,
-    convex_polygon_area, convex_polygon_intersection, vertical_overlap,
+    bev_intersection, bev_iou, bev_iou_one_to_many, box2d_intersection, box2d_iou,
+    box3d_intersection, box3d_iou, box3d_iou_one_to_many, convex_polygon_area,
+    convex_polygon_intersection, vertical_overlap,
 };
 pub use plane::{Plane, fit_plane, fit_plane_weighted};
 
