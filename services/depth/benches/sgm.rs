@@ -3,7 +3,7 @@
 //! `cargo bench -p prop3d-depth --bench sgm` (set `RAYON_NUM_THREADS=1` for one core).
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use prop3d_depth::sgm::{Paths, SgmConfig, SimdChoice, Sgm, rgb_to_gray};
+use prop3d_depth::sgm::{Paths, Sgm, SgmConfig, SimdChoice, rgb_to_gray};
 use std::path::{Path, PathBuf};
 
 fn kitti_root() -> Option<PathBuf> {
@@ -46,7 +46,12 @@ fn bench(c: &mut Criterion) {
         ("4paths_auto_full", Paths::Four, SimdChoice::Auto, true),
         ("4paths_auto_raw", Paths::Four, SimdChoice::Auto, false),
         ("4paths_avx2_full", Paths::Four, SimdChoice::Avx2, true),
-        ("4paths_portable_full", Paths::Four, SimdChoice::Portable, true),
+        (
+            "4paths_portable_full",
+            Paths::Four,
+            SimdChoice::Portable,
+            true,
+        ),
         ("8paths_auto_full", Paths::Eight, SimdChoice::Auto, true),
     ];
     for (name, paths, simd, full) in variants {

@@ -2,7 +2,7 @@
 //!
 //! `cargo run --release -p prop3d-depth --example sgm_time -- [iterations] [paths 4|8] [simd auto|avx2|portable]`
 
-use prop3d_depth::sgm::{Paths, SgmConfig, SimdChoice, Sgm, rgb_to_gray};
+use prop3d_depth::sgm::{Paths, Sgm, SgmConfig, SimdChoice, rgb_to_gray};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -30,7 +30,11 @@ fn gray(path: &Path) -> anyhow::Result<(Vec<u8>, usize, usize)> {
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let iters: usize = args.get(1).map(|s| s.parse()).transpose()?.unwrap_or(20);
-    let paths = if args.get(2).map(String::as_str) == Some("8") { Paths::Eight } else { Paths::Four };
+    let paths = if args.get(2).map(String::as_str) == Some("8") {
+        Paths::Eight
+    } else {
+        Paths::Four
+    };
     let simd = match args.get(3).map(String::as_str) {
         Some("portable") => SimdChoice::Portable,
         Some("avx2") => SimdChoice::Avx2,
@@ -40,7 +44,11 @@ fn main() -> anyhow::Result<()> {
     let dir = root.join("object/training");
     let (l, w, h) = gray(&dir.join("image_2/000107.png"))?;
     let (r, _, _) = gray(&dir.join("image_3/000107.png"))?;
-    let cfg = SgmConfig { paths, simd, ..SgmConfig::default() };
+    let cfg = SgmConfig {
+        paths,
+        simd,
+        ..SgmConfig::default()
+    };
     let mut sgm = Sgm::new(w, h, cfg)?;
     let mut out = vec![0f32; w * h];
     sgm.compute(&l, &r, &mut out)?;

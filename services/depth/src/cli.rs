@@ -95,7 +95,8 @@ pub fn write_cloud(path: &Path, pts: &[[f32; 4]]) -> anyhow::Result<()> {
             w.write_all(&v.to_le_bytes())?;
         }
     }
-    w.flush().with_context(|| format!("write {}", path.display()))
+    w.flush()
+        .with_context(|| format!("write {}", path.display()))
 }
 
 /// Runs `prop3d depth`.
@@ -103,11 +104,14 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let cfg = load_config(args.config.as_deref())?;
     let calib = read_any_calib(&args.calib)?;
     let have_images = args.left.is_some() || args.right.is_some();
-    let mode = args.mode.unwrap_or(match (have_images, args.velodyne.is_some()) {
-        (true, true) => Mode::Hybrid,
-        (false, true) => Mode::Lidar,
-        _ => Mode::Stereo,
-    });
+    let mode = args
+        .mode
+        .or(cfg.mode)
+        .unwrap_or(match (have_images, args.velodyne.is_some()) {
+            (true, true) => Mode::Hybrid,
+            (false, true) => Mode::Lidar,
+            _ => Mode::Stereo,
+        });
     let mut size = None;
     if mode != Mode::Lidar {
         let (Some(l), Some(r)) = (&args.left, &args.right) else {
@@ -172,9 +176,16 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         match out {
             Some(path) => {
                 write_cloud(path, &pts[..n])?;
-                println!("wrote {} ({n} of {} LIDAR points)", path.display(), scan.len());
+                println!(
+                    "wrote {} ({n} of {} LIDAR points)",
+                    path.display(),
+                    scan.len()
+                );
             }
-            None => println!("{n} of {} LIDAR points in view (no output path)", scan.len()),
+            None => println!(
+                "{n} of {} LIDAR points in view (no output path)",
+                scan.len()
+            ),
         }
     }
     Ok(())
@@ -258,7 +269,11 @@ fn eval_pair(
     let (r, rw, rh) = read_gray(right)?;
     let g = prop3d_kitti::read_disparity_png(gt)?;
     if (rw, rh) != (w, h) || (g.width as usize, g.height as usize) != (w, h) {
-        bail!("{name}: left {w}x{h}, right {rw}x{rh} and ground truth {}x{} differ", g.width, g.height);
+        bail!(
+            "{name}: left {w}x{h}, right {rw}x{rh} and ground truth {}x{} differ",
+            g.width,
+            g.height
+        );
     }
     let (full, nofill) = m.get(w, h)?;
     let mut d = vec![INVALID_DISP; w * h];
@@ -266,7 +281,9 @@ fn eval_pair(
     full.compute(&l, &r, &mut d).with_context(|| name.clone())?;
     let ms = t0.elapsed().as_secs_f64() * 1e3;
     let counts = d1_counts(&d, &g.data);
-    nofill.compute(&l, &r, &mut d).with_context(|| name.clone())?;
+    nofill
+        .compute(&l, &r, &mut d)
+        .with_context(|| name.clone())?;
     let counts_nofill = d1_counts(&d, &g.data);
     Ok(EvalRow {
         name,
@@ -286,7 +303,8 @@ pub fn evaluate(
     extra: bool,
 ) -> anyhow::Result<(Vec<EvalRow>, Vec<EvalRow>)> {
     let list = root.join("object/stereo2015_to_object.txt");
-    let text = std::fs::read_to_string(&list).with_context(|| format!("read {}", list.display()))?;
+    let text =
+        std::fs::read_to_string(&list).with_context(|| format!("read {}", list.display()))?;
     let mut m = Matchers {
         cfg: cfg.clone(),
         cache: Vec::new(),
@@ -299,7 +317,11 @@ pub fn evaluate(
         }
         let f: Vec<&str> = line.split_whitespace().collect();
         let [stereo_id, id, s] = f.as_slice() else {
-            bail!("{}:{}: expected `stereo_id object_id split`", list.display(), i + 1);
+            bail!(
+                "{}:{}: expected `stereo_id object_id split`",
+                list.display(),
+                i + 1
+            );
         };
         let keep = match split {
             Split::All => true,

@@ -120,7 +120,9 @@ impl StereoProjector {
                 if n == out.len() {
                     return n;
                 }
-                let i = gray.and_then(|g| g.get(y * width + x)).map_or(0.0, |&g| f32::from(g) / 255.0);
+                let i = gray
+                    .and_then(|g| g.get(y * width + x))
+                    .map_or(0.0, |&g| f32::from(g) / 255.0);
                 out[n] = [p[0], p[1], p[2], i];
                 n += 1;
             }

@@ -5,7 +5,9 @@ use crate::sgm::SgmConfig;
 use std::path::{Path, PathBuf};
 
 /// Which clouds the stage produces (paper Sec. "Stereo vs LIDAR").
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize, clap::ValueEnum)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize, clap::ValueEnum,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Mode {
     /// SGM disparity + stereo cloud from `StereoFrame`s.
@@ -21,7 +23,8 @@ pub enum Mode {
 #[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DepthConfig {
-    pub mode: Mode,
+    /// Mode; absent: the `[pipeline]` mode (daemon) or what the inputs allow (`prop3d depth`).
+    pub mode: Option<Mode>,
     pub sgm: SgmConfig,
     pub cloud: CloudConfig,
     /// Width and height the daemon accepts (frames of another size are rejected and counted).
@@ -32,7 +35,7 @@ pub struct DepthConfig {
 impl Default for DepthConfig {
     fn default() -> Self {
         Self {
-            mode: Mode::Stereo,
+            mode: None,
             sgm: SgmConfig::default(),
             cloud: CloudConfig::default(),
             width: 1242,
@@ -93,7 +96,7 @@ mod tests {
     fn parses_partial_config_and_names_unknown_keys() {
         let p = Path::new("depth.toml");
         let cfg = DepthConfig::parse(p, "mode = \"hybrid\"\n[sgm]\np1 = 8\n").expect("valid");
-        assert_eq!(cfg.mode, Mode::Hybrid);
+        assert_eq!(cfg.mode, Some(Mode::Hybrid));
         assert_eq!(cfg.sgm.p1, 8);
         assert_eq!(cfg.sgm.p2, SgmConfig::default().p2);
         let err = DepthConfig::parse(p, "[sgm]\np3 = 1\n").expect_err("unknown key");

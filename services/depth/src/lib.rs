@@ -18,6 +18,7 @@ pub mod cloud;
 pub mod config;
 pub mod eval;
 pub mod sgm;
+pub mod stage;
 
 /// Everything that can go wrong in the depth library. Every variant names what was wrong.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -9,7 +9,11 @@ fn read_cloud(path: &std::path::Path) -> Vec<[f32; 4]> {
     assert_eq!(bytes.len() % 16, 0, "cloud is whole x y z i records");
     bytes
         .chunks_exact(16)
-        .map(|r| std::array::from_fn(|i| f32::from_le_bytes([r[4 * i], r[4 * i + 1], r[4 * i + 2], r[4 * i + 3]])))
+        .map(|r| {
+            std::array::from_fn(|i| {
+                f32::from_le_bytes([r[4 * i], r[4 * i + 1], r[4 * i + 2], r[4 * i + 3]])
+            })
+        })
         .collect()
 }
 
@@ -34,20 +38,35 @@ fn depth_command_writes_disparity_png_and_both_clouds() {
     };
     cli::run(&args).expect("prop3d depth");
 
-    let disp = prop3d_kitti::read_disparity_png(&tmp.path().join("disp.png")).expect("disparity png");
+    let disp =
+        prop3d_kitti::read_disparity_png(&tmp.path().join("disp.png")).expect("disparity png");
     assert_eq!((disp.width, disp.height), (1242, 375));
     let valid = disp.data.iter().filter(|&&d| d > 0.0).count();
-    assert!(valid as f64 > 0.9 * disp.data.len() as f64, "hole-filled map is dense: {valid}");
-    assert!(disp.data.iter().all(|&d| d <= 128.0), "disparities within the searched range");
+    assert!(
+        valid as f64 > 0.9 * disp.data.len() as f64,
+        "hole-filled map is dense: {valid}"
+    );
+    assert!(
+        disp.data.iter().all(|&d| d <= 128.0),
+        "disparities within the searched range"
+    );
 
     let stereo = read_cloud(&tmp.path().join("stereo.bin"));
     let lidar = read_cloud(&tmp.path().join("lidar.bin"));
     assert!(stereo.len() > 100_000, "{} stereo points", stereo.len());
     let scan = prop3d_kitti::read_velodyne(&dir.join("velodyne/000107.bin")).expect("scan");
     // A full 360-degree sweep: the camera sees a fraction of it.
-    assert!(lidar.len() > 5_000 && lidar.len() < scan.len() / 2, "{} of {}", lidar.len(), scan.len());
+    assert!(
+        lidar.len() > 5_000 && lidar.len() < scan.len() / 2,
+        "{} of {}",
+        lidar.len(),
+        scan.len()
+    );
     for p in stereo.iter().chain(&lidar) {
-        assert!(p[2] >= 0.5 && p[2] <= 80.0 && p[1] >= -3.0 && p[1] <= 2.5, "cropped: {p:?}");
+        assert!(
+            p[2] >= 0.5 && p[2] <= 80.0 && p[1] >= -3.0 && p[1] <= 2.5,
+            "cropped: {p:?}"
+        );
     }
     // The two clouds describe the same road: their lowest points (the road, y down) agree within 0.5 m.
     let road = |c: &[[f32; 4]]| {
@@ -55,7 +74,12 @@ fn depth_command_writes_disparity_png_and_both_clouds() {
         y.sort_by(f32::total_cmp);
         y[y.len() * 95 / 100]
     };
-    assert!((road(&stereo) - road(&lidar)).abs() < 0.5, "{} vs {}", road(&stereo), road(&lidar));
+    assert!(
+        (road(&stereo) - road(&lidar)).abs() < 0.5,
+        "{} vs {}",
+        road(&stereo),
+        road(&lidar)
+    );
 
     // LIDAR-only mode needs no images.
     let args = Args {
@@ -68,7 +92,10 @@ fn depth_command_writes_disparity_png_and_both_clouds() {
         ..args
     };
     cli::run(&args).expect("lidar mode");
-    assert_eq!(read_cloud(&tmp.path().join("lidar_only.bin")).len(), lidar.len());
+    assert_eq!(
+        read_cloud(&tmp.path().join("lidar_only.bin")).len(),
+        lidar.len()
+    );
 }
 
 #[test]
@@ -97,7 +124,8 @@ fn depth_eval_scores_a_real_frame() {
         eprintln!("skipping: shared/data/kitti not found");
         return;
     };
-    let (rows, extra) = cli::evaluate(&root, &SgmConfig::default(), Split::Train, 1, false).expect("eval");
+    let (rows, extra) =
+        cli::evaluate(&root, &SgmConfig::default(), Split::Train, 1, false).expect("eval");
     assert_eq!((rows.len(), extra.len()), (1, 0));
     let c = &rows[0].counts;
     assert!(c.gt > 50_000, "ground-truth pixels: {}", c.gt);

@@ -8,10 +8,16 @@ use prop3d_geometry::Calibration;
 /// (600, 180), baseline 0.5 m, Velodyne axes (x fwd, y left, z up) -> camera (x right, y down, z fwd)
 /// with translation (0.25, -0.5, 0.125), R0_rect = identity.
 fn calib() -> Calibration {
-    let p2 = [700.0, 0.0, 600.0, 0.0, 0.0, 700.0, 180.0, 0.0, 0.0, 0.0, 1.0, 0.0];
-    let p3 = [700.0, 0.0, 600.0, -350.0, 0.0, 700.0, 180.0, 0.0, 0.0, 0.0, 1.0, 0.0];
+    let p2 = [
+        700.0, 0.0, 600.0, 0.0, 0.0, 700.0, 180.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+    ];
+    let p3 = [
+        700.0, 0.0, 600.0, -350.0, 0.0, 700.0, 180.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+    ];
     let r0 = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
-    let tr = [0.0, -1.0, 0.0, 0.25, 0.0, 0.0, -1.0, -0.5, 1.0, 0.0, 0.0, 0.125];
+    let tr = [
+        0.0, -1.0, 0.0, 0.25, 0.0, 0.0, -1.0, -0.5, 1.0, 0.0, 0.0, 0.125,
+    ];
     Calibration::from_arrays(&p2, &p3, &r0, &tr).expect("calibration")
 }
 
@@ -22,11 +28,11 @@ fn lidar_transform_maps_a_hand_computed_point_exactly() {
     assert_eq!(proj.to_rect([10.0, 2.0, -1.0]), [-1.75, 0.5, 10.125]);
 
     let scan = [
-        [10.0, 2.0, -1.0, 0.5],  // in view: u = 600 + 700 * -1.75 / 10.125 = 479, v = 214.6
-        [-10.0, 0.0, 0.0, 0.1],  // behind the camera
-        [10.0, 30.0, 0.0, 0.2],  // far left: u < 0
-        [100.0, 0.0, 0.0, 0.3],  // beyond max depth 80 m
-        [10.0, 0.0, -5.0, 0.4],  // 4.5 m below the camera: below max_y
+        [10.0, 2.0, -1.0, 0.5], // in view: u = 600 + 700 * -1.75 / 10.125 = 479, v = 214.6
+        [-10.0, 0.0, 0.0, 0.1], // behind the camera
+        [10.0, 30.0, 0.0, 0.2], // far left: u < 0
+        [100.0, 0.0, 0.0, 0.3], // beyond max depth 80 m
+        [10.0, 0.0, -5.0, 0.4], // 4.5 m below the camera: below max_y
     ];
     let mut out = [[0f32; 4]; 5];
     let n = proj.project(&scan, 1242, 375, &CloudConfig::default(), &mut out);
@@ -55,14 +61,27 @@ fn stereo_points_project_back_to_their_pixels() {
         let (u, v) = ((idx % w) as f64, (idx / w) as f64);
         assert!((p[2] - 10.0).abs() < 1e-4, "depth {}", p[2]);
         let (pu, pv, _) = c.rect_to_image([p[0].into(), p[1].into(), p[2].into()]);
-        assert!((pu - u).abs() < 1e-3 && (pv - v).abs() < 1e-3, "({u},{v}) -> ({pu},{pv})");
+        assert!(
+            (pu - u).abs() < 1e-3 && (pv - v).abs() < 1e-3,
+            "({u},{v}) -> ({pu},{pv})"
+        );
         assert_eq!(p[3], 1.0);
     }
     // Subsampling keeps every 4th pixel in x and y; cropping by depth drops everything.
-    let cfg = CloudConfig { subsample: 4, ..CloudConfig::default() };
+    let cfg = CloudConfig {
+        subsample: 4,
+        ..CloudConfig::default()
+    };
     let n = proj.project(&disp, w, None, &cfg, &mut out);
-    assert_eq!(n, (w / 4) * (h / 4), "pixel 5 (invalid) is off the subsampling grid");
-    let cfg = CloudConfig { max_depth_m: 5.0, ..CloudConfig::default() };
+    assert_eq!(
+        n,
+        (w / 4) * (h / 4),
+        "pixel 5 (invalid) is off the subsampling grid"
+    );
+    let cfg = CloudConfig {
+        max_depth_m: 5.0,
+        ..CloudConfig::default()
+    };
     assert_eq!(proj.project(&disp, w, None, &cfg, &mut out), 0);
 }
 
@@ -79,7 +98,10 @@ fn stereo_back_projection_agrees_with_the_calibration_on_real_kitti() {
         let p = proj.point(u as f32, v as f32, d as f32);
         let q = c.disparity_to_rect(u, v, d).expect("valid disparity");
         for i in 0..3 {
-            assert!((f64::from(p[i]) - q[i]).abs() < 1e-3 * q[2].abs().max(1.0), "{p:?} vs {q:?}");
+            assert!(
+                (f64::from(p[i]) - q[i]).abs() < 1e-3 * q[2].abs().max(1.0),
+                "{p:?} vs {q:?}"
+            );
         }
     }
 }

@@ -2,7 +2,7 @@
 //! of a known sub-pixel shift, occlusion removal by the left-right check, and named errors.
 
 use prop3d_depth::DepthError;
-use prop3d_depth::sgm::{INVALID_DISP, Paths, SgmConfig, SimdChoice, Sgm, reference};
+use prop3d_depth::sgm::{INVALID_DISP, Paths, Sgm, SgmConfig, SimdChoice, reference};
 
 /// xorshift64*: deterministic test noise.
 struct Rng(u64);
@@ -52,7 +52,13 @@ fn quant(v: f32) -> u8 {
 
 /// A pair whose true disparity is `disp(x, y)` (right(x - d) = left(x)), rendered by inverse lookup
 /// from the textures of each layer; layers later in `layers` are in front.
-fn render(w: usize, h: usize, seed: u64, noise: f32, disp_of: impl Fn(f32, f32) -> f32) -> (Vec<u8>, Vec<u8>) {
+fn render(
+    w: usize,
+    h: usize,
+    seed: u64,
+    noise: f32,
+    disp_of: impl Fn(f32, f32) -> f32,
+) -> (Vec<u8>, Vec<u8>) {
     let tex = Texture::new(seed, w + 64, h, 2.5);
     let mut rng = Rng(seed.wrapping_mul(7) | 1);
     let mut l = vec![0u8; w * h];
@@ -74,7 +80,9 @@ fn render(w: usize, h: usize, seed: u64, noise: f32, disp_of: impl Fn(f32, f32) 
                     best = Some((d, u));
                 }
             }
-            let u = best.map(|(_, u)| u).unwrap_or(xr as f32 + disp_of(xr as f32, y as f32));
+            let u = best
+                .map(|(_, u)| u)
+                .unwrap_or(xr as f32 + disp_of(xr as f32, y as f32));
             let n = (rng.unit() - 0.5) * noise;
             r[y * w + xr] = quant(tex.at(u + 32.0, y as f32) + n);
         }
@@ -105,9 +113,16 @@ fn reference_raw(l: &[u8], r: &[u8], w: usize, h: usize, cfg: &SgmConfig) -> Vec
 fn fast_matches_reference_on_random_images() {
     let mut rng = Rng(99);
     for case in 0..6u64 {
-        let (w, h) = (37 + (rng.next() % 40) as usize, 9 + (rng.next() % 20) as usize);
+        let (w, h) = (
+            37 + (rng.next() % 40) as usize,
+            9 + (rng.next() % 20) as usize,
+        );
         let nd = [32usize, 64, 32, 96, 64, 32][case as usize];
-        let paths = if case % 2 == 0 { Paths::Four } else { Paths::Eight };
+        let paths = if case % 2 == 0 {
+            Paths::Four
+        } else {
+            Paths::Eight
+        };
         // Half the cases: pure noise; half: a shifted texture with noise (meaningful matches).
         let (l, r) = if case < 3 {
             let l: Vec<u8> = (0..w * h).map(|_| rng.next() as u8).collect();
@@ -161,7 +176,10 @@ fn recovers_a_subpixel_shift_of_a_textured_plane() {
         for y in 4..h - 4 {
             for x in 40..w - 5 {
                 let v = out[y * w + x];
-                assert!(v >= 0.0, "d {d}: pixel ({x},{y}) invalid on a fully visible plane");
+                assert!(
+                    v >= 0.0,
+                    "d {d}: pixel ({x},{y}) invalid on a fully visible plane"
+                );
                 errs.push((v - d).abs());
             }
         }
@@ -204,9 +222,20 @@ fn left_right_check_removes_occluded_pixels() {
     let kept = vis_ok as f32 / vis as f32;
     // The band's edge pixels keep near-background estimates (a valid guess); what must not survive is a
     // wrong one.
-    assert!(removed >= 0.75, "only {:.0}% of occluded pixels removed", removed * 100.0);
-    assert!(occ_wrong * 20 <= occ, "{occ_wrong} of {occ} occluded pixels kept a wrong disparity");
-    assert!(kept >= 0.95, "only {:.0}% of visible pixels kept and correct", kept * 100.0);
+    assert!(
+        removed >= 0.75,
+        "only {:.0}% of occluded pixels removed",
+        removed * 100.0
+    );
+    assert!(
+        occ_wrong * 20 <= occ,
+        "{occ_wrong} of {occ} occluded pixels kept a wrong disparity"
+    );
+    assert!(
+        kept >= 0.95,
+        "only {:.0}% of visible pixels kept and correct",
+        kept * 100.0
+    );
     // Without the check, the occluded band gets (wrong) estimates.
     cfg.lr_max_diff = -1;
     let mut sgm = Sgm::new(w, h, cfg).expect("config");
@@ -215,7 +244,10 @@ fn left_right_check_removes_occluded_pixels() {
         .flat_map(|y| (69..79).map(move |x| (x, y)))
         .filter(|&(x, y)| out[y * w + x] >= 0.0)
         .count();
-    assert!(filled as f32 >= 0.9 * occ as f32, "without the check the band should be matched");
+    assert!(
+        filled as f32 >= 0.9 * occ as f32,
+        "without the check the band should be matched"
+    );
 }
 
 #[test]
@@ -223,18 +255,55 @@ fn bad_frames_and_configs_give_named_errors() {
     let mut sgm = Sgm::new(64, 32, SgmConfig::default()).expect("config");
     let img = vec![0u8; 64 * 32];
     let mut out = vec![0f32; 64 * 32];
-    let err = sgm.compute(&img[..100], &img, &mut out).expect_err("short left image");
-    assert!(matches!(err, DepthError::BadSize { what: "left image", expected: 2048, actual: 100, .. }));
+    let err = sgm
+        .compute(&img[..100], &img, &mut out)
+        .expect_err("short left image");
+    assert!(matches!(
+        err,
+        DepthError::BadSize {
+            what: "left image",
+            expected: 2048,
+            actual: 100,
+            ..
+        }
+    ));
     assert!(err.to_string().contains("left image"), "{err}");
-    let err = sgm.compute(&img, &img, &mut out[..5]).expect_err("short output");
-    assert!(matches!(err, DepthError::BadSize { what: "disparity map", .. }));
+    let err = sgm
+        .compute(&img, &img, &mut out[..5])
+        .expect_err("short output");
+    assert!(matches!(
+        err,
+        DepthError::BadSize {
+            what: "disparity map",
+            ..
+        }
+    ));
 
-    let cfg = SgmConfig { p2: 200, ..SgmConfig::default() };
+    let cfg = SgmConfig {
+        p2: 200,
+        ..SgmConfig::default()
+    };
     let err = Sgm::new(64, 32, cfg).expect_err("p2 too large");
-    assert!(matches!(err, DepthError::BadConfig { field: "p2", value: 200, .. }), "{err}");
-    let cfg = SgmConfig { num_disparities: 1, ..SgmConfig::default() };
+    assert!(
+        matches!(
+            err,
+            DepthError::BadConfig {
+                field: "p2",
+                value: 200,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    let cfg = SgmConfig {
+        num_disparities: 1,
+        ..SgmConfig::default()
+    };
     assert!(matches!(
         Sgm::new(64, 32, cfg),
-        Err(DepthError::BadConfig { field: "num_disparities", .. })
+        Err(DepthError::BadConfig {
+            field: "num_disparities",
+            ..
+        })
     ));
 }

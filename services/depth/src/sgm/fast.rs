@@ -8,14 +8,15 @@
 //! - Pass 2 (bottom to top) runs, per row, the bottom-up path(s) in column stripes, then left-right and
 //!   right-left at the same time (`rayon::join`), then the WTA in stripes, then the row's left-right check.
 //! - Every buffer is allocated in [`Sgm::new`]; [`Sgm::compute`] allocates nothing.
+// Lane loops index several fixed-size arrays at once; that is what LLVM vectorises.
+#![allow(clippy::needless_range_loop)]
 
 use super::kernels::{
     Isa, LANES, census_row, cost_pixel, ld8, ld16, min_u8, multiversion, path_step,
 };
 use super::post::PostProcessor;
 use super::{
-    CENSUS_RX, CENSUS_RY, INVALID_DISP, Paths, SgmConfig, check_len, lr_check_row, p2_lut,
-    subpixel,
+    CENSUS_RX, CENSUS_RY, INVALID_DISP, Paths, SgmConfig, check_len, lr_check_row, p2_lut, subpixel,
 };
 use crate::DepthError;
 use rayon::prelude::*;
@@ -95,8 +96,16 @@ impl Sgm {
             census_l: vec![0; w * h],
             census_r: vec![0; w * h],
             crr: vec![0; (w + nd) * h],
-            store8: if eight { Vec::new() } else { vec![0; w * h * nd] },
-            store16: if eight { vec![0; w * h * nd] } else { Vec::new() },
+            store8: if eight {
+                Vec::new()
+            } else {
+                vec![0; w * h * nd]
+            },
+            store16: if eight {
+                vec![0; w * h * nd]
+            } else {
+                Vec::new()
+            },
             cost_tmp: vec![0; n_stripes * nd],
             st,
             cost_row: vec![0; w * nd],
@@ -279,13 +288,32 @@ impl Sgm {
                 .enumerate()
                 .for_each(|(s, ((((cost, v), sum), da), db))| {
                     pass2_row_a(
-                        isa, geo, y, s * sw, eight, cost, v, da, db, sum, prev, stored, cl, crr,
-                        img, p1, lut,
+                        isa,
+                        geo,
+                        y,
+                        s * sw,
+                        eight,
+                        cost,
+                        v,
+                        da,
+                        db,
+                        sum,
+                        prev,
+                        stored,
+                        cl,
+                        crr,
+                        img,
+                        p1,
+                        lut,
                     );
                 });
             // (b) left-right and right-left at the same time.
-            let (cost_row, lr, rowsum, rl_tmp) =
-                (&self.cost_row, &mut self.lr, &mut self.rowsum, &mut self.rl_tmp);
+            let (cost_row, lr, rowsum, rl_tmp) = (
+                &self.cost_row,
+                &mut self.lr,
+                &mut self.rowsum,
+                &mut self.rl_tmp,
+            );
             rayon::join(
                 || horizontal_lr(isa, geo, y, cost_row, lr, img, p1, lut),
                 || horizontal_rl(isa, geo, y, cost_row, rowsum, rl_tmp, img, p1, lut),

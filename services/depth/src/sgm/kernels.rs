@@ -2,6 +2,8 @@
 //! path costs, u64 lanes for the census and the popcount), and compiled once per instruction set by
 //! [`multiversion!`]: the portable build is what every target (aarch64 included) gets, the AVX2 /
 //! AVX-512 builds are picked at run time on x86_64 only after `is_x86_feature_detected!` said yes.
+// Lane loops index several fixed-size arrays at once; that is what LLVM vectorises.
+#![allow(clippy::needless_range_loop)]
 
 use super::{CENSUS_RX, CENSUS_RY, COST_OUT_OF_VIEW, SimdChoice, census_offsets};
 

@@ -135,7 +135,7 @@ impl SgmConfig {
             })
         };
         if !(kernels::LANES..=1024).contains(&self.num_disparities)
-            || self.num_disparities % kernels::LANES != 0
+            || !self.num_disparities.is_multiple_of(kernels::LANES)
         {
             return bad(
                 "num_disparities",
@@ -147,7 +147,11 @@ impl SgmConfig {
             return bad("p1", self.p1 as i64, "1..p2");
         }
         if self.p2 > P2_MAX {
-            return bad("p2", self.p2 as i64, "p1+1..=192 (one path cost must fit a byte)");
+            return bad(
+                "p2",
+                self.p2 as i64,
+                "p1+1..=192 (one path cost must fit a byte)",
+            );
         }
         if self.uniqueness >= 100 {
             return bad("uniqueness", self.uniqueness as i64, "0..100 percent");
@@ -232,15 +236,15 @@ pub(crate) fn lr_check_row(
         let c = claim_d[xr as usize];
         c >= 0 && (i64::from(c) - d).abs() > i64::from(max_diff)
     };
-    for x in 0..w {
-        let v = disp[x];
+    for (x, d) in disp.iter_mut().enumerate() {
+        let v = *d;
         if v < 0.0 {
             continue;
         }
         let lo = v.floor() as i64;
         let hi = v.ceil() as i64;
         if disagrees(x, lo) && disagrees(x, hi) {
-            disp[x] = INVALID_DISP;
+            *d = INVALID_DISP;
         }
     }
 }

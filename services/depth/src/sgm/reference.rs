@@ -1,6 +1,8 @@
 //! The plain scalar SGM: every step written the textbook way over full volumes, with u32 arithmetic and
 //! explicit border tests. It allocates freely and is slow; it exists to be obviously right, and the tests
 //! hold the fast [`super::Sgm`] to it bit for bit.
+// Lane loops index several fixed-size arrays at once; that is what LLVM vectorises.
+#![allow(clippy::needless_range_loop)]
 
 use super::{
     COST_OUT_OF_VIEW, INVALID_DISP, Paths, SgmConfig, census_offsets, lr_check_row, p2_lut, post,

@@ -1,0 +1,30 @@
+//! `prop3d-depth`: the depth stage daemon (see the library docs, `prop3d_depth::stage`).
+
+use std::process::ExitCode;
+
+use clap::Parser;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "prop3d-depth",
+    about = "SGM stereo / LIDAR / hybrid depth stage"
+)]
+struct Cli {
+    #[command(flatten)]
+    stage: prop3d_config::StageArgs,
+    /// Overrides the mode of the config file.
+    #[arg(long, value_enum)]
+    mode: Option<prop3d_depth::config::Mode>,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    prop3d_telemetry::init("prop3d-depth");
+    match prop3d_depth::stage::daemon::run(&cli.stage, cli.mode) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,412 @@
+//! The `prop3d-depth` daemon: subscribes to `StereoFrame` and/or `LidarScan` (by mode) and publishes a
+//! `DepthFrame` per input frame (per frame-id pair in hybrid mode).
+//!
+//! [`DepthProcessor`] is the per-frame work, without iceoryx2: it owns every buffer (allocated in
+//! [`DepthProcessor::new`]), rejects frames of the wrong size with a named [`FrameError`], and fills the
+//! wire payload. [`run`] is the thin bus loop around it.
+
+use crate::DepthError;
+use crate::cloud::{LidarProjector, StereoProjector};
+use crate::config::{DepthConfig, Mode};
+use crate::sgm::{INVALID_DISP, Sgm, rgb_to_gray};
+use prop3d_frames::{
+    Calib, DepthHeader, DepthSource, FrameHeader, LidarHeader, LidarPoint, LidarScan,
+    MAX_LIDAR_POINTS, PixelFormat, StageId, StereoFrame, StereoHeader, WireError,
+};
+use prop3d_geometry::Calibration;
+use std::mem::MaybeUninit;
+
+/// Why one frame was dropped. Each variant names the frame and the field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FrameError {
+    #[error(
+        "frame {frame_id}: {width}x{height} pair, this stage is configured for {expected_w}x{expected_h}"
+    )]
+    WrongSize {
+        frame_id: u64,
+        width: u32,
+        height: u32,
+        expected_w: u32,
+        expected_h: u32,
+    },
+    #[error("frame {frame_id}: {n} LIDAR points, at most {max}")]
+    TooManyPoints { frame_id: u64, n: usize, max: usize },
+    #[error("frame {frame_id}: calibration: {reason}")]
+    Calibration { frame_id: u64, reason: String },
+    #[error("frame {frame_id}: {source}")]
+    Wire { frame_id: u64, source: WireError },
+    #[error("frame {frame_id}: {source}")]
+    Depth { frame_id: u64, source: DepthError },
+}
+
+/// Projectors of the last calibration seen (rebuilt only when it changes).
+#[derive(Debug)]
+struct CalibCache {
+    calib: Calib,
+    stereo: StereoProjector,
+    lidar: LidarProjector,
+}
+
+/// Per-frame depth work with all buffers allocated once.
+#[derive(Debug)]
+pub struct DepthProcessor {
+    cfg: DepthConfig,
+    mode: Mode,
+    w: usize,
+    h: usize,
+    sgm: Option<Sgm>,
+    gray_l: Vec<u8>,
+    gray_r: Vec<u8>,
+    disp: Vec<f32>,
+    stereo_pts: Vec<[f32; 4]>,
+    n_stereo: usize,
+    lidar_in: Vec<[f32; 4]>,
+    lidar_pts: Vec<[f32; 4]>,
+    n_lidar: usize,
+    has_disp: bool,
+    calib: Option<CalibCache>,
+}
+
+impl DepthProcessor {
+    /// Allocates everything for `cfg.width x cfg.height` frames in `mode`.
+    pub fn new(cfg: DepthConfig, mode: Mode) -> Result<Self, DepthError> {
+        let (w, h) = (cfg.width as usize, cfg.height as usize);
+        let stereo = mode != Mode::Lidar;
+        let lidar = mode != Mode::Stereo;
+        let n = if stereo { w * h } else { 0 };
+        let sgm = if stereo {
+            Some(Sgm::new(w, h, cfg.sgm.clone())?)
+        } else {
+            None
+        };
+        let nl = if lidar { MAX_LIDAR_POINTS as usize } else { 0 };
+        Ok(Self {
+            mode,
+            w,
+            h,
+            sgm,
+            gray_l: vec![0; n],
+            gray_r: vec![0; n],
+            disp: vec![INVALID_DISP; n],
+            stereo_pts: vec![[0.0; 4]; n],
+            n_stereo: 0,
+            lidar_in: vec![[0.0; 4]; nl],
+            lidar_pts: vec![[0.0; 4]; nl],
+            n_lidar: 0,
+            has_disp: false,
+            calib: None,
+            cfg,
+        })
+    }
+
+    /// The mode this processor runs in.
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    fn projectors(&mut self, frame_id: u64, c: &Calib) -> Result<&CalibCache, FrameError> {
+        if self.calib.as_ref().is_none_or(|k| k.calib != *c) {
+            let calib = Calibration::from_arrays(&c.p2, &c.p3, &c.r0_rect, &c.tr_velo_to_cam)
+                .map_err(|e| FrameError::Calibration {
+                    frame_id,
+                    reason: e.to_string(),
+                })?;
+            self.calib = Some(CalibCache {
+                calib: *c,
+                stereo: StereoProjector::new(&calib),
+                lidar: LidarProjector::new(&calib),
+            });
+        }
+        self.calib.as_ref().ok_or(FrameError::Calibration {
+            frame_id,
+            reason: "no calibration".into(),
+        })
+    }
+
+    /// Matches a validated stereo pair and back-projects it. The previous LIDAR cloud is kept (hybrid).
+    pub fn process_stereo(&mut self, h: &StereoHeader, payload: &[u8]) -> Result<(), FrameError> {
+        let frame_id = h.frame.frame_id;
+        let view = StereoFrame::view(h, payload)
+            .map_err(|source| FrameError::Wire { frame_id, source })?;
+        if (h.width as usize, h.height as usize) != (self.w, self.h) {
+            return Err(FrameError::WrongSize {
+                frame_id,
+                width: h.width,
+                height: h.height,
+                expected_w: self.w as u32,
+                expected_h: self.h as u32,
+            });
+        }
+        let depth = |source| FrameError::Depth { frame_id, source };
+        match PixelFormat::from_u32(h.format) {
+            Some(PixelFormat::Rgb8) => {
+                rgb_to_gray(view.left, &mut self.gray_l).map_err(depth)?;
+                rgb_to_gray(view.right, &mut self.gray_r).map_err(depth)?;
+            }
+            _ => {
+                self.gray_l.copy_from_slice(view.left);
+                self.gray_r.copy_from_slice(view.right);
+            }
+        }
+        let Some(sgm) = self.sgm.as_mut() else {
+            return Err(depth(DepthError::BadConfig {
+                field: "mode",
+                value: 0,
+                expected: "stereo or hybrid for stereo frames",
+            }));
+        };
+        sgm.compute(&self.gray_l, &self.gray_r, &mut self.disp)
+            .map_err(depth)?;
+        let stereo = self.projectors(frame_id, &h.calib)?.stereo;
+        self.n_stereo = stereo.project(
+            &self.disp,
+            self.w,
+            Some(&self.gray_l),
+            &self.cfg.cloud,
+            &mut self.stereo_pts,
+        );
+        self.has_disp = true;
+        Ok(())
+    }
+
+    /// Transforms and crops a validated LIDAR sweep.
+    pub fn process_lidar(&mut self, h: &LidarHeader, pts: &[LidarPoint]) -> Result<(), FrameError> {
+        let frame_id = h.frame.frame_id;
+        <LidarScan as prop3d_frames::Message>::validate(h, pts)
+            .map_err(|source| FrameError::Wire { frame_id, source })?;
+        if pts.len() > self.lidar_in.len() {
+            return Err(FrameError::TooManyPoints {
+                frame_id,
+                n: pts.len(),
+                max: self.lidar_in.len(),
+            });
+        }
+        for (d, p) in self.lidar_in.iter_mut().zip(pts) {
+            *d = [p.x, p.y, p.z, p.reflectance];
+        }
+        let lidar = self.projectors(frame_id, &h.calib)?.lidar;
+        let n = pts.len();
+        self.n_lidar = lidar.project(
+            &self.lidar_in[..n],
+            self.w,
+            self.h,
+            &self.cfg.cloud,
+            &mut self.lidar_pts,
+        );
+        Ok(())
+    }
+
+    /// The header of the depth frame for `frame` (after the process calls of this frame).
+    pub fn header(&self, frame: FrameHeader, calib: Calib) -> DepthHeader {
+        let source = match self.mode {
+            Mode::Stereo => DepthSource::Stereo,
+            Mode::Lidar => DepthSource::Lidar,
+            Mode::Hybrid => DepthSource::Hybrid,
+        };
+        let stereo = self.mode != Mode::Lidar && self.has_disp;
+        let lidar = self.mode != Mode::Stereo;
+        let proj = self.calib.as_ref().map(|c| c.stereo);
+        DepthHeader {
+            frame,
+            source: source as u32,
+            width: if stereo { self.w as u32 } else { 0 },
+            height: if stereo { self.h as u32 } else { 0 },
+            n_stereo_points: if stereo { self.n_stereo as u32 } else { 0 },
+            n_lidar_points: if lidar { self.n_lidar as u32 } else { 0 },
+            _reserved: 0,
+            focal_px: calib.focal_px(),
+            baseline_m: if stereo {
+                calib.baseline_m()
+            } else {
+                proj.map_or(0.0, |_| calib.baseline_m())
+            },
+            calib,
+        }
+    }
+
+    /// Payload length for `header`.
+    pub fn payload_len(header: &DepthHeader) -> usize {
+        header.width as usize * header.height as usize
+            + 4 * (header.n_stereo_points as usize + header.n_lidar_points as usize)
+    }
+
+    /// Writes the payload `header` describes into `dst` (`payload_len(header)` elements).
+    pub fn fill(&self, header: &DepthHeader, dst: &mut [MaybeUninit<f32>]) {
+        let nd = header.width as usize * header.height as usize;
+        let ns = header.n_stereo_points as usize;
+        let nl = header.n_lidar_points as usize;
+        let (d_disp, rest) = dst.split_at_mut(nd.min(dst.len()));
+        for (o, &v) in d_disp.iter_mut().zip(&self.disp) {
+            o.write(v);
+        }
+        let (d_st, d_li) = rest.split_at_mut((4 * ns).min(rest.len()));
+        for (o, v) in d_st.iter_mut().zip(self.stereo_pts[..ns].iter().flatten()) {
+            o.write(*v);
+        }
+        for (o, v) in d_li.iter_mut().zip(self.lidar_pts[..nl].iter().flatten()) {
+            o.write(*v);
+        }
+    }
+}
+
+/// The daemon loop: `prop3d-depth --config pipeline.toml` (section `[depth]`).
+pub mod daemon {
+    use super::*;
+    use anyhow::Context;
+    use prop3d_bus::{
+        Bus, DEPTH, Join2, LIDAR, PublishError, STEREO, StatsReporter, Wake, wait_loop,
+    };
+    use prop3d_config::StageArgs;
+    use std::time::Duration;
+
+    /// Rate limit for per-frame warnings: at most one per this many dropped frames.
+    const WARN_EVERY: u64 = 100;
+
+    fn publish(
+        p: &mut prop3d_bus::Pub<prop3d_frames::DepthFrame>,
+        proc_: &DepthProcessor,
+        frame: FrameHeader,
+        calib: Calib,
+        received_ns: u64,
+    ) -> anyhow::Result<()> {
+        let header = proc_.header(frame, calib);
+        let len = DepthProcessor::payload_len(&header);
+        p.publish(len, header, received_ns, |h, dst| {
+            proc_.fill(h, dst);
+            Ok::<(), std::convert::Infallible>(())
+        })
+        .map_err(|e| match e {
+            PublishError::Bus(b) => anyhow::Error::from(b),
+            PublishError::Fill(never) => match never {},
+        })?;
+        Ok(())
+    }
+
+    /// Runs the stage until SIGTERM/SIGINT.
+    pub fn run(args: &StageArgs, mode_override: Option<Mode>) -> anyhow::Result<()> {
+        let file = args.config_file()?;
+        let cfg: DepthConfig = file.section("depth")?;
+        let pipeline: prop3d_config::PipelineSection = file.section("pipeline")?;
+        let mode = mode_override.or(cfg.mode).unwrap_or(match pipeline.mode {
+            prop3d_config::InputMode::Stereo => Mode::Stereo,
+            prop3d_config::InputMode::Lidar => Mode::Lidar,
+            prop3d_config::InputMode::Hybrid => Mode::Hybrid,
+        });
+        let bus = Bus::with_prefix("prop3d-depth", &args.prefix())?;
+        run_on(
+            &bus,
+            cfg,
+            mode,
+            args.instance.as_deref().unwrap_or("depth"),
+            || false,
+        )
+    }
+
+    /// The loop on an existing bus; `stop()` is polled after every wake-up (tests use it).
+    pub fn run_on(
+        bus: &Bus,
+        cfg: DepthConfig,
+        mode: Mode,
+        instance: &str,
+        stop: impl Fn() -> bool,
+    ) -> anyhow::Result<()> {
+        let (w, h) = (cfg.width as usize, cfg.height as usize);
+        let mut proc_ = DepthProcessor::new(cfg, mode).context("depth configuration")?;
+        let stereo_sub = if mode != Mode::Lidar {
+            Some(bus.subscriber(STEREO)?)
+        } else {
+            None
+        };
+        let lidar_sub = if mode != Mode::Stereo {
+            Some(bus.subscriber(LIDAR)?)
+        } else {
+            None
+        };
+        let mut publisher = bus.publisher(DEPTH, StageId::Depth, w * h * 5 + 4 * 120_000)?;
+        let mut stats = StatsReporter::new(bus, StageId::Depth, instance)?;
+        let mut join = Join2::<StereoFrame, LidarScan>::new(4, 500_000_000);
+        let mut rejected = 0u64;
+        let mut listeners = Vec::new();
+        if let Some(s) = &stereo_sub {
+            listeners.push(s.listener());
+        }
+        if let Some(s) = &lidar_sub {
+            listeners.push(s.listener());
+        }
+        tracing::info!(?mode, width = w, height = h, isa = ?proc_.sgm.as_ref().map(|s| s.isa()), "depth ready");
+        let exit = wait_loop(&listeners, Duration::from_millis(200), |wake| {
+            if wake == Wake::Data {
+                let t0 = prop3d_frames::now_ns();
+                let res = match (mode, &stereo_sub, &lidar_sub) {
+                    (Mode::Hybrid, Some(s), Some(l)) => match join.poll(s, l) {
+                        Ok(Some((rs, rl))) => {
+                            let r = proc_
+                                .process_stereo(rs.header(), rs.payload())
+                                .and_then(|()| proc_.process_lidar(rl.header(), rl.payload()))
+                                .map(|()| (*rs.frame(), rs.header().calib, rs.received_ns));
+                            Some(r)
+                        }
+                        Ok(None) => None,
+                        Err(e) => {
+                            tracing::error!("receive: {e}");
+                            None
+                        }
+                    },
+                    (_, Some(s), None) => match s.receive_newest() {
+                        Ok(Some(r)) => Some(
+                            proc_
+                                .process_stereo(r.header(), r.payload())
+                                .map(|()| (*r.frame(), r.header().calib, r.received_ns)),
+                        ),
+                        Ok(None) => None,
+                        Err(e) => {
+                            tracing::error!("receive: {e}");
+                            None
+                        }
+                    },
+                    (_, None, Some(l)) => match l.receive_newest() {
+                        Ok(Some(r)) => Some(
+                            proc_
+                                .process_lidar(r.header(), r.payload())
+                                .map(|()| (*r.frame(), r.header().calib, r.received_ns)),
+                        ),
+                        Ok(None) => None,
+                        Err(e) => {
+                            tracing::error!("receive: {e}");
+                            None
+                        }
+                    },
+                    _ => None,
+                };
+                match res {
+                    Some(Ok((frame, calib, received))) => {
+                        if let Err(e) = publish(&mut publisher, &proc_, frame, calib, received) {
+                            tracing::error!(frame = frame.frame_id, "publish failed: {e:#}");
+                        }
+                        stats.record_busy(prop3d_frames::now_ns().saturating_sub(t0));
+                    }
+                    Some(Err(e)) => {
+                        rejected += 1;
+                        if rejected % WARN_EVERY == 1 {
+                            tracing::warn!(rejected, "dropped: {e}");
+                        }
+                    }
+                    None => {}
+                }
+            }
+            let counts = [
+                stereo_sub.as_ref().map(|s| s.counts()).unwrap_or_default(),
+                lidar_sub.as_ref().map(|s| s.counts()).unwrap_or_default(),
+            ];
+            stats.absorb(&counts);
+            let s = stats.stats_mut();
+            s.rejected = s.rejected.max(rejected);
+            s.frames_out = publisher.sent();
+            stats.maybe_publish(false);
+            !stop()
+        })?;
+        stats.maybe_publish(true);
+        tracing::info!(?exit, frames = publisher.sent(), rejected, "depth stopped");
+        Ok(())
+    }
+}
