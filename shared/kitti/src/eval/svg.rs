@@ -141,6 +141,16 @@ impl Plot {
             (y0 + y1) / 2.0,
             esc(&self.y_label)
         );
+        // Legend background, so that curves under it stay readable.
+        if !self.series.is_empty() {
+            let _ = writeln!(
+                s,
+                r##"<rect x="{}" y="{}" width="120" height="{}" fill="white" fill-opacity="0.85" stroke="#999"/>"##,
+                x1 - 125.0,
+                T + 4.0,
+                15.0 * self.series.len() as f64 + 6.0
+            );
+        }
         // Curves.
         for (i, ser) in self.series.iter().enumerate() {
             let color = COLORS[i % COLORS.len()];
