@@ -34,6 +34,9 @@ pub struct EvalArgs {
     pub allow_missing: bool,
 }
 
+/// The generic name of a command's arguments in this workspace (`cli::Args`).
+pub type Args = EvalArgs;
+
 /// What an evaluation produced.
 #[derive(Debug, Clone)]
 pub struct EvalOutput {
@@ -118,6 +121,7 @@ fn detection_plots(r: &crate::eval::detection::DetectionReport) -> Vec<(String, 
             x_range: (0.0, 1.0),
             y_range: (0.0, 1.0),
             log_x: false,
+            legend_bottom: false,
             series,
         };
         let series = Difficulty::ALL
@@ -190,6 +194,7 @@ fn proposal_plots(r: &[crate::eval::proposals::ClassRecall]) -> Vec<(String, Plo
             x_range: (1.0, max_n),
             y_range: (0.0, 1.0),
             log_x: true,
+            legend_bottom: true,
             series: r
                 .iter()
                 .map(|c| Series {
@@ -238,6 +243,7 @@ fn proposal_plots(r: &[crate::eval::proposals::ClassRecall]) -> Vec<(String, Plo
             x_range: (0.5, 1.0),
             y_range: (0.0, 1.0),
             log_x: false,
+            legend_bottom: false,
             series: r
                 .iter()
                 .map(|c| Series {
@@ -262,6 +268,7 @@ fn proposal_plots(r: &[crate::eval::proposals::ClassRecall]) -> Vec<(String, Plo
             x_range: (0.0, DISTANCE_BIN_M * n_bins as f64),
             y_range: (0.0, 1.0),
             log_x: false,
+            legend_bottom: false,
             series: r
                 .iter()
                 .map(|c| Series {

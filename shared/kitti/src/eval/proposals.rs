@@ -9,7 +9,7 @@
 
 use super::detection::{Class, Difficulty, gt_flag};
 use crate::label::Object;
-use prop3d_geometry::{box2d_iou, box3d_iou};
+use prop3d_geometry::box2d_iou;
 use rayon::prelude::*;
 
 /// Proposal counts at which recall is reported in the JSON.
@@ -112,7 +112,9 @@ pub fn average_recall(best: &[f64]) -> f64 {
         / best.len() as f64
 }
 
-fn frame_bests(f: &ProposalFrame, class: Class, diff: Difficulty, grid: &[usize]) -> Vec<GtBest> {
+/// Best overlaps of every ground-truth object of `class` counted at some difficulty, with the mask of the
+/// difficulties that count it (bit `d` for `Difficulty::ALL[d]`).
+fn frame_bests(f: &ProposalFrame, class: Class, grid: &[usize]) -> Vec<(u8, GtBest)> {
     let mut props: Vec<&Object> = f
         .proposals
         .iter()
@@ -121,24 +123,29 @@ fn frame_bests(f: &ProposalFrame, class: Class, diff: Difficulty, grid: &[usize]
     // Stable sort: ties keep file order.
     props.sort_by(|a, b| b.score.unwrap_or(0.0).total_cmp(&a.score.unwrap_or(0.0)));
     let max_n = grid.last().copied().unwrap_or(0).min(props.len());
+    let props = &props[..max_n];
+    let boxes: Vec<prop3d_geometry::Box3d> = props.iter().map(|p| p.box3d).collect();
+    let mut iou3 = vec![0.0; boxes.len()];
     let mut out = Vec::new();
-    for g in f.gt.iter().filter(|g| gt_flag(g, class, diff) == 0) {
+    for g in &f.gt {
+        let mut mask = 0u8;
+        for (d, diff) in Difficulty::ALL.iter().enumerate() {
+            if gt_flag(g, class, *diff) == 0 {
+                mask |= 1 << d;
+            }
+        }
+        if mask == 0 {
+            continue;
+        }
+        prop3d_geometry::box3d_iou_one_to_many(&g.box3d, &boxes, &mut iou3);
         let mut b2 = 0.0f64;
         let mut b3 = 0.0f64;
         let mut best2d = Vec::with_capacity(grid.len());
         let mut best3d = Vec::with_capacity(grid.len());
         let mut k = 0;
-        let gb = &g.box3d;
-        let g_radius = 0.5 * (gb.l * gb.l + gb.w * gb.w).sqrt();
-        for (rank, p) in props[..max_n].iter().enumerate() {
+        for (rank, (p, &i3)) in props.iter().zip(&iou3).enumerate() {
             b2 = b2.max(box2d_iou(&p.bbox, &g.bbox));
-            let pb = &p.box3d;
-            let dx = pb.location[0] - gb.location[0];
-            let dz = pb.location[2] - gb.location[2];
-            let reach = g_radius + 0.5 * (pb.l * pb.l + pb.w * pb.w).sqrt();
-            if dx * dx + dz * dz < reach * reach {
-                b3 = b3.max(box3d_iou(pb, gb));
-            }
+            b3 = b3.max(i3);
             while k < grid.len() && grid[k] == rank + 1 {
                 best2d.push(b2);
                 best3d.push(b3);
@@ -151,12 +158,16 @@ fn frame_bests(f: &ProposalFrame, class: Class, diff: Difficulty, grid: &[usize]
             best3d.push(b3);
             k += 1;
         }
+        let gb = &g.box3d;
         let distance = (gb.location[0].powi(2) + gb.location[2].powi(2)).sqrt();
-        out.push(GtBest {
-            best2d,
-            best3d,
-            distance,
-        });
+        out.push((
+            mask,
+            GtBest {
+                best2d,
+                best3d,
+                distance,
+            },
+        ));
     }
     out
 }
@@ -173,10 +184,14 @@ pub fn evaluate_proposals(frames: &[ProposalFrame]) -> Vec<ClassRecall> {
     Class::ALL
         .iter()
         .map(|&class| {
-            let bests: [Vec<GtBest>; 3] = Difficulty::ALL.map(|d| {
-                frames
-                    .par_iter()
-                    .flat_map_iter(|f| frame_bests(f, class, d, &grid))
+            let all: Vec<(u8, GtBest)> = frames
+                .par_iter()
+                .flat_map_iter(|f| frame_bests(f, class, &grid))
+                .collect();
+            let bests: [Vec<GtBest>; 3] = [0, 1, 2].map(|d| {
+                all.iter()
+                    .filter(|(m, _)| m & (1 << d) != 0)
+                    .map(|(_, b)| b.clone())
                     .collect()
             });
             let thr2d = class.min_overlap();

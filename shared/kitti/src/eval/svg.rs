@@ -27,6 +27,8 @@ pub struct Plot {
     pub y_range: (f64, f64),
     /// Logarithmic x axis (range must be positive).
     pub log_x: bool,
+    /// Legend in the bottom-right corner instead of the top-right one.
+    pub legend_bottom: bool,
     /// Curves.
     pub series: Vec<Series>,
 }
@@ -141,16 +143,6 @@ impl Plot {
             (y0 + y1) / 2.0,
             esc(&self.y_label)
         );
-        // Legend background, so that curves under it stay readable.
-        if !self.series.is_empty() {
-            let _ = writeln!(
-                s,
-                r##"<rect x="{}" y="{}" width="120" height="{}" fill="white" fill-opacity="0.85" stroke="#999"/>"##,
-                x1 - 125.0,
-                T + 4.0,
-                15.0 * self.series.len() as f64 + 6.0
-            );
-        }
         // Curves.
         for (i, ser) in self.series.iter().enumerate() {
             let color = COLORS[i % COLORS.len()];
@@ -175,7 +167,26 @@ impl Plot {
                 r#"<path d="{}" fill="none" stroke="{color}" stroke-width="2"/>"#,
                 d.trim_end()
             );
-            let ly = T + 14.0 + 15.0 * i as f64;
+        }
+        // Legend on top of the curves, on a light background.
+        let legend_h = 15.0 * self.series.len() as f64 + 6.0;
+        let legend_y = if self.legend_bottom {
+            y0 - 4.0 - legend_h
+        } else {
+            T + 4.0
+        };
+        if !self.series.is_empty() {
+            let _ = writeln!(
+                s,
+                r##"<rect x="{}" y="{}" width="120" height="{}" fill="white" fill-opacity="0.85" stroke="#999"/>"##,
+                x1 - 125.0,
+                legend_y,
+                legend_h
+            );
+        }
+        for (i, ser) in self.series.iter().enumerate() {
+            let color = COLORS[i % COLORS.len()];
+            let ly = legend_y + 10.0 + 15.0 * i as f64;
             let _ = writeln!(
                 s,
                 r#"<line x1="{}" y1="{ly}" x2="{}" y2="{ly}" stroke="{color}" stroke-width="2"/><text x="{}" y="{}">{}</text>"#,
@@ -213,6 +224,7 @@ mod tests {
             x_range: (1.0, 1000.0),
             y_range: (0.0, 1.0),
             log_x: true,
+            legend_bottom: false,
             series: vec![Series {
                 name: "moderate".into(),
                 points: vec![(1.0, 0.0), (10.0, 0.5), (f64::NAN, 0.1), (1000.0, 1.0)],
