@@ -203,6 +203,22 @@ impl Object {
     }
 }
 
+impl Object {
+    /// A detection or proposal row from a 3D box: `alpha` derived from `rotation_y` and the location,
+    /// truncation and occlusion -1 (unknown), as result files have them.
+    pub fn detection(kind: ObjectType, box3d: Box3d, bbox: Box2d, score: f64) -> Self {
+        Self {
+            kind,
+            truncated: -1.0,
+            occluded: -1,
+            alpha: box3d.alpha(),
+            bbox,
+            box3d,
+            score: Some(score),
+        }
+    }
+}
+
 /// Parses the text of a label/result file; blank lines are skipped.
 pub fn parse_labels(path: &Path, text: &str) -> Result<Vec<Object>> {
     text.lines()
@@ -216,6 +232,30 @@ pub fn parse_labels(path: &Path, text: &str) -> Result<Vec<Object>> {
 /// missing result file as "no detections" itself.
 pub fn read_labels(path: &Path) -> Result<Vec<Object>> {
     parse_labels(path, &read_text(path)?)
+}
+
+/// Reads a result file: like [`read_labels`], but every line must have the 16th column (the score),
+/// without which the devkit would not read the line.
+pub fn read_results(path: &Path) -> Result<Vec<Object>> {
+    let text = read_text(path)?;
+    let mut out = Vec::new();
+    for (i, l) in text.lines().enumerate() {
+        if l.trim().is_empty() {
+            continue;
+        }
+        let f: Vec<&str> = l.split_whitespace().collect();
+        if f.len() != 16 {
+            return Err(KittiError::FieldCount {
+                path: path.to_path_buf(),
+                line: i + 1,
+                what: "result (label + score)".into(),
+                expected: "16".into(),
+                found: f.len(),
+            });
+        }
+        out.push(Object::parse_fields(path, i + 1, &f)?);
+    }
+    Ok(out)
 }
 
 /// Writes objects as a KITTI label/result file (one line each, score written when present).
@@ -316,6 +356,34 @@ mod tests {
         let e = parse_labels(Path::new("l.txt"), &LINE.replace(" 0 -0.20", " 0.5 -0.20"))
             .expect_err("occ");
         assert!(e.to_string().contains("occluded"));
+    }
+
+    #[test]
+    fn results_need_a_score() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let p = dir.path().join("r.txt");
+        std::fs::write(&p, format!("{LINE} 0.5\n\n{LINE}\n")).expect("write");
+        let e = read_results(&p).expect_err("15 fields");
+        assert!(
+            matches!(
+                e,
+                KittiError::FieldCount {
+                    line: 3,
+                    found: 15,
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        let d = Object::detection(
+            ObjectType::Car,
+            Box3d::new([1.84, 1.47, 8.41], 1.5, 1.6, 3.9, 0.01),
+            Box2d::new(1.0, 2.0, 3.0, 4.0),
+            0.7,
+        );
+        write_labels(&p, std::slice::from_ref(&d)).expect("write");
+        let back = read_results(&p).expect("read");
+        assert!((back[0].alpha - d.alpha).abs() < 1e-4 && back[0].score == Some(0.7));
     }
 
     #[test]

@@ -23,7 +23,9 @@ pub use image::{
     Image, ROAD_DONT_CARE, ROAD_NO, ROAD_YES, check_pair, decode_png_into, decode_stereo_pair_into,
     png_info, read_disparity_png, read_png, read_road_mask, read_stereo_pair, write_disparity_png,
 };
-pub use label::{Object, ObjectType, parse_labels, read_labels, read_labels_all, write_labels};
+pub use label::{
+    Object, ObjectType, parse_labels, read_labels, read_labels_all, read_results, write_labels,
+};
 pub use lists::{parse_plane, read_id_list, read_plane};
 pub use velodyne::{read_velodyne, read_velodyne_into, velodyne_point_count, write_velodyne};
 

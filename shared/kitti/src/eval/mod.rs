@@ -6,7 +6,7 @@ pub mod proposals;
 pub mod svg;
 
 use crate::error::{KittiError, Result};
-use crate::label::{Object, read_labels, read_labels_all};
+use crate::label::{Object, read_labels, read_labels_all, read_results};
 use crate::lists::read_id_list;
 use detection::{Class, DetectionReport, Difficulty, Frame, Metric};
 use std::collections::BTreeMap;
@@ -93,7 +93,7 @@ pub fn load_frames(
         let det = if allow_missing && !rp.exists() {
             Vec::new()
         } else {
-            read_labels(&rp)?
+            read_results(&rp)?
         };
         frames.push(Frame { gt: g, det });
     }
