@@ -268,6 +268,43 @@ impl Calibration {
         }
         n
     }
+
+    /// Projects rectified-camera points `[x, y, z, _]` into image_2, writing `[u, v, w]` (`w` = camera-2
+    /// depth; `u, v` are meaningless where `w <= 0`). f32 batch with caller-allocated output; returns the
+    /// number of points written (the shorter length).
+    pub fn rect_points_to_image(&self, src: &[[f32; 4]], dst: &mut [[f32; 3]]) -> usize {
+        let m = &self.p2;
+        let mf = [
+            [
+                m[(0, 0)] as f32,
+                m[(0, 1)] as f32,
+                m[(0, 2)] as f32,
+                m[(0, 3)] as f32,
+            ],
+            [
+                m[(1, 0)] as f32,
+                m[(1, 1)] as f32,
+                m[(1, 2)] as f32,
+                m[(1, 3)] as f32,
+            ],
+            [
+                m[(2, 0)] as f32,
+                m[(2, 1)] as f32,
+                m[(2, 2)] as f32,
+                m[(2, 3)] as f32,
+            ],
+        ];
+        let n = src.len().min(dst.len());
+        for (s, d) in src[..n].iter().zip(dst[..n].iter_mut()) {
+            let mut h = [0.0f32; 3];
+            for (hr, row) in h.iter_mut().zip(&mf) {
+                *hr = row[0] * s[0] + row[1] * s[1] + row[2] * s[2] + row[3];
+            }
+            let inv = if h[2] != 0.0 { 1.0 / h[2] } else { 0.0 };
+            *d = [h[0] * inv, h[1] * inv, h[2]];
+        }
+        n
+    }
 }
 
 /// KITTI object training 000000 calibration.
@@ -409,6 +446,24 @@ mod tests {
         let d = Calibration::from_arrays(&a, &b, &r, &t).expect("valid");
         assert_eq!(c, d);
         assert!((a[3] - 45.75831).abs() < 1e-12);
+    }
+
+    #[test]
+    fn batch_projection_matches_scalar() {
+        let c = calib_000000();
+        let src = [
+            [3.0f32, 1.2, 20.0, 0.0],
+            [-5.0, 0.5, 7.5, 1.0],
+            [0.0, 0.0, -3.0, 0.0],
+        ];
+        let mut dst = [[0.0f32; 3]; 3];
+        assert_eq!(c.rect_points_to_image(&src, &mut dst), 3);
+        for (s, d) in src.iter().zip(&dst) {
+            let (u, v, w) = c.rect_to_image([s[0] as f64, s[1] as f64, s[2] as f64]);
+            assert!((u as f32 - d[0]).abs() < 1e-2 && (v as f32 - d[1]).abs() < 1e-2);
+            assert!((w as f32 - d[2]).abs() < 1e-4);
+        }
+        assert!(dst[2][2] < 0.0, "behind the camera");
     }
 
     #[test]
