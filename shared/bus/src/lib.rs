@@ -1,1 +1,821 @@
-//! prop3d-bus
+//! prop3d-bus: typed topics over iceoryx2 shared memory.
+//!
+//! - [`Topic`] constants name every service once (`prop3d/v1/<stage>/<output>`).
+//! - [`Bus`] owns the iceoryx2 node of a process. Service names get an optional prefix (from
+//!   [`Bus::with_prefix`] or the `PROP3D_BUS_PREFIX` environment variable), so tests and several pipelines
+//!   on one machine never collide.
+//! - [`Pub`] loans a slice of shared memory, lets the caller fill it in place, stamps the header, sends it
+//!   and wakes subscribers through a companion event service.
+//! - [`Sub`] receives, validates (a malformed message is dropped and counted, never trusted), drops
+//!   duplicate frame ids, counts samples lost to buffer overflow (gaps in the publisher's `seq`) and keeps
+//!   only the newest frame when it falls behind (older ones are counted as skipped).
+//! - [`Join2`] pairs two topics by frame id with a timeout and a cap on pending frames.
+//! - [`wait_loop`] blocks on a WaitSet (no busy polling) until data arrives, a tick passes, or SIGTERM /
+//!   SIGINT asks the process to stop.
+//!
+//! All QoS settings are constants here: every process opens a service with the same settings, which
+//! iceoryx2 requires.
+//!
+//! Depends on: prop3d-frames, iceoryx2, thiserror, tracing, libc.
+
+use core::cell::Cell;
+use core::fmt::Debug;
+use core::marker::PhantomData;
+use core::mem::MaybeUninit;
+use core::time::Duration;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+use iceoryx2::waitset::WaitSetRunResult;
+use prop3d_frames::{
+    DepthFrame, DetectionSet, FrameHeader, GroundPlaneMsg, LidarScan, Message, ProposalSet,
+    StageId, StageStats, StatsMsg, StereoFrame, now_ns,
+};
+
+mod join;
+pub use join::Join2;
+
+/// The iceoryx2 service flavour prop3d uses: inter-process.
+pub type Svc = ipc::Service;
+
+/// A named, typed topic.
+#[derive(Debug)]
+pub struct Topic<M: Message> {
+    pub name: &'static str,
+    _m: PhantomData<fn() -> M>,
+}
+
+impl<M: Message> Clone for Topic<M> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<M: Message> Copy for Topic<M> {}
+
+impl<M: Message> Topic<M> {
+    pub const fn new(name: &'static str) -> Self {
+        Self {
+            name,
+            _m: PhantomData,
+        }
+    }
+}
+
+/// Rectified stereo pairs from the source.
+pub const STEREO: Topic<StereoFrame> = Topic::new("prop3d/v1/source/stereo");
+/// LIDAR sweeps from the source.
+pub const LIDAR: Topic<LidarScan> = Topic::new("prop3d/v1/source/lidar");
+/// Disparity and point clouds from the depth stage.
+pub const DEPTH: Topic<DepthFrame> = Topic::new("prop3d/v1/depth/frame");
+/// The road plane from the ground stage.
+pub const GROUND: Topic<GroundPlaneMsg> = Topic::new("prop3d/v1/ground/plane");
+/// 3D box proposals from the proposal stage.
+pub const PROPOSALS: Topic<ProposalSet> = Topic::new("prop3d/v1/proposals/boxes");
+/// Scored detections from the scoring stage.
+pub const DETECTIONS: Topic<DetectionSet> = Topic::new("prop3d/v1/scoring/detections");
+/// Per-stage counters, about once a second from every stage.
+pub const TELEMETRY: Topic<StatsMsg> = Topic::new("prop3d/v1/telemetry/stats");
+
+/// Environment variable holding the service-name prefix.
+pub const PREFIX_ENV: &str = "PROP3D_BUS_PREFIX";
+
+/// QoS shared by every process (iceoryx2 requires matching settings on open).
+pub mod qos {
+    /// Samples a subscriber queues; with safe overflow the oldest is overwritten (and counted as lost).
+    pub const SUBSCRIBER_BUFFER: usize = 2;
+    /// Samples a subscriber may hold at once (pending joins plus the one being processed).
+    pub const SUBSCRIBER_BORROWED: usize = 4;
+    /// Publishers per topic: two let a runtime swap run old and new stage side by side; telemetry has one
+    /// per stage.
+    pub const MAX_PUBLISHERS: usize = 4;
+    pub const MAX_TELEMETRY_PUBLISHERS: usize = 16;
+    /// Subscribers per topic.
+    pub const MAX_SUBSCRIBERS: usize = 8;
+    /// Nodes per service.
+    pub const MAX_NODES: usize = 24;
+    /// Loans a publisher holds at once.
+    pub const PUBLISHER_LOANS: usize = 2;
+}
+
+/// Errors of the bus. Each names the topic.
+#[derive(Debug, thiserror::Error)]
+pub enum BusError {
+    #[error("creating the iceoryx2 node `{node}`: {reason}")]
+    Node { node: String, reason: String },
+    #[error("topic `{topic}`: invalid service name: {reason}")]
+    Name { topic: String, reason: String },
+    #[error(
+        "topic `{topic}`: cannot open or create the service ({reason}); a process built with another wire \
+         version shows up here as incompatible types"
+    )]
+    Service { topic: String, reason: String },
+    #[error("topic `{topic}`: cannot create the {port}: {reason}")]
+    Port {
+        topic: String,
+        port: &'static str,
+        reason: String,
+    },
+    #[error("topic `{topic}`: cannot loan {len} elements: {reason}")]
+    Loan {
+        topic: String,
+        len: usize,
+        reason: String,
+    },
+    #[error("topic `{topic}`: send failed: {reason}")]
+    Send { topic: String, reason: String },
+    #[error("topic `{topic}`: receive failed: {reason}")]
+    Receive { topic: String, reason: String },
+    #[error("topic `{topic}`: the message we built is malformed: {source}")]
+    Malformed {
+        topic: String,
+        source: prop3d_frames::WireError,
+    },
+    #[error("wait set: {reason}")]
+    Wait { reason: String },
+}
+
+/// One process's connection to the bus.
+#[derive(Debug)]
+pub struct Bus {
+    node: Node<Svc>,
+    prefix: String,
+}
+
+impl Bus {
+    /// Creates the node, with the prefix from `PROP3D_BUS_PREFIX` (empty when unset).
+    pub fn new(node_name: &str) -> Result<Self, BusError> {
+        let prefix = std::env::var(PREFIX_ENV).unwrap_or_default();
+        Self::with_prefix(node_name, &prefix)
+    }
+
+    /// Creates the node with an explicit service-name prefix.
+    pub fn with_prefix(node_name: &str, prefix: &str) -> Result<Self, BusError> {
+        let err = |reason: String| BusError::Node {
+            node: node_name.to_string(),
+            reason,
+        };
+        let name = NodeName::new(node_name).map_err(|e| err(format!("{e:?}")))?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            // prop3d handles SIGTERM/SIGINT itself (see `install_signal_handlers`): iceoryx2's handler
+            // consumes the signal on the first query, which loses it when two places ask.
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Svc>()
+            .map_err(|e| err(format!("{e:?}")))?;
+        install_signal_handlers();
+        Ok(Self {
+            node,
+            prefix: prefix.to_string(),
+        })
+    }
+
+    /// The full service name of a topic.
+    pub fn service_name<M: Message>(&self, topic: Topic<M>) -> String {
+        format!("{}{}", self.prefix, topic.name)
+    }
+
+    /// The prefix this bus applies.
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    /// The iceoryx2 node, for tools that need it directly.
+    pub fn node(&self) -> &Node<Svc> {
+        &self.node
+    }
+
+    fn open<M: Message>(
+        &self,
+        topic: Topic<M>,
+    ) -> Result<
+        (
+            PubSubFactory<Svc, [M::Elem], M::Header>,
+            iceoryx2::service::port_factory::event::PortFactory<Svc>,
+            String,
+        ),
+        BusError,
+    > {
+        let full = self.service_name(topic);
+        let name = ServiceName::new(&full).map_err(|e| BusError::Name {
+            topic: full.clone(),
+            reason: format!("{e:?}"),
+        })?;
+        let max_publishers = if topic.name == TELEMETRY.name {
+            qos::MAX_TELEMETRY_PUBLISHERS
+        } else {
+            qos::MAX_PUBLISHERS
+        };
+        let service = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<[M::Elem]>()
+            .user_header::<M::Header>()
+            .enable_safe_overflow(true)
+            .history_size(0)
+            .subscriber_max_buffer_size(qos::SUBSCRIBER_BUFFER)
+            .subscriber_max_borrowed_samples(qos::SUBSCRIBER_BORROWED)
+            .max_publishers(max_publishers)
+            .max_subscribers(qos::MAX_SUBSCRIBERS)
+            .max_nodes(qos::MAX_NODES)
+            .open_or_create()
+            .map_err(|e| BusError::Service {
+                topic: full.clone(),
+                reason: format!("{e:?}"),
+            })?;
+        let event_name =
+            ServiceName::new(&format!("{full}/event")).map_err(|e| BusError::Name {
+                topic: full.clone(),
+                reason: format!("{e:?}"),
+            })?;
+        let event = self
+            .node
+            .service_builder(&event_name)
+            .event()
+            .max_notifiers(qos::MAX_TELEMETRY_PUBLISHERS)
+            .max_listeners(qos::MAX_SUBSCRIBERS)
+            .max_nodes(qos::MAX_NODES)
+            .open_or_create()
+            .map_err(|e| BusError::Service {
+                topic: format!("{full}/event"),
+                reason: format!("{e:?}"),
+            })?;
+        Ok((service, event, full))
+    }
+
+    /// A publisher on `topic` for stage `stage`, pre-sized for `initial_max_len` elements (the shared
+    /// memory grows by powers of two if a larger message comes).
+    pub fn publisher<M: Message>(
+        &self,
+        topic: Topic<M>,
+        stage: StageId,
+        initial_max_len: usize,
+    ) -> Result<Pub<M>, BusError> {
+        let (service, event, full) = self.open(topic)?;
+        let port_err = |port: &'static str, reason: String| BusError::Port {
+            topic: full.clone(),
+            port,
+            reason,
+        };
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(initial_max_len.max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(qos::PUBLISHER_LOANS)
+            .create()
+            .map_err(|e| port_err("publisher", format!("{e:?}")))?;
+        let notifier = event
+            .notifier_builder()
+            .create()
+            .map_err(|e| port_err("notifier", format!("{e:?}")))?;
+        Ok(Pub {
+            publisher,
+            notifier,
+            topic: full,
+            stage,
+            seq: 0,
+        })
+    }
+
+    /// A subscriber on `topic`.
+    pub fn subscriber<M: Message>(&self, topic: Topic<M>) -> Result<Sub<M>, BusError> {
+        let (service, event, full) = self.open(topic)?;
+        let port_err = |port: &'static str, reason: String| BusError::Port {
+            topic: full.clone(),
+            port,
+            reason,
+        };
+        let subscriber = service
+            .subscriber_builder()
+            .create()
+            .map_err(|e| port_err("subscriber", format!("{e:?}")))?;
+        let listener = event
+            .listener_builder()
+            .create()
+            .map_err(|e| port_err("listener", format!("{e:?}")))?;
+        Ok(Sub {
+            subscriber,
+            listener,
+            topic: full,
+            counts: Counts::default(),
+            last_seq: Cell::new([(0, u64::MAX); SEQ_SLOTS]),
+            last_frame: Cell::new(None),
+        })
+    }
+
+    /// Removes the shared-memory resources of processes that died without cleaning up (kill -9).
+    /// Returns how many dead nodes were cleaned up.
+    pub fn cleanup_dead_nodes(&self) -> usize {
+        let state = self.node.try_cleanup_dead_nodes();
+        state.cleanups as usize
+    }
+}
+
+/// Why [`Pub::publish`] did not send.
+#[derive(Debug, thiserror::Error)]
+pub enum PublishError<E> {
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    /// The fill callback failed; nothing was sent.
+    #[error("filling the message failed: {0}")]
+    Fill(E),
+}
+
+/// A typed publisher.
+#[derive(Debug)]
+pub struct Pub<M: Message> {
+    publisher: Publisher<Svc, [M::Elem], M::Header>,
+    notifier: Notifier<Svc>,
+    topic: String,
+    stage: StageId,
+    seq: u64,
+}
+
+impl<M: Message> Pub<M> {
+    /// Loans `len` elements of shared memory, sets the header to `header`, lets `fill` write the payload
+    /// in place (it must initialise every element and may adjust the header), stamps the header with this
+    /// stage's `received_ns` and the publish time, validates and sends. Returns the number of subscribers
+    /// reached.
+    ///
+    /// No copy of the payload is made: `fill` writes into the memory subscribers read.
+    pub fn publish<E>(
+        &mut self,
+        len: usize,
+        header: M::Header,
+        received_ns: u64,
+        fill: impl FnOnce(&mut M::Header, &mut [MaybeUninit<M::Elem>]) -> Result<(), E>,
+    ) -> Result<usize, PublishError<E>> {
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(len)
+            .map_err(|e| BusError::Loan {
+                topic: self.topic.clone(),
+                len,
+                reason: format!("{e:?}"),
+            })?;
+        let mut header = header;
+        fill(&mut header, sample.payload_mut()).map_err(PublishError::Fill)?;
+        *sample.user_header_mut() = header;
+        // SAFETY: the `fill` contract is to initialise every element of the loaned slice; all element
+        // types are plain `Copy` data for which any bit pattern the caller wrote is a valid value.
+        let mut sample = unsafe { sample.assume_init() };
+        let frame = M::frame_mut(sample.user_header_mut());
+        frame.seq = self.seq;
+        frame.push_stamp(self.stage, received_ns, now_ns());
+        M::validate(sample.user_header(), sample.payload()).map_err(|source| {
+            BusError::Malformed {
+                topic: self.topic.clone(),
+                source,
+            }
+        })?;
+        let reached = sample.send().map_err(|e| BusError::Send {
+            topic: self.topic.clone(),
+            reason: format!("{e:?}"),
+        })?;
+        self.seq += 1;
+        // A failed wake-up only delays the subscriber to its next tick; the sample is already delivered.
+        if let Err(e) = self.notifier.notify() {
+            tracing::debug!(topic = %self.topic, "notify failed: {e:?}");
+        }
+        Ok(reached)
+    }
+
+    /// Publishes a copy of `payload` (for small messages: planes, telemetry).
+    pub fn publish_copy(
+        &mut self,
+        header: M::Header,
+        received_ns: u64,
+        payload: &[M::Elem],
+    ) -> Result<usize, BusError> {
+        self.publish(payload.len(), header, received_ns, |_, dst| {
+            for (d, s) in dst.iter_mut().zip(payload) {
+                d.write(*s);
+            }
+            Ok::<(), core::convert::Infallible>(())
+        })
+        .map_err(|e| match e {
+            PublishError::Bus(b) => b,
+            PublishError::Fill(never) => match never {},
+        })
+    }
+
+    /// Sends `header` and `payload` exactly as given, without stamping or validating: a deliberately
+    /// buggy publisher, for tests of subscriber-side validation. Never use it in a stage.
+    #[doc(hidden)]
+    pub fn publish_unvalidated(
+        &mut self,
+        header: M::Header,
+        payload: &[M::Elem],
+    ) -> Result<(), BusError> {
+        let sample = self
+            .publisher
+            .loan_slice_uninit(payload.len())
+            .map_err(|e| BusError::Loan {
+                topic: self.topic.clone(),
+                len: payload.len(),
+                reason: format!("{e:?}"),
+            })?;
+        let mut sample = sample.write_from_slice(payload);
+        *sample.user_header_mut() = header;
+        sample.send().map_err(|e| BusError::Send {
+            topic: self.topic.clone(),
+            reason: format!("{e:?}"),
+        })?;
+        let _ = self.notifier.notify();
+        Ok(())
+    }
+
+    /// Messages sent so far.
+    pub fn sent(&self) -> u64 {
+        self.seq
+    }
+
+    /// The full service name.
+    pub fn topic(&self) -> &str {
+        &self.topic
+    }
+}
+
+/// Counters of one subscriber.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SubCounts {
+    /// Valid, new messages handed to the caller.
+    pub accepted: u64,
+    /// Received but superseded by a newer frame before processing.
+    pub skipped: u64,
+    /// Never received: overwritten in the buffer (seq gaps).
+    pub lost: u64,
+    /// Malformed messages dropped.
+    pub rejected: u64,
+    /// Frame ids already seen, dropped.
+    pub duplicates: u64,
+}
+
+#[derive(Debug, Default)]
+struct Counts {
+    accepted: Cell<u64>,
+    skipped: Cell<u64>,
+    lost: Cell<u64>,
+    rejected: Cell<u64>,
+    duplicates: Cell<u64>,
+}
+
+fn bump(c: &Cell<u64>, by: u64) {
+    c.set(c.get() + by);
+}
+
+const SEQ_SLOTS: usize = 4;
+
+/// A typed subscriber. Its methods take `&self` so a [`wait_loop`] can hold its listener meanwhile.
+#[derive(Debug)]
+pub struct Sub<M: Message> {
+    subscriber: Subscriber<Svc, [M::Elem], M::Header>,
+    listener: Listener<Svc>,
+    topic: String,
+    counts: Counts,
+    /// (publisher id hash, last seq) per recent publisher, to count gaps.
+    last_seq: Cell<[(u64, u64); SEQ_SLOTS]>,
+    /// Newest frame id handed out.
+    last_frame: Cell<Option<u64>>,
+}
+
+/// A received, validated message, read in place from shared memory.
+pub struct Received<M: Message> {
+    sample: Sample<Svc, [M::Elem], M::Header>,
+    /// When this process took it (CLOCK_MONOTONIC ns).
+    pub received_ns: u64,
+}
+
+impl<M: Message> Debug for Received<M> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Received")
+            .field("header", self.header())
+            .field("len", &self.payload().len())
+            .finish()
+    }
+}
+
+impl<M: Message> Received<M> {
+    pub fn header(&self) -> &M::Header {
+        self.sample.user_header()
+    }
+    pub fn frame(&self) -> &FrameHeader {
+        M::frame(self.sample.user_header())
+    }
+    pub fn payload(&self) -> &[M::Elem] {
+        self.sample.payload()
+    }
+}
+
+fn publisher_key(id: u128) -> u64 {
+    (id as u64) ^ ((id >> 64) as u64)
+}
+
+impl<M: Message> Sub<M> {
+    /// The listener the wait loop blocks on.
+    pub fn listener(&self) -> &Listener<Svc> {
+        &self.listener
+    }
+
+    /// The full service name.
+    pub fn topic(&self) -> &str {
+        &self.topic
+    }
+
+    /// Counters so far.
+    pub fn counts(&self) -> SubCounts {
+        SubCounts {
+            accepted: self.counts.accepted.get(),
+            skipped: self.counts.skipped.get(),
+            lost: self.counts.lost.get(),
+            rejected: self.counts.rejected.get(),
+            duplicates: self.counts.duplicates.get(),
+        }
+    }
+
+    /// Counts `n` accepted frames as skipped (used by joins that discard them).
+    pub fn count_skipped(&self, n: u64) {
+        bump(&self.counts.skipped, n);
+    }
+
+    fn track_seq(&self, publisher: u64, seq: u64) {
+        let mut slots = self.last_seq.get();
+        let slot = slots
+            .iter()
+            .position(|(p, s)| *p == publisher && *s != u64::MAX);
+        match slot {
+            Some(i) => {
+                let last = slots[i].1;
+                if seq > last + 1 {
+                    bump(&self.counts.lost, seq - last - 1);
+                }
+                slots[i].1 = seq;
+            }
+            None => {
+                // A publisher we have not seen (start, restart or swap): its first sample starts the
+                // count. Evict the oldest slot.
+                slots.rotate_right(1);
+                slots[0] = (publisher, seq);
+            }
+        }
+        self.last_seq.set(slots);
+    }
+
+    /// Receives the next valid, new message, or `None` when the queue is empty. Malformed messages are
+    /// dropped (logged, counted); duplicate or older frame ids are dropped (counted).
+    pub fn receive(&self) -> Result<Option<Received<M>>, BusError> {
+        loop {
+            let sample = self.subscriber.receive().map_err(|e| BusError::Receive {
+                topic: self.topic.clone(),
+                reason: format!("{e:?}"),
+            })?;
+            let Some(sample) = sample else {
+                return Ok(None);
+            };
+            let received_ns = now_ns();
+            if let Err(e) = M::validate(sample.user_header(), sample.payload()) {
+                bump(&self.counts.rejected, 1);
+                tracing::warn!(topic = %self.topic, "dropped a malformed message: {e}");
+                continue;
+            }
+            let frame = *M::frame(sample.user_header());
+            self.track_seq(
+                publisher_key(sample.header().publisher_id().value()),
+                frame.seq,
+            );
+            if let Some(last) = self.last_frame.get()
+                && frame.frame_id <= last
+            {
+                bump(&self.counts.duplicates, 1);
+                tracing::debug!(topic = %self.topic, frame = frame.frame_id, "dropped a duplicate");
+                continue;
+            }
+            self.last_frame.set(Some(frame.frame_id));
+            bump(&self.counts.accepted, 1);
+            return Ok(Some(Received {
+                sample,
+                received_ns,
+            }));
+        }
+    }
+
+    /// Drains the queue and returns only the newest message; the older ones count as skipped.
+    pub fn receive_newest(&self) -> Result<Option<Received<M>>, BusError> {
+        let mut newest = None;
+        while let Some(r) = self.receive()? {
+            if newest.replace(r).is_some() {
+                bump(&self.counts.skipped, 1);
+            }
+        }
+        Ok(newest)
+    }
+
+    /// Drains pending wake-up events of the listener (call after a wait).
+    pub fn drain_events(&self) {
+        let _ = self.listener.try_wait(|_| {});
+    }
+}
+
+/// Why [`wait_loop`] returned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LoopExit {
+    /// SIGTERM or SIGINT.
+    Signal,
+    /// The callback asked to stop.
+    Stopped,
+}
+
+/// What woke the loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wake {
+    /// At least one listener fired.
+    Data,
+    /// The tick passed with no data.
+    Tick,
+}
+
+/// Blocks on a WaitSet over `listeners` and calls `on_wake` after each wake-up (data or a `tick` timeout),
+/// until `on_wake` returns `false` or a termination signal arrives. Listener events are drained before
+/// `on_wake` runs, so the callback should receive everything available.
+pub fn wait_loop(
+    listeners: &[&Listener<Svc>],
+    tick: Duration,
+    mut on_wake: impl FnMut(Wake) -> bool,
+) -> Result<LoopExit, BusError> {
+    install_signal_handlers();
+    let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Svc>()
+        .map_err(|e| BusError::Wait {
+            reason: format!("{e:?}"),
+        })?;
+    let mut guards = Vec::with_capacity(listeners.len());
+    for l in listeners {
+        guards.push(
+            waitset
+                .attach_notification(*l)
+                .map_err(|e| BusError::Wait {
+                    reason: format!("{e:?}"),
+                })?,
+        );
+    }
+    loop {
+        if shutdown_requested() {
+            return Ok(LoopExit::Signal);
+        }
+        let mut fired = false;
+        let result = if listeners.is_empty() {
+            sleep_unless_shutdown(tick);
+            WaitSetRunResult::AllEventsHandled
+        } else {
+            waitset
+                .wait_and_process_once_with_timeout(
+                    |_id| {
+                        fired = true;
+                        CallbackProgression::Continue
+                    },
+                    tick,
+                )
+                .map_err(|e| BusError::Wait {
+                    reason: format!("{e:?}"),
+                })?
+        };
+        // An interrupted wait (EINTR) is only a signal if it was SIGTERM/SIGINT.
+        let _ = result;
+        if shutdown_requested() {
+            return Ok(LoopExit::Signal);
+        }
+        for l in listeners {
+            let _ = l.try_wait(|_| {});
+        }
+        if !on_wake(if fired { Wake::Data } else { Wake::Tick }) {
+            return Ok(LoopExit::Stopped);
+        }
+    }
+}
+
+static SHUTDOWN: core::sync::atomic::AtomicBool = core::sync::atomic::AtomicBool::new(false);
+static HANDLERS: std::sync::Once = std::sync::Once::new();
+
+extern "C" fn on_terminate(_signal: libc::c_int) {
+    // Only an atomic store: async-signal-safe.
+    SHUTDOWN.store(true, core::sync::atomic::Ordering::SeqCst);
+}
+
+/// Installs the SIGTERM/SIGINT handlers that set the shutdown flag (idempotent). Blocking waits are
+/// interrupted (no `SA_RESTART`), so a stage reacts within one tick at worst.
+pub fn install_signal_handlers() {
+    HANDLERS.call_once(|| {
+        for sig in [libc::SIGTERM, libc::SIGINT] {
+            // SAFETY: a zeroed sigaction with a valid handler and an empty mask is a valid argument;
+            // the handler only stores to an atomic.
+            unsafe {
+                let mut action: libc::sigaction = core::mem::zeroed();
+                action.sa_sigaction = on_terminate as *const () as usize;
+                libc::sigemptyset(&mut action.sa_mask);
+                action.sa_flags = 0;
+                libc::sigaction(sig, &action, core::ptr::null_mut());
+            }
+        }
+    });
+}
+
+/// Whether SIGTERM or SIGINT has been received (or [`request_shutdown`] called). Does not consume it.
+pub fn shutdown_requested() -> bool {
+    SHUTDOWN.load(core::sync::atomic::Ordering::SeqCst)
+}
+
+/// Asks every loop of this process to stop, as SIGTERM would.
+pub fn request_shutdown() {
+    SHUTDOWN.store(true, core::sync::atomic::Ordering::SeqCst);
+}
+
+/// Sleeps for `d`, waking early (within 20 ms) on shutdown. Returns `false` when shutdown was requested.
+pub fn sleep_unless_shutdown(d: Duration) -> bool {
+    let end = std::time::Instant::now() + d;
+    loop {
+        if shutdown_requested() {
+            return false;
+        }
+        let now = std::time::Instant::now();
+        if now >= end {
+            return true;
+        }
+        std::thread::sleep((end - now).min(Duration::from_millis(20)));
+    }
+}
+
+/// Publishes a stage's [`StageStats`] on the telemetry topic about once a second.
+#[derive(Debug)]
+pub struct StatsReporter {
+    publisher: Pub<StatsMsg>,
+    stats: StageStats,
+    last_ns: u64,
+    period_ns: u64,
+}
+
+impl StatsReporter {
+    pub fn new(bus: &Bus, stage: StageId, instance: &str) -> Result<Self, BusError> {
+        let publisher = bus.publisher(TELEMETRY, stage, 1)?;
+        let mut stats = StageStats {
+            stage: stage as u32,
+            pid: std::process::id(),
+            started_ns: now_ns(),
+            ..StageStats::default()
+        };
+        stats.set_instance_name(instance);
+        Ok(Self {
+            publisher,
+            stats,
+            last_ns: 0,
+            period_ns: 1_000_000_000,
+        })
+    }
+
+    /// The counters, to update in place.
+    pub fn stats_mut(&mut self) -> &mut StageStats {
+        &mut self.stats
+    }
+
+    pub fn stats(&self) -> &StageStats {
+        &self.stats
+    }
+
+    /// Records one processed frame's busy time.
+    pub fn record_busy(&mut self, ns: u64) {
+        self.stats.busy_ns_total += ns;
+        self.stats.busy_ns_max = self.stats.busy_ns_max.max(ns);
+    }
+
+    /// Copies a subscriber's counters in (the sum over the stage's inputs is the caller's job when
+    /// there are several).
+    pub fn absorb(&mut self, counts: &[SubCounts]) {
+        let s = &mut self.stats;
+        s.frames_in = counts.iter().map(|c| c.accepted).sum();
+        s.skipped = counts.iter().map(|c| c.skipped).sum();
+        s.lost = counts.iter().map(|c| c.lost).sum();
+        s.duplicates = counts.iter().map(|c| c.duplicates).sum();
+        let rejected: u64 = counts.iter().map(|c| c.rejected).sum();
+        s.rejected = s.rejected.max(rejected);
+    }
+
+    /// Publishes if a period has passed (or `force`).
+    pub fn maybe_publish(&mut self, force: bool) {
+        let now = now_ns();
+        if !force && now.saturating_sub(self.last_ns) < self.period_ns {
+            return;
+        }
+        self.last_ns = now;
+        self.stats.updated_ns = now;
+        let header = prop3d_frames::StatsHeader {
+            frame: FrameHeader::new(now, now),
+        };
+        if let Err(e) = self.publisher.publish_copy(header, now, &[self.stats]) {
+            tracing::debug!("telemetry publish failed: {e}");
+        }
+    }
+}

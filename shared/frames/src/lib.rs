@@ -118,8 +118,13 @@ pub struct StageStamp {
 #[type_name("prop3d.FrameHeader.v1")]
 #[repr(C)]
 pub struct FrameHeader {
-    /// Identity of the sensor frame (KITTI index, or capture counter). Downstream drops duplicates of it.
+    /// Identity of the sensor frame, strictly increasing per source, also across source restarts (the
+    /// source starts counting at its start time in microseconds of CLOCK_MONOTONIC). Every stage's output
+    /// for a frame carries the same id; downstream drops ids it has already seen.
     pub frame_id: u64,
+    /// The dataset sample this frame was read from (the KITTI index, e.g. 107 for `000107`), or
+    /// [`FrameHeader::LIVE`] for a live sensor. Used to name result files.
+    pub sample_id: u64,
     /// When the sensor captured the frame (CLOCK_MONOTONIC ns; the source's publish time on replay).
     pub sensor_ts_ns: u64,
     /// Sequence number of this message on its topic, per publisher, consecutive: a gap is a lost sample.
@@ -131,10 +136,14 @@ pub struct FrameHeader {
 }
 
 impl FrameHeader {
+    /// `sample_id` of a frame that does not come from a dataset.
+    pub const LIVE: u64 = u64::MAX;
+
     /// A fresh header as a source creates it.
     pub fn new(frame_id: u64, sensor_ts_ns: u64) -> Self {
         Self {
             frame_id,
+            sample_id: Self::LIVE,
             sensor_ts_ns,
             ..Self::default()
         }

@@ -676,3 +676,96 @@ impl Message for DetectionSet {
         Ok(())
     }
 }
+
+// ---------------------------------------------------------------------------------------------------------
+// Telemetry
+
+/// Counters one stage process publishes about itself, about once a second, on the telemetry topic.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("prop3d.StageStats.v1")]
+#[repr(C)]
+pub struct StageStats {
+    /// A [`crate::StageId`] value.
+    pub stage: u32,
+    pub pid: u32,
+    pub started_ns: u64,
+    pub updated_ns: u64,
+    /// Messages accepted from upstream (after validation and de-duplication).
+    pub frames_in: u64,
+    /// Messages published.
+    pub frames_out: u64,
+    /// Frames received but not processed because a newer one was waiting (newest wins).
+    pub skipped: u64,
+    /// Samples that never reached this stage (gaps in the publisher's sequence: overwritten in a full
+    /// buffer).
+    pub lost: u64,
+    /// Malformed messages or bad input files, dropped.
+    pub rejected: u64,
+    /// Duplicate frame ids dropped (expected during a runtime swap).
+    pub duplicates: u64,
+    /// Frames a stage failed to process (error logged, frame dropped).
+    pub errors: u64,
+    /// Sum and max of the stage's processing time (ns) over `frames_out`.
+    pub busy_ns_total: u64,
+    pub busy_ns_max: u64,
+    /// The stage instance name (UTF-8, NUL padded), e.g. "depth" or "depth-lidar".
+    pub instance: [u8; 32],
+}
+
+impl StageStats {
+    /// The instance name as a string (lossy on bad UTF-8).
+    pub fn instance_name(&self) -> &str {
+        let n = self.instance.iter().position(|b| *b == 0).unwrap_or(32);
+        core::str::from_utf8(&self.instance[..n]).unwrap_or("?")
+    }
+
+    /// Sets the instance name, truncated to 31 bytes.
+    pub fn set_instance_name(&mut self, name: &str) {
+        self.instance = [0; 32];
+        let mut n = name.len().min(31);
+        while !name.is_char_boundary(n) {
+            n -= 1;
+        }
+        self.instance[..n].copy_from_slice(&name.as_bytes()[..n]);
+    }
+}
+
+/// Header of a telemetry message. Payload: `[StageStats]` of length 1.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("prop3d.StatsHeader.v1")]
+#[repr(C)]
+pub struct StatsHeader {
+    pub frame: FrameHeader,
+}
+
+/// Marker for the telemetry topic.
+#[derive(Debug)]
+pub struct StatsMsg;
+
+impl Message for StatsMsg {
+    type Header = StatsHeader;
+    type Elem = StageStats;
+    const NAME: &'static str = "StageStats";
+
+    fn frame(h: &StatsHeader) -> &FrameHeader {
+        &h.frame
+    }
+    fn frame_mut(h: &mut StatsHeader) -> &mut FrameHeader {
+        &mut h.frame
+    }
+    fn expected_len(_h: &StatsHeader) -> Result<usize, WireError> {
+        Ok(1)
+    }
+    fn validate_elements(_h: &StatsHeader, payload: &[StageStats]) -> Result<(), WireError> {
+        for (index, s) in payload.iter().enumerate() {
+            if crate::StageId::from_u32(s.stage).is_none() {
+                return Err(WireError::BadElement {
+                    message: Self::NAME,
+                    index,
+                    reason: "unknown stage id",
+                });
+            }
+        }
+        Ok(())
+    }
+}

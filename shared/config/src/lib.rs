@@ -1,0 +1,265 @@
+//! prop3d-config: pipeline TOML files and the arguments every stage process takes.
+//!
+//! A pipeline file (`deploy/config/*.toml`) has one table per section: `[pipeline]` for the supervisor
+//! and one per stage (`[source]`, `[depth]`, ...). Each stage reads only its own table, deserialised with
+//! `#[serde(deny_unknown_fields)]`, so an unknown key is an error that names the file, the section and
+//! the key. A section that is absent takes the stage's defaults. An unknown section is an error too.
+//!
+//! Depends on: serde, toml, thiserror, clap.
+
+use std::path::{Path, PathBuf};
+
+use serde::de::DeserializeOwned;
+
+/// The sections a pipeline file may contain.
+pub const SECTIONS: &[&str] = &[
+    "pipeline",
+    "source",
+    "depth",
+    "ground",
+    "proposals",
+    "scoring",
+    "sink",
+];
+
+/// A config error; every variant names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {source}")]
+    Toml {
+        path: PathBuf,
+        source: Box<toml::de::Error>,
+    },
+    #[error("{path}: unknown section [{section}] (known: {known})")]
+    UnknownSection {
+        path: PathBuf,
+        section: String,
+        known: String,
+    },
+    #[error("{path}: section [{section}] is not a table")]
+    NotATable { path: PathBuf, section: String },
+    #[error("{path}: [{section}]: {message}")]
+    Section {
+        path: PathBuf,
+        section: String,
+        message: String,
+    },
+    #[error("{path}: [{section}] {key}: {message}")]
+    BadValue {
+        path: PathBuf,
+        section: String,
+        key: String,
+        message: String,
+    },
+}
+
+/// A parsed pipeline file.
+#[derive(Debug, Clone)]
+pub struct ConfigFile {
+    path: PathBuf,
+    table: toml::Table,
+}
+
+impl ConfigFile {
+    /// Reads and checks the section names.
+    pub fn read(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(path, &text)
+    }
+
+    /// Parses text that came from `path` (used in errors).
+    pub fn parse(path: &Path, text: &str) -> Result<Self, ConfigError> {
+        let table: toml::Table = toml::from_str(text).map_err(|e| ConfigError::Toml {
+            path: path.to_path_buf(),
+            source: Box::new(e),
+        })?;
+        for (k, v) in &table {
+            if !SECTIONS.contains(&k.as_str()) {
+                return Err(ConfigError::UnknownSection {
+                    path: path.to_path_buf(),
+                    section: k.clone(),
+                    known: SECTIONS.join(", "),
+                });
+            }
+            if !v.is_table() {
+                return Err(ConfigError::NotATable {
+                    path: path.to_path_buf(),
+                    section: k.clone(),
+                });
+            }
+        }
+        Ok(Self {
+            path: path.to_path_buf(),
+            table,
+        })
+    }
+
+    /// An empty file (all defaults).
+    pub fn empty() -> Self {
+        Self {
+            path: PathBuf::from("<defaults>"),
+            table: toml::Table::new(),
+        }
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Whether the file has `[section]`.
+    pub fn has(&self, section: &str) -> bool {
+        self.table.contains_key(section)
+    }
+
+    /// Deserialises `[section]`, or `T::default()` when it is absent. Unknown keys are errors naming the
+    /// key (the type must use `#[serde(deny_unknown_fields)]`).
+    pub fn section<T: DeserializeOwned + Default>(&self, section: &str) -> Result<T, ConfigError> {
+        match self.table.get(section) {
+            None => Ok(T::default()),
+            Some(v) => v
+                .clone()
+                .try_into()
+                .map_err(|e: toml::de::Error| ConfigError::Section {
+                    path: self.path.clone(),
+                    section: section.to_string(),
+                    message: e.message().to_string(),
+                }),
+        }
+    }
+
+    /// A value error for `[section] key`.
+    pub fn bad_value(&self, section: &str, key: &str, message: impl Into<String>) -> ConfigError {
+        ConfigError::BadValue {
+            path: self.path.clone(),
+            section: section.to_string(),
+            key: key.to_string(),
+            message: message.into(),
+        }
+    }
+}
+
+/// Arguments every stage process takes.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct StageArgs {
+    /// Pipeline config file; without it the stage uses its defaults.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Prefix for every iceoryx2 service name (isolates pipelines; overrides PROP3D_BUS_PREFIX).
+    #[arg(long)]
+    pub bus_prefix: Option<String>,
+    /// Instance name shown by `prop3d status` (defaults to the stage name).
+    #[arg(long)]
+    pub instance: Option<String>,
+}
+
+impl StageArgs {
+    /// Reads the config file, or an empty one.
+    pub fn config_file(&self) -> Result<ConfigFile, ConfigError> {
+        match &self.config {
+            Some(p) => ConfigFile::read(p),
+            None => Ok(ConfigFile::empty()),
+        }
+    }
+
+    /// The bus prefix: the flag, else the environment, else empty.
+    pub fn prefix(&self) -> String {
+        self.bus_prefix
+            .clone()
+            .or_else(|| std::env::var("PROP3D_BUS_PREFIX").ok())
+            .unwrap_or_default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, Default, serde::Deserialize, PartialEq)]
+    #[serde(deny_unknown_fields, default)]
+    struct S {
+        rate_hz: f64,
+        name: String,
+    }
+
+    #[test]
+    fn unknown_keys_and_sections_are_named() {
+        let p = Path::new("x.toml");
+        let f = ConfigFile::parse(p, "[source]\nrate_hz = 5.0\n").expect("parse");
+        assert_eq!(f.section::<S>("source").expect("s").rate_hz, 5.0);
+        assert_eq!(f.section::<S>("sink").expect("default"), S::default());
+
+        let f = ConfigFile::parse(p, "[source]\nrate_hx = 5.0\n").expect("parse");
+        let e = f
+            .section::<S>("source")
+            .expect_err("unknown key")
+            .to_string();
+        assert!(
+            e.contains("x.toml") && e.contains("[source]") && e.contains("rate_hx"),
+            "{e}"
+        );
+
+        let e = ConfigFile::parse(p, "[sauce]\n")
+            .expect_err("unknown section")
+            .to_string();
+        assert!(e.contains("sauce"), "{e}");
+        let e = ConfigFile::parse(p, "[source]\nrate_hz = \"fast\"\n")
+            .expect("parse")
+            .section::<S>("source")
+            .expect_err("bad type")
+            .to_string();
+        assert!(e.contains("[source]"), "{e}");
+    }
+}
+
+/// Input modes (the paper's "Stereo vs LIDAR").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum InputMode {
+    /// The stereo cloud drives everything.
+    #[default]
+    Stereo,
+    /// The Velodyne cloud drives everything.
+    Lidar,
+    /// Stereo for road classification, LIDAR for the plane fit and the potentials.
+    Hybrid,
+}
+
+/// `[pipeline]`: what the supervisor runs.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineSection {
+    /// A name for logs and status.
+    pub name: String,
+    pub mode: InputMode,
+    /// Stage processes, in pipeline order. `source` first, `sink` last.
+    pub stages: Vec<String>,
+    /// First restart delay after a crash; doubles on each crash in a row, up to the max.
+    pub restart_backoff_ms: u64,
+    pub restart_max_backoff_ms: u64,
+    /// How long a stage may take to become ready.
+    pub ready_timeout_s: f64,
+    /// After the source finishes a replay, how long to wait for the sink to drain.
+    pub drain_timeout_s: f64,
+}
+
+impl Default for PipelineSection {
+    fn default() -> Self {
+        Self {
+            name: "default".into(),
+            mode: InputMode::Stereo,
+            stages: vec!["source".into(), "sink".into()],
+            restart_backoff_ms: 200,
+            restart_max_backoff_ms: 10_000,
+            ready_timeout_s: 30.0,
+            drain_timeout_s: 10.0,
+        }
+    }
+}
