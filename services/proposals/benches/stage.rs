@@ -8,6 +8,7 @@ use std::path::PathBuf;
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use prop3d_frames::Proposal;
+use prop3d_proposals::model::CloudKind;
 use prop3d_proposals::offline::crop_to_image;
 use prop3d_proposals::{Camera, ProposalModel, ProposalStage, StageConfig, Variant};
 
@@ -42,7 +43,7 @@ fn bench(c: &mut Criterion) {
     };
     let dir = prop3d_proposals::model::default_model_dir();
     for variant in [Variant::ClassDependent, Variant::ClassIndependent] {
-        let Ok(model) = ProposalModel::load(&dir, variant) else {
+        let Ok(model) = ProposalModel::load(&dir, variant, CloudKind::Lidar) else {
             eprintln!("no model in {}: skipping", dir.display());
             return;
         };

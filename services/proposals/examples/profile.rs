@@ -23,10 +23,11 @@ fn main() -> anyhow::Result<()> {
     let model = ProposalModel::load(
         &prop3d_proposals::model::default_model_dir(),
         Variant::ClassDependent,
+        prop3d_proposals::model::CloudKind::Lidar,
     )?;
     let mut stage = ProposalStage::new(StageConfig::default(), &model, 1242, 376)?;
     let mut out = vec![Proposal::default(); stage.max_output()];
-    let mut best = [f64::INFINITY; 6];
+    let mut best = [f64::INFINITY; 7];
     for _ in 0..reps {
         let t = std::time::Instant::now();
         let (_, s) = stage.process(&points, plane, cam, &mut out)?;
@@ -38,12 +39,13 @@ fn main() -> anyhow::Result<()> {
             s.t_nms_s,
             s.t_hist_s,
             s.t_collect_s,
+            s.t_sort_s,
         ]) {
             *b = b.min(v);
         }
     }
     println!(
-        "{id}: {} points, threads {}: min over {reps}: total {:.1} ms, grids {:.1}, scoring {:.1}, rank+nms {:.1} (hist {:.1}, collect {:.1} summed over groups)",
+        "{id}: {} points, threads {}: min over {reps}: total {:.1} ms, grids {:.1}, scoring {:.1}, rank+nms {:.1} (hist {:.1}, collect {:.1}, sort {:.1} summed over groups)",
         points.len(),
         rayon::current_num_threads(),
         best[0] * 1e3,
@@ -51,7 +53,8 @@ fn main() -> anyhow::Result<()> {
         best[2] * 1e3,
         best[3] * 1e3,
         best[4] * 1e3,
-        best[5] * 1e3
+        best[5] * 1e3,
+        best[6] * 1e3
     );
     Ok(())
 }

@@ -15,6 +15,8 @@ enum Cmd {
     Proposals(cli::Args),
     TrainTemplates(train::TemplatesArgs),
     TrainPriors(train::PriorsArgs),
+    TrainWeights(train::WeightsArgs),
+    Eval(prop3d_kitti::cli::EvalArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -23,6 +25,8 @@ fn main() -> std::process::ExitCode {
         Cmd::Proposals(a) => cli::run(a),
         Cmd::TrainTemplates(a) => train::train_templates(a),
         Cmd::TrainPriors(a) => train::train_priors(a),
+        Cmd::TrainWeights(a) => train::train_weights(a),
+        Cmd::Eval(a) => prop3d_kitti::cli::run(a),
     };
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -9,7 +9,7 @@ use prop3d_frames::Proposal;
 use prop3d_ground::estimator::Mode;
 
 use crate::grid::Camera;
-use crate::model::{CLASS_NAMES, ProposalModel, Variant, default_model_dir};
+use crate::model::{CLASS_NAMES, CloudKind, ProposalModel, Variant, default_model_dir};
 use crate::offline::{FrameLoader, PlaneSource};
 use crate::stage::{ProposalStage, StageConfig};
 
@@ -61,6 +61,14 @@ impl From<VariantArg> for Variant {
             VariantArg::ClassDependent => Variant::ClassDependent,
             VariantArg::ClassIndependent => Variant::ClassIndependent,
         }
+    }
+}
+
+/// The cloud whose potentials a mode scores (hybrid: the LIDAR cloud).
+pub fn cloud_kind(mode: Mode) -> CloudKind {
+    match mode {
+        Mode::Stereo => CloudKind::Stereo,
+        Mode::Lidar | Mode::Hybrid => CloudKind::Lidar,
     }
 }
 
@@ -127,7 +135,7 @@ pub fn run(args: &Args) -> Result<()> {
     cfg.k = args.k;
     cfg.variant = args.variant.into();
     let model_dir = args.model.clone().unwrap_or_else(default_model_dir);
-    let model = ProposalModel::load(&model_dir, cfg.variant)
+    let model = ProposalModel::load(&model_dir, cfg.variant, cloud_kind(args.mode))
         .with_context(|| format!("loading the proposal model from {}", model_dir.display()))?;
     let (dir, ids) = frames_of(&args.frame, args.ids.as_deref())?;
     if ids.is_empty() {

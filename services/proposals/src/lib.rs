@@ -15,6 +15,7 @@
 use std::path::PathBuf;
 
 pub mod cli;
+pub mod daemon;
 pub mod grid;
 pub mod integral;
 pub mod model;

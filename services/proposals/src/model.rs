@@ -20,7 +20,27 @@ pub fn class_index(name: &str) -> Option<u32> {
 /// File names of the three artefacts (version 1).
 pub const TEMPLATES_FILE: &str = "proposals-templates-v1.toml";
 pub const PRIORS_FILE: &str = "proposals-priors-v1.toml";
-pub const WEIGHTS_FILE: &str = "proposals-weights-v1.toml";
+/// Weights are learned per input mode (the potentials of a stereo and a LIDAR cloud differ):
+/// `proposals-weights-stereo-v1.toml`, `proposals-weights-lidar-v1.toml` (hybrid uses the LIDAR
+/// potentials, so the LIDAR weights).
+pub const WEIGHTS_FILE_STEREO: &str = "proposals-weights-stereo-v1.toml";
+pub const WEIGHTS_FILE_LIDAR: &str = "proposals-weights-lidar-v1.toml";
+
+/// Which cloud the potentials come from (selects the weights file).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CloudKind {
+    Stereo,
+    Lidar,
+}
+
+impl CloudKind {
+    pub fn weights_file(self) -> &'static str {
+        match self {
+            CloudKind::Stereo => WEIGHTS_FILE_STEREO,
+            CloudKind::Lidar => WEIGHTS_FILE_LIDAR,
+        }
+    }
+}
 
 /// One 3D box size template.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -260,11 +280,11 @@ impl WeightsFile {
 }
 
 /// Paths of the three files in a model directory.
-pub fn model_paths(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+pub fn model_paths(dir: &Path, cloud: CloudKind) -> (PathBuf, PathBuf, PathBuf) {
     (
         dir.join(TEMPLATES_FILE),
         dir.join(PRIORS_FILE),
-        dir.join(WEIGHTS_FILE),
+        dir.join(cloud.weights_file()),
     )
 }
 
@@ -298,9 +318,9 @@ impl ProposalModel {
         }
     }
 
-    /// Loads the model from `dir` (the three v1 files).
-    pub fn load(dir: &Path, variant: Variant) -> Result<Self, Error> {
-        let (t, p, w) = model_paths(dir);
+    /// Loads the model from `dir` (the three v1 files; the weights of `cloud`).
+    pub fn load(dir: &Path, variant: Variant, cloud: CloudKind) -> Result<Self, Error> {
+        let (t, p, w) = model_paths(dir, cloud);
         Ok(Self::from_files(
             &TemplatesFile::load(&t)?,
             &PriorsFile::load(&p)?,

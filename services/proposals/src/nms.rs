@@ -2,15 +2,12 @@
 //! achieves similar recall as NMS in 3D while being much faster"; delta = 0.75).
 //!
 //! Candidates arrive best first; a candidate is kept iff its 2D IoU with every kept box is below `delta`.
-//! Kept boxes are bucketed by centre in a uniform grid of [`CELL_PX`] cells. For `delta > 1/2`, two boxes
-//! with IoU >= delta have centres closer than `(1 - delta) * w` in x and `(1 - delta) * h` in y for the
-//! width/height of *either* box (the intersection is at least `delta` times either area, so its width is
-//! at least `delta * max(w1, w2)`, and it is at most `(w1 + w2)/2 - |dx|`), so a query only visits the
-//! cells within that radius of the candidate's centre. For `delta <= 1/2` the query visits every cell.
+//! For `delta > 1/2`, two boxes with IoU >= delta have centres closer than `(1 - delta) * w` in x and
+//! `(1 - delta) * h` in y for the width/height of *either* box (the intersection is at least `delta` times
+//! either area, so its width is at least `delta * max(w1, w2)`, and it is at most `(w1 + w2)/2 - |dx|`);
+//! [`Nms`] buckets kept boxes so that a query visits only boxes that can pass that test.
 //! [`nms_reference`] is the quadratic oracle.
 
-/// Bucket size of the kept-box grid (px).
-pub const CELL_PX: f32 = 32.0;
 const NONE: u32 = u32::MAX;
 
 /// 2D IoU of `[x1, y1, x2, y2]` boxes (continuous areas).
@@ -26,62 +23,57 @@ pub fn iou2d(a: &[f32; 4], b: &[f32; 4]) -> f32 {
     if u <= 0.0 { 0.0 } else { i / u }
 }
 
-/// Greedy NMS state for up to `capacity` kept boxes over a `width x height` image. Allocated once.
+/// Greedy NMS state for up to `capacity` kept boxes. Allocated once.
 ///
-/// Buckets are 4D: centre cell (x, y) and log-width / log-height bins of `ln(1/delta)`, since
-/// IoU >= delta also needs `delta <= w2/w1 <= 1/delta` (and the same for heights), so a query visits
-/// the neighbouring size bins only.
+/// For `delta > 1/2`, IoU >= delta needs `delta <= w2/w1 <= 1/delta` (same for heights) and centres
+/// closer than `(1 - delta) * w` in x, `(1 - delta) * h` in y, for the width/height of either box.
+/// Sizes are binned on a log scale with step `ln(1/delta)`, so matching sizes are at most one bin apart.
+/// A kept box is inserted into its own size bin and the 8 neighbouring ones; in each, at the centre cell
+/// of that bin's grid, whose cell is `(1 - delta)` times the bin's largest width/height. A candidate then
+/// only visits its own size bin, the 3 x 3 cells around its centre: a handful of short lists, looked up
+/// in an open-addressing hash table. For `delta <= 1/2` every kept box is checked.
 #[derive(Debug)]
 pub struct Nms {
     delta: f32,
     capacity: usize,
-    cw: usize,
-    ch: usize,
-    nsw: usize,
-    nsh: usize,
     log_step: f32,
-    head: Vec<u32>,
-    next: Vec<u32>,
-    cell_of: Vec<u32>,
+    /// Hash table: key -> first node (`NONE` = empty slot).
+    keys: Vec<u64>,
+    heads: Vec<u32>,
+    mask: usize,
+    touched: Vec<u32>,
+    /// Nodes: (kept box, next node).
+    nodes: Vec<(u32, u32)>,
     boxes: Vec<[f32; 4]>,
 }
 
+const EMPTY: u64 = u64::MAX;
+
 impl Nms {
-    pub fn new(delta: f32, capacity: usize, width: u32, height: u32) -> Self {
-        let cw = ((width as f32 / CELL_PX).ceil() as usize).max(1);
-        let ch = ((height as f32 / CELL_PX).ceil() as usize).max(1);
-        // Size bucketing needs delta > 1/2 (then matching sizes are at most one bin apart).
+    pub fn new(delta: f32, capacity: usize, _width: u32, _height: u32) -> Self {
         let log_step = if delta > 0.5 { (1.0 / delta).ln() } else { f32::INFINITY };
-        let bins = |side: u32| {
-            if log_step.is_finite() {
-                ((side.max(2) as f32).ln() / log_step) as usize + 2
-            } else {
-                1
-            }
-        };
-        let (nsw, nsh) = (bins(width), bins(height));
+        let slots = (capacity * 9 * 2).next_power_of_two().max(64);
         Self {
             delta,
             capacity,
-            cw,
-            ch,
-            nsw,
-            nsh,
             log_step,
-            head: vec![NONE; cw * ch * nsw * nsh],
-            next: Vec::with_capacity(capacity),
-            cell_of: Vec::with_capacity(capacity),
+            keys: vec![EMPTY; slots],
+            heads: vec![NONE; slots],
+            mask: slots - 1,
+            touched: Vec::with_capacity(capacity * 9),
+            nodes: Vec::with_capacity(capacity * 9),
             boxes: Vec::with_capacity(capacity),
         }
     }
 
     /// Forgets every kept box.
     pub fn clear(&mut self) {
-        for &c in &self.cell_of {
-            self.head[c as usize] = NONE;
+        for &t in &self.touched {
+            self.keys[t as usize] = EMPTY;
+            self.heads[t as usize] = NONE;
         }
-        self.next.clear();
-        self.cell_of.clear();
+        self.touched.clear();
+        self.nodes.clear();
         self.boxes.clear();
     }
 
@@ -95,24 +87,64 @@ impl Nms {
     }
 
     #[inline]
-    fn cell(&self, x: f32, y: f32) -> (usize, usize) {
-        let cx = ((x / CELL_PX).max(0.0) as usize).min(self.cw - 1);
-        let cy = ((y / CELL_PX).max(0.0) as usize).min(self.ch - 1);
-        (cx, cy)
+    fn size_bin(&self, side: f32) -> i32 {
+        (side.max(1e-3).ln() / self.log_step).floor() as i32
+    }
+
+    /// Cell size of size bin `b`: `(1 - delta)` times the bin's largest side.
+    #[inline]
+    fn cell_size(&self, b: i32) -> f32 {
+        (1.0 - self.delta) * ((b + 1) as f32 * self.log_step).exp()
     }
 
     #[inline]
-    fn size_bin(&self, side: f32, n: usize) -> usize {
-        if self.log_step.is_finite() {
-            ((side.max(1.0).ln() / self.log_step) as usize).min(n - 1)
-        } else {
-            0
+    fn key(bw: i32, bh: i32, cx: i32, cy: i32) -> u64 {
+        ((bw as u16 as u64) << 48)
+            | ((bh as u16 as u64) << 32)
+            | ((cx as u16 as u64) << 16)
+            | (cy as u16 as u64)
+    }
+
+    #[inline]
+    fn slot(&self, key: u64) -> usize {
+        let mut h = key.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        h ^= h >> 29;
+        (h as usize) & self.mask
+    }
+
+    /// Table slot of `key`, if present.
+    #[inline]
+    fn find_slot(&self, key: u64) -> Option<usize> {
+        let mut i = self.slot(key);
+        loop {
+            let k = self.keys[i];
+            if k == key {
+                return Some(i);
+            }
+            if k == EMPTY {
+                return None;
+            }
+            i = (i + 1) & self.mask;
         }
     }
 
-    #[inline]
-    fn index(&self, cx: usize, cy: usize, sw: usize, sh: usize) -> usize {
-        ((sh * self.nsw + sw) * self.ch + cy) * self.cw + cx
+    fn push(&mut self, key: u64, kept: u32) {
+        let mut i = self.slot(key);
+        loop {
+            let k = self.keys[i];
+            if k == EMPTY {
+                self.keys[i] = key;
+                self.touched.push(i as u32);
+                break;
+            }
+            if k == key {
+                break;
+            }
+            i = (i + 1) & self.mask;
+        }
+        let node = self.nodes.len() as u32;
+        self.nodes.push((kept, self.heads[i]));
+        self.heads[i] = node;
     }
 
     /// Offers the next-best box; returns whether it was kept.
@@ -120,40 +152,77 @@ impl Nms {
         if self.is_full() || !(b[2] > b[0] && b[3] > b[1]) {
             return false;
         }
+        if !self.log_step.is_finite() {
+            if self.boxes.iter().any(|k| iou_at_least(k, &b, self.delta)) {
+                return false;
+            }
+            self.boxes.push(b);
+            return true;
+        }
         let (w, h) = (b[2] - b[0], b[3] - b[1]);
         let (mx, my) = (0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3]));
-        let (c0, c1) = if self.delta > 0.5 {
-            let rx = (1.0 - self.delta) * w;
-            let ry = (1.0 - self.delta) * h;
-            (self.cell(mx - rx, my - ry), self.cell(mx + rx, my + ry))
-        } else {
-            ((0, 0), (self.cw - 1, self.ch - 1))
-        };
-        let (bw, bh) = (self.size_bin(w, self.nsw), self.size_bin(h, self.nsh));
-        for sh in bh.saturating_sub(1)..=(bh + 1).min(self.nsh - 1) {
-            for sw in bw.saturating_sub(1)..=(bw + 1).min(self.nsw - 1) {
-                for cy in c0.1..=c1.1 {
-                    for cx in c0.0..=c1.0 {
-                        let mut k = self.head[self.index(cx, cy, sw, sh)];
-                        while k != NONE {
-                            if iou2d(&self.boxes[k as usize], &b) >= self.delta {
-                                return false;
-                            }
-                            k = self.next[k as usize];
-                        }
+        let (bw, bh) = (self.size_bin(w), self.size_bin(h));
+        let (sx, sy) = (self.cell_size(bw), self.cell_size(bh));
+        let (cx, cy) = ((mx / sx).floor() as i32, (my / sy).floor() as i32);
+        // The centre cell first; a suppressing box moves to the front of its list, since the next
+        // candidates (its 3D neighbours) are most likely suppressed by it again.
+        const ORDER: [(i32, i32); 9] = [
+            (0, 0),
+            (-1, 0),
+            (1, 0),
+            (0, -1),
+            (0, 1),
+            (-1, -1),
+            (1, -1),
+            (-1, 1),
+            (1, 1),
+        ];
+        for (dx, dy) in ORDER {
+            let key = Self::key(bw, bh, cx + dx, cy + dy);
+            let slot = self.find_slot(key);
+            let Some(slot) = slot else { continue };
+            let mut prev = NONE;
+            let mut n = self.heads[slot];
+            while n != NONE {
+                let (k, next) = self.nodes[n as usize];
+                if iou_at_least(&self.boxes[k as usize], &b, self.delta) {
+                    if prev != NONE {
+                        self.nodes[prev as usize].1 = next;
+                        self.nodes[n as usize].1 = self.heads[slot];
+                        self.heads[slot] = n;
                     }
+                    return false;
                 }
+                prev = n;
+                n = next;
             }
         }
-        let (cx, cy) = self.cell(mx, my);
-        let cell = self.index(cx, cy, bw, bh);
         let id = self.boxes.len() as u32;
         self.boxes.push(b);
-        self.next.push(self.head[cell]);
-        self.cell_of.push(cell as u32);
-        self.head[cell] = id;
+        for nbh in bh - 1..=bh + 1 {
+            let sy = self.cell_size(nbh);
+            for nbw in bw - 1..=bw + 1 {
+                let sx = self.cell_size(nbw);
+                let key = Self::key(nbw, nbh, (mx / sx).floor() as i32, (my / sy).floor() as i32);
+                self.push(key, id);
+            }
+        }
         true
     }
+}
+
+/// `iou2d(a, b) >= delta` without the division (`I >= delta * U`).
+#[inline]
+fn iou_at_least(a: &[f32; 4], b: &[f32; 4], delta: f32) -> bool {
+    let iw = a[2].min(b[2]) - a[0].max(b[0]);
+    let ih = a[3].min(b[3]) - a[1].max(b[1]);
+    if iw <= 0.0 || ih <= 0.0 {
+        return false;
+    }
+    let i = iw * ih;
+    let u = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - i;
+    // Same decision as `iou2d(a, b) >= delta` except within rounding of the threshold.
+    i >= delta * u
 }
 
 /// Quadratic reference: indices of the kept boxes, best first.
@@ -166,7 +235,7 @@ pub fn nms_reference(boxes: &[[f32; 4]], delta: f32, k: usize) -> Vec<usize> {
         if !(b[2] > b[0] && b[3] > b[1]) {
             continue;
         }
-        if kept.iter().all(|&j| iou2d(&boxes[j], b) < delta) {
+        if !kept.iter().any(|&j| iou_at_least(&boxes[j], b, delta)) {
             kept.push(i);
         }
     }
@@ -205,7 +274,7 @@ mod tests {
             let kept: Vec<usize> = (0..boxes.len()).filter(|&i| nms.offer(boxes[i])).collect();
             for (a, &i) in kept.iter().enumerate() {
                 for &j in &kept[a + 1..] {
-                    assert!(iou2d(&boxes[i], &boxes[j]) < delta, "pair above delta");
+                    assert!(iou2d(&boxes[i], &boxes[j]) < delta + 1e-6, "pair above delta");
                 }
             }
             assert_eq!(kept, nms_reference(&boxes, delta, 2000), "seed {seed}");

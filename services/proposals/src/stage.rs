@@ -63,6 +63,7 @@ pub struct ProcessStats {
     /// Summed over groups (which run in parallel): histogram and band collection passes.
     pub t_hist_s: f64,
     pub t_collect_s: f64,
+    pub t_sort_s: f64,
 }
 
 /// A candidate slot: a group's template at an orientation on a plane.
@@ -414,6 +415,7 @@ impl ProposalStage {
             stats.offered += c.offered;
             stats.t_hist_s += c.t_hist_s;
             stats.t_collect_s += c.t_collect_s;
+            stats.t_sort_s += c.t_sort_s;
             if gi * chunk != written {
                 out.copy_within(gi * chunk..gi * chunk + c.written, written);
             }
@@ -435,6 +437,7 @@ struct RankCounts {
     written: usize,
     t_hist_s: f64,
     t_collect_s: f64,
+    t_sort_s: f64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -591,7 +594,9 @@ fn rank_and_suppress(g: &mut GroupState, c: &RankCtx<'_>, out: &mut [Proposal]) 
             let end = start + g.hist[b] as usize;
             let bin_c = &mut g.cand[start..end];
             start = end;
+            let ts = std::time::Instant::now();
             bin_c.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            counts.t_sort_s += ts.elapsed().as_secs_f64();
             for &(e, id) in bin_c.iter() {
                 let id = id as usize;
                 let r = id / nz;

@@ -9,11 +9,16 @@ use anyhow::{Context, Result, bail};
 use prop3d_ground::estimator::Mode;
 use prop3d_kitti::Object;
 
-use crate::grid::RoadPlane;
+use prop3d_geometry::{Box3d, box3d_iou};
+
+use crate::Error;
+use crate::grid::{Camera, RoadPlane};
 use crate::model::{
-    CLASS_NAMES, PRIORS_FILE, PriorsFile, TEMPLATES_FILE, TemplatesFile, default_model_dir,
-    write_toml,
+    CLASS_NAMES, PRIORS_FILE, PriorsFile, ProposalModel, TEMPLATES_FILE, TemplatesFile, Variant,
+    Weights, WeightsFile, default_model_dir, write_toml,
 };
+use crate::ssvm::{self, Pair, Problem, SsvmConfig};
+use crate::stage::{CandidateBox, ProposalStage, StageConfig};
 use crate::offline::{FrameLoader, PlaneSource};
 use crate::priors::{gaussian_mle, height_above, height_prior};
 use crate::templates::{ClusterConfig, cluster_templates};
@@ -307,11 +312,378 @@ pub fn train_priors(args: &PriorsArgs) -> Result<()> {
     Ok(())
 }
 
+/// One training frame of the SSVM.
+#[derive(Debug)]
+struct TrainFrame {
+    id: String,
+    points: Vec<[f32; 4]>,
+    plane: [f32; 4],
+    camera: Camera,
+    /// Per group: candidates overlapping a ground-truth box, `(id, max 3D IoU)`, sorted by id.
+    near: Vec<Vec<(u32, f32)>>,
+    /// Targets `(group, potentials of the best-overlapping candidate)`.
+    targets: Vec<(usize, [f32; 4])>,
+}
+
+/// The KITTI structured-prediction problem: loss-augmented inference over every candidate of a frame,
+/// `Delta(y) = 1 - max_j IoU_3D(y, y_j)` over the frame's ground-truth boxes of the group (a box on
+/// another object of the class is not a mistake), targets = the candidate of best 3D IoU with each
+/// ground-truth box (so that `y_i` is in the output space).
+#[derive(Debug)]
+pub struct KittiProblem {
+    stage: ProposalStage,
+    frames: Vec<TrainFrame>,
+    near_mask: Vec<bool>,
+    /// Ground-truth boxes skipped (outside the grid, or no candidate with IoU >= `min_target_iou`).
+    pub skipped: usize,
+    pub used: usize,
+}
+
+/// Smallest 3D IoU of a target candidate with its ground-truth box.
+pub const MIN_TARGET_IOU: f64 = 0.25;
+
+fn cand_box3d(c: &CandidateBox) -> Box3d {
+    Box3d::new(
+        c.location.map(f64::from),
+        c.size[0] as f64,
+        c.size[1] as f64,
+        c.size[2] as f64,
+        c.yaw as f64,
+    )
+}
+
+impl KittiProblem {
+    /// Loads the frames, scores them once and precomputes the overlaps and targets.
+    pub fn new(
+        mut stage: ProposalStage,
+        loader: &mut FrameLoader,
+        dir: &Path,
+        ids: &[String],
+        labels: &BTreeMap<String, Vec<Object>>,
+        variant: Variant,
+    ) -> Result<Self> {
+        let mut frames = Vec::new();
+        let (mut skipped, mut used) = (0, 0);
+        let spec = stage.grids().spec().clone();
+        let d = stage.grids().dims();
+        for id in ids {
+            let f = loader.load(dir, id)?;
+            let camera = Camera::new(&f.p2(), f.width, f.height)?;
+            stage
+                .score(&f.points, f.plane, camera)
+                .with_context(|| format!("frame {id}: scoring"))?;
+            let mut near: Vec<Vec<(u32, f32)>> = vec![Vec::new(); stage.groups()];
+            let mut targets = Vec::new();
+            for o in labels.get(id).into_iter().flatten() {
+                let Some(class) = o.kind.class_index() else {
+                    continue;
+                };
+                let g = match variant {
+                    Variant::ClassDependent => class as usize,
+                    Variant::ClassIndependent => 0,
+                };
+                let gt = o.box3d;
+                let bev = gt.bev_corners();
+                let (mut x0, mut x1, mut z0, mut z1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+                for c in bev {
+                    x0 = x0.min(c[0]);
+                    x1 = x1.max(c[0]);
+                    z0 = z0.min(c[1]);
+                    z1 = z1.max(c[1]);
+                }
+                let s = spec.voxel_m as f64;
+                let vx = |x: f64| ((x - spec.x_min as f64) / s).floor() as i64;
+                let vz = |z: f64| ((z - spec.z_min as f64) / s).floor() as i64;
+                let mut best: Option<(f64, usize)> = None;
+                for slot in stage.group_slots(g) {
+                    let Some(sh) = stage.slots()[slot].shape else {
+                        continue;
+                    };
+                    let ix_lo = (vx(x0) - sh.lx as i64 + 1).max(0);
+                    let ix_hi = vx(x1).min(d.nx as i64 - sh.lx as i64);
+                    let iz_lo = (vz(z0) - sh.lz as i64 + 1).max(0);
+                    let iz_hi = vz(z1).min(d.nz as i64 - sh.lz as i64);
+                    for ix in ix_lo..=ix_hi {
+                        for iz in iz_lo..=iz_hi {
+                            let cid = stage.candidate_id(slot, ix as usize, iz as usize);
+                            let Some(cb) = stage.candidate_box(cid) else {
+                                continue;
+                            };
+                            let iou = box3d_iou(&cand_box3d(&cb), &gt);
+                            if iou <= 0.0 {
+                                continue;
+                            }
+                            near[g].push((cid as u32, iou as f32));
+                            if stage.energy_of(cid) < f32::INFINITY
+                                && best.is_none_or(|b| iou > b.0)
+                            {
+                                best = Some((iou, cid));
+                            }
+                        }
+                    }
+                }
+                match best {
+                    Some((iou, cid)) if iou >= MIN_TARGET_IOU => {
+                        if let Some(phi) = stage.candidate_features(cid) {
+                            targets.push((g, phi));
+                            used += 1;
+                        } else {
+                            skipped += 1;
+                        }
+                    }
+                    _ => skipped += 1,
+                }
+            }
+            for n in &mut near {
+                // Keep the max IoU per candidate.
+                n.sort_by(|a, b| a.0.cmp(&b.0).then(b.1.total_cmp(&a.1)));
+                n.dedup_by_key(|e| e.0);
+            }
+            if !targets.is_empty() {
+                frames.push(TrainFrame {
+                    id: id.clone(),
+                    points: f.points,
+                    plane: f.plane,
+                    camera,
+                    near,
+                    targets,
+                });
+            }
+        }
+        let total = stage.candidate_id(0, stage.grids().dims().nx, 0);
+        Ok(Self {
+            stage,
+            frames,
+            near_mask: vec![false; total],
+            skipped,
+            used,
+        })
+    }
+
+    pub fn frame_ids(&self) -> Vec<String> {
+        self.frames.iter().map(|f| f.id.clone()).collect()
+    }
+}
+
+impl Problem for KittiProblem {
+    fn examples(&self) -> usize {
+        self.frames.len()
+    }
+
+    fn oracle(&mut self, i: usize, w: &[Weights], out: &mut Vec<Pair>) -> Result<(), Error> {
+        let f = &self.frames[i];
+        for (g, wg) in w.iter().enumerate() {
+            self.stage.set_weights(g, *wg);
+        }
+        self.stage.score(&f.points, f.plane, f.camera)?;
+        for g in 0..self.stage.groups() {
+            if !f.targets.iter().any(|t| t.0 == g) {
+                continue;
+            }
+            for &(id, _) in &f.near[g] {
+                if let Some(m) = self.near_mask.get_mut(id as usize) {
+                    *m = true;
+                }
+            }
+            // argmax_y [Delta(y) - E(y)]: far candidates have Delta = 1.
+            let mut best: Option<(f32, usize, f32)> = None;
+            let mask = &self.near_mask;
+            self.stage.for_each_candidate(g, |id, e| {
+                if !mask[id] {
+                    let v = 1.0 - e;
+                    if best.is_none_or(|b| v > b.0) {
+                        best = Some((v, id, 1.0));
+                    }
+                }
+            });
+            for &(id, iou) in &f.near[g] {
+                let e = self.stage.energy_of(id as usize);
+                if e < f32::INFINITY {
+                    let loss = 1.0 - iou;
+                    let v = loss - e;
+                    if best.is_none_or(|b| v > b.0) {
+                        best = Some((v, id as usize, loss));
+                    }
+                }
+            }
+            for &(id, _) in &f.near[g] {
+                if let Some(m) = self.near_mask.get_mut(id as usize) {
+                    *m = false;
+                }
+            }
+            let Some((_, hat, loss)) = best else {
+                continue;
+            };
+            let Some(phi_hat) = self.stage.candidate_features(hat) else {
+                continue;
+            };
+            for t in f.targets.iter().filter(|t| t.0 == g) {
+                out.push(Pair {
+                    group: g,
+                    phi_gt: t.1,
+                    phi_hat,
+                    loss_hat: loss,
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct WeightsArgs {
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// Cloud of the training frames (stereo: the 58 train-split stereo frames; lidar: every train-split
+    /// frame with velodyne). Hybrid shares the LIDAR weights.
+    #[arg(long, value_enum, default_value = "lidar")]
+    pub mode: Mode,
+    /// Class-dependent weights (one vector per class) or the class-independent variant.
+    #[arg(long, value_enum, default_value = "class-dependent")]
+    pub variant: crate::cli::VariantArg,
+    #[arg(long, default_value_t = 12)]
+    pub epochs: usize,
+    /// `C` of the SSVM objective.
+    #[arg(long, default_value_t = 10.0)]
+    pub c: f32,
+    #[arg(long, default_value_t = 0.5)]
+    pub eta0: f32,
+    /// At most this many frames (0 = all).
+    #[arg(long, default_value_t = 0)]
+    pub max_frames: usize,
+}
+
+/// `prop3d train weights`.
+pub fn train_weights(args: &WeightsArgs) -> Result<()> {
+    let p = args.data.resolve()?;
+    let labels = split_labels(&p)?;
+    let variant: Variant = args.variant.into();
+    let cloud = crate::cli::cloud_kind(args.mode);
+    let layout = prop3d_kitti::ObjectLayout::new(&p.frames);
+    let mut ids: Vec<String> = split_lidar_frames(&p)?;
+    if args.mode != Mode::Lidar {
+        ids.retain(|id| layout.image_3(id).is_file());
+    }
+    if args.max_frames > 0 {
+        ids.truncate(args.max_frames);
+    }
+    if ids.is_empty() {
+        bail!("no training frames for mode {:?} in {}", args.mode, p.frames.display());
+    }
+    let wpath = p.out.join(cloud.weights_file());
+    let mut wfile = if wpath.exists() {
+        WeightsFile::load(&wpath)?
+    } else {
+        WeightsFile::initial()
+    };
+    let model = ProposalModel::from_files(
+        &TemplatesFile::load(&p.out.join(TEMPLATES_FILE))?,
+        &PriorsFile::load(&p.out.join(PRIORS_FILE))?,
+        &WeightsFile::initial(),
+        variant,
+    );
+    let stage = ProposalStage::new(StageConfig::default(), &model, 1242, 376)?;
+    let mut loader = FrameLoader::new(args.mode, PlaneSource::Estimate, None);
+    let t0 = std::time::Instant::now();
+    let mut problem = KittiProblem::new(stage, &mut loader, &p.frames, &ids, &labels, variant)?;
+    println!(
+        "{} frames ({} with targets), {} targets, {} ground-truth boxes skipped, prepared in {:.1} s",
+        ids.len(),
+        problem.examples(),
+        problem.used,
+        problem.skipped,
+        t0.elapsed().as_secs_f64()
+    );
+    let w0: Vec<Weights> = model.groups.iter().map(|_| WeightsFile::initial().car).collect();
+    let cfg = SsvmConfig {
+        c: args.c,
+        epochs: args.epochs,
+        eta0: args.eta0,
+        seed: 1,
+    };
+    let (w, hist) = ssvm::train(&mut problem, &w0, &cfg)?;
+    for (e, h) in hist.iter().enumerate() {
+        println!(
+            "epoch {e}: objective {:.4}, mean hinge {:.4}, violated {:.1} %, {} pairs",
+            h.objective,
+            h.mean_hinge,
+            100.0 * h.violated,
+            h.pairs
+        );
+    }
+    match variant {
+        Variant::ClassDependent => {
+            for (c, wc) in w.iter().enumerate().take(3) {
+                *wfile.class_mut(c) = *wc;
+            }
+        }
+        Variant::ClassIndependent => wfile.joint = w[0],
+    }
+    std::fs::create_dir_all(&p.out)?;
+    write_toml(&wpath, &wfile)?;
+    let card_path = wpath.with_extension("md");
+    let mut card = if card_path.exists() {
+        std::fs::read_to_string(&card_path)?
+    } else {
+        format!(
+            "# {}\n\nEnergy weights `[w_pcd, w_fs, w_ht, w_ht_contr]` of the 3DOP proposal energy (paper \
+             Sec. 3.3.2), learned by a structured SVM (stochastic subgradient) with the 3D-IoU task loss \
+             `1 - max_j IoU3D(y, y_j)`; targets = the best-overlapping candidate of each ground-truth box \
+             (IoU >= {MIN_TARGET_IOU}).\n",
+            cloud.weights_file()
+        )
+    };
+    let _ = writeln!(
+        card,
+        "\n## {:?} weights, `prop3d train weights --mode {:?} --variant {:?} --epochs {} --c {}` (commit {})\n",
+        variant,
+        args.mode,
+        args.variant,
+        args.epochs,
+        args.c,
+        git_rev()
+    );
+    let _ = writeln!(
+        card,
+        "- Data: {} train-split frames of `{}` with {} clouds ({} with targets; {} targets, {} boxes \
+         skipped); labels `{}`; planes from the ground stage.",
+        ids.len(),
+        p.split.display(),
+        match cloud {
+            crate::model::CloudKind::Stereo => "stereo (SGM)",
+            crate::model::CloudKind::Lidar => "LIDAR",
+        },
+        problem.examples(),
+        problem.used,
+        problem.skipped,
+        p.labels.display()
+    );
+    if let (Some(a), Some(b)) = (hist.first(), hist.last()) {
+        let _ = writeln!(
+            card,
+            "- Objective {:.4} -> {:.4}, mean hinge {:.4} -> {:.4} over {} epochs.",
+            a.objective, b.objective, a.mean_hinge, b.mean_hinge, args.epochs
+        );
+    }
+    for (g, wg) in w.iter().enumerate() {
+        let _ = writeln!(
+            card,
+            "- {}: [{:.4}, {:.4}, {:.4}, {:.4}]",
+            model.groups[g].name, wg[0], wg[1], wg[2], wg[3]
+        );
+    }
+    std::fs::write(&card_path, &card)?;
+    println!("wrote {} and {}", wpath.display(), card_path.display());
+    Ok(())
+}
+
 /// Writes the initial (untrained) weights file if none exists, so the stage can run before learning.
 pub fn ensure_weights(dir: &Path) -> Result<()> {
-    let path = dir.join(crate::model::WEIGHTS_FILE);
-    if !path.exists() {
-        write_toml(&path, &crate::model::WeightsFile::initial())?;
+    for cloud in [crate::model::CloudKind::Stereo, crate::model::CloudKind::Lidar] {
+        let path = dir.join(cloud.weights_file());
+        if !path.exists() {
+            write_toml(&path, &WeightsFile::initial())?;
+        }
     }
     Ok(())
 }

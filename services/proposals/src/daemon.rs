@@ -1,0 +1,247 @@
+//! The `prop3d-proposals` daemon: subscribes to `DepthFrame` and `GroundPlane`, pairs them by frame id,
+//! runs [`ProposalStage::process`] and publishes a `ProposalSet` with every box in one loaned buffer.
+//!
+//! The cloud is the frame's stereo points in stereo mode and its LIDAR points in LIDAR and hybrid modes
+//! (DESIGN.md "Input modes"). The per-frame path allocates nothing: the stage's buffers come from `new`,
+//! and the boxes are written into the loaned shared memory (after NMS, once their count is known).
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use prop3d_bus::{Bus, DEPTH, GROUND, Join2, PROPOSALS, PublishError, StatsReporter, Wake, wait_loop};
+use prop3d_config::{InputMode, PipelineSection, StageArgs};
+use prop3d_frames::{
+    DepthFrame, DepthHeader, GroundPlaneMsg, Proposal, ProposalHeader, StageId, now_ns,
+};
+use serde::Deserialize;
+
+use crate::grid::{Camera, GridSpec};
+use crate::model::{CloudKind, ProposalModel, Variant, default_model_dir};
+use crate::stage::{ProposalStage, StageConfig};
+
+/// At most one warning per this many dropped frames.
+const WARN_EVERY: u64 = 100;
+/// Frames waiting for their partner message, and how long (ns).
+const JOIN_CAP: usize = 4;
+const JOIN_TIMEOUT_NS: u64 = 500_000_000;
+
+/// `[proposals]` of a pipeline TOML.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ProposalsSection {
+    pub grid: GridSpec,
+    pub k: usize,
+    pub nms_delta: f32,
+    pub variant: Variant,
+    pub select_factor: usize,
+    /// Model folder (default: deploy/models of the installation).
+    pub model_dir: Option<PathBuf>,
+    /// Image size the 2D boxes refer to when the depth frame carries no disparity map (LIDAR mode).
+    pub image_width: u32,
+    pub image_height: u32,
+}
+
+impl Default for ProposalsSection {
+    fn default() -> Self {
+        let s = StageConfig::default();
+        Self {
+            grid: s.grid,
+            k: s.k,
+            nms_delta: s.nms_delta,
+            variant: s.variant,
+            select_factor: s.select_factor,
+            model_dir: None,
+            image_width: 1242,
+            image_height: 375,
+        }
+    }
+}
+
+impl ProposalsSection {
+    pub fn stage_config(&self) -> StageConfig {
+        StageConfig {
+            grid: self.grid.clone(),
+            k: self.k,
+            nms_delta: self.nms_delta,
+            variant: self.variant,
+            select_factor: self.select_factor,
+        }
+    }
+}
+
+/// Why a frame was dropped.
+#[derive(Debug, thiserror::Error)]
+enum Drop {
+    #[error("depth frame: {0}")]
+    Depth(#[from] prop3d_frames::WireError),
+    #[error("ground plane message has no plane")]
+    NoPlane,
+    #[error("{0}")]
+    Stage(#[from] crate::Error),
+}
+
+/// The per-frame work: everything allocated in `new`.
+#[derive(Debug)]
+pub struct Processor {
+    stage: ProposalStage,
+    cloud: CloudKind,
+    out: Vec<Proposal>,
+    image: (u32, u32),
+}
+
+impl Processor {
+    pub fn new(section: &ProposalsSection, mode: InputMode) -> anyhow::Result<Self> {
+        let cloud = match mode {
+            InputMode::Stereo => CloudKind::Stereo,
+            InputMode::Lidar | InputMode::Hybrid => CloudKind::Lidar,
+        };
+        let dir = section.model_dir.clone().unwrap_or_else(default_model_dir);
+        let model = ProposalModel::load(&dir, section.variant, cloud)
+            .with_context(|| format!("loading the proposal model from {}", dir.display()))?;
+        let (w, h) = (section.image_width.max(1242), section.image_height.max(376));
+        let stage = ProposalStage::new(section.stage_config(), &model, w, h)
+            .context("creating the proposal stage")?;
+        let out = vec![Proposal::default(); stage.max_output()];
+        Ok(Self {
+            stage,
+            cloud,
+            out,
+            image: (section.image_width, section.image_height),
+        })
+    }
+
+    /// Most boxes one frame publishes.
+    pub fn max_output(&self) -> usize {
+        self.out.len()
+    }
+
+    /// Runs the stage on one validated frame pair; returns the number of proposals in `self.out`.
+    fn process(
+        &mut self,
+        depth: &DepthHeader,
+        payload: &[f32],
+        plane: &[prop3d_frames::GroundPlane],
+    ) -> Result<usize, Drop> {
+        let view = DepthFrame::view(depth, payload)?;
+        let pts = match self.cloud {
+            CloudKind::Stereo => view.stereo_points,
+            CloudKind::Lidar => view.lidar_points,
+        };
+        let (points, _) = pts.as_chunks::<4>();
+        let gp = plane.first().ok_or(Drop::NoPlane)?;
+        let coeffs = [gp.normal[0], gp.normal[1], gp.normal[2], gp.offset];
+        let (w, h) = if depth.width > 0 && depth.height > 0 {
+            (depth.width, depth.height)
+        } else {
+            self.image
+        };
+        let cam = Camera::new(&depth.calib.p2, w, h)?;
+        let (n, stats) = self.stage.process(points, coeffs, cam, &mut self.out)?;
+        tracing::debug!(
+            frame = depth.frame.frame_id,
+            n,
+            points = points.len(),
+            grids_ms = stats.t_grids_s * 1e3,
+            score_ms = stats.t_score_s * 1e3,
+            nms_ms = stats.t_nms_s * 1e3,
+            "proposals"
+        );
+        Ok(n)
+    }
+}
+
+/// Runs the stage until SIGTERM/SIGINT.
+pub fn run(args: &StageArgs) -> anyhow::Result<()> {
+    let file = args.config_file()?;
+    let section: ProposalsSection = file.section("proposals")?;
+    let pipeline: PipelineSection = file.section("pipeline")?;
+    let bus = Bus::with_prefix("prop3d-proposals", &args.prefix())?;
+    run_on(
+        &bus,
+        &section,
+        pipeline.mode,
+        args.instance.as_deref().unwrap_or("proposals"),
+        || false,
+    )
+}
+
+/// The loop on an existing bus; `stop()` is polled after every wake-up (tests use it).
+pub fn run_on(
+    bus: &Bus,
+    section: &ProposalsSection,
+    mode: InputMode,
+    instance: &str,
+    stop: impl Fn() -> bool,
+) -> anyhow::Result<()> {
+    let mut proc_ = Processor::new(section, mode)?;
+    let depth_sub = bus.subscriber(DEPTH)?;
+    let ground_sub = bus.subscriber(GROUND)?;
+    let mut publisher = bus.publisher(PROPOSALS, StageId::Proposals, proc_.max_output())?;
+    let mut stats = StatsReporter::new(bus, StageId::Proposals, instance)?;
+    let mut join = Join2::<DepthFrame, GroundPlaneMsg>::new(JOIN_CAP, JOIN_TIMEOUT_NS);
+    let mut rejected = 0u64;
+    tracing::info!(?mode, k = section.k, variant = ?section.variant, "proposals ready");
+    let listeners = [depth_sub.listener(), ground_sub.listener()];
+    let exit = wait_loop(&listeners, Duration::from_millis(200), |wake| {
+        if wake == Wake::Data {
+            loop {
+                let pair = match join.poll(&depth_sub, &ground_sub) {
+                    Ok(Some(p)) => p,
+                    Ok(None) => break,
+                    Err(e) => {
+                        tracing::error!("receive: {e}");
+                        break;
+                    }
+                };
+                let (rd, rg) = pair;
+                let t0 = now_ns();
+                match proc_.process(rd.header(), rd.payload(), rg.payload()) {
+                    Ok(n) => {
+                        let dh = rd.header();
+                        let (w, h) = if dh.width > 0 { (dh.width, dh.height) } else { proc_.image };
+                        let header = ProposalHeader {
+                            frame: *rd.frame(),
+                            count: n as u32,
+                            _reserved: 0,
+                            image_width: w,
+                            image_height: h,
+                            calib: dh.calib,
+                        };
+                        let src = &proc_.out[..n];
+                        let res = publisher.publish(n, header, rd.received_ns, |_, dst| {
+                            for (d, s) in dst.iter_mut().zip(src) {
+                                d.write(*s);
+                            }
+                            Ok::<(), std::convert::Infallible>(())
+                        });
+                        if let Err(e) = res {
+                            match e {
+                                PublishError::Bus(b) => {
+                                    tracing::error!(frame = header.frame.frame_id, "publish failed: {b}")
+                                }
+                                PublishError::Fill(never) => match never {},
+                            }
+                        }
+                        stats.record_busy(now_ns().saturating_sub(t0));
+                    }
+                    Err(e) => {
+                        rejected += 1;
+                        if rejected % WARN_EVERY == 1 {
+                            tracing::warn!(rejected, frame = rd.frame().frame_id, "dropped: {e}");
+                        }
+                    }
+                }
+            }
+        }
+        stats.absorb(&[depth_sub.counts(), ground_sub.counts()]);
+        let s = stats.stats_mut();
+        s.rejected = s.rejected.max(rejected);
+        s.frames_out = publisher.sent();
+        stats.maybe_publish(false);
+        !stop()
+    })?;
+    stats.maybe_publish(true);
+    tracing::info!(?exit, frames = publisher.sent(), rejected, "proposals stopped");
+    Ok(())
+}
