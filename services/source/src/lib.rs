@@ -1,1 +1,521 @@
-//! prop3d-source
+//! prop3d-source: replays a KITTI-layout directory as a sensor would.
+//!
+//! It publishes [`StereoFrame`]s and/or [`LidarScan`]s (by input mode) at a set rate (10 Hz by default,
+//! `max` for benchmarks), once or in a loop. Images are decoded straight into loaned shared memory, and
+//! LIDAR points are converted straight into it: no frame is built in a `Vec` and copied.
+//!
+//! Layouts:
+//! - `object`: `<dataset>/<split>/{image_2,image_3,velodyne,calib}/<id>.*`, ids from an ImageSets list
+//!   (`ids`) or every `image_2/*.png`;
+//! - `odometry`: `<dataset>/sequences/<seq>/{image_2,image_3}/<n>.png`, `calib.txt`, `velodyne/` if any.
+//!
+//! A missing or corrupt file (truncated PNG, a `.bin` whose length is not a multiple of 16, a calib
+//! without P2) is logged with its path; that frame is skipped and counted, and the source goes on.
+//!
+//! Depends on: prop3d-frames, prop3d-bus, prop3d-kitti, prop3d-geometry, prop3d-config.
+
+use std::io::Read;
+use std::mem::MaybeUninit;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use anyhow::Context;
+use prop3d_bus::{Bus, Pub, PublishError, StatsReporter};
+use prop3d_config::{ConfigFile, InputMode, PipelineSection, StageArgs};
+use prop3d_frames::{
+    Calib, FrameHeader, LidarHeader, LidarPoint, LidarScan, PixelFormat, StageId, StereoFrame,
+    StereoHeader, now_ns,
+};
+use prop3d_kitti::KittiError;
+
+/// The sample that ships in the repository (KITTI odometry sequence 00, first 5 frames).
+pub const EMBEDDED_SAMPLE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/sample/kitti");
+
+/// Dataset layouts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Layout {
+    Object,
+    #[default]
+    Odometry,
+}
+
+/// `[source]` of a pipeline file.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SourceConfig {
+    /// Root of the KITTI-layout directory (relative paths are relative to the config file).
+    pub dataset: PathBuf,
+    pub layout: Layout,
+    /// Object layout: `training` or `testing`.
+    pub split: String,
+    /// Odometry layout: the sequence.
+    pub sequence: String,
+    /// Object layout: an ImageSets list of ids (relative to the config file); all images when absent.
+    pub ids: Option<PathBuf>,
+    /// Frames per second, or "max".
+    pub rate: String,
+    /// Replay forever.
+    #[serde(rename = "loop")]
+    pub looping: bool,
+    /// Stop after this many frames (0 = no limit).
+    pub max_frames: u64,
+}
+
+impl Default for SourceConfig {
+    fn default() -> Self {
+        Self {
+            dataset: PathBuf::from(EMBEDDED_SAMPLE).join("odometry"),
+            layout: Layout::Odometry,
+            split: "training".into(),
+            sequence: "00".into(),
+            ids: None,
+            rate: "10".into(),
+            looping: false,
+            max_frames: 0,
+        }
+    }
+}
+
+/// Command-line overrides of `[source]`.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct Overrides {
+    /// Dataset root (overrides `[source] dataset`).
+    #[arg(long)]
+    pub dataset: Option<PathBuf>,
+    #[arg(long, value_enum)]
+    pub layout: Option<Layout>,
+    /// Frames per second, or `max`.
+    #[arg(long)]
+    pub rate: Option<String>,
+    /// Replay in a loop.
+    #[arg(long = "loop")]
+    pub looping: bool,
+    /// ImageSets list of object ids.
+    #[arg(long)]
+    pub ids: Option<PathBuf>,
+    /// Odometry sequence.
+    #[arg(long)]
+    pub sequence: Option<String>,
+    /// Stop after N frames.
+    #[arg(long)]
+    pub max_frames: Option<u64>,
+    /// Input mode (overrides `[pipeline] mode`).
+    #[arg(long, value_enum)]
+    pub mode: Option<InputMode>,
+}
+
+/// Replay rate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Rate {
+    Hz(f64),
+    Max,
+}
+
+impl Rate {
+    pub fn parse(s: &str) -> Option<Self> {
+        if s.eq_ignore_ascii_case("max") {
+            return Some(Rate::Max);
+        }
+        let hz: f64 = s.parse().ok()?;
+        (hz.is_finite() && hz > 0.0 && hz <= 10_000.0).then_some(Rate::Hz(hz))
+    }
+}
+
+/// One frame of the replay: paths of its files.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameFiles {
+    /// The dataset id (`000107`).
+    pub id: String,
+    pub left: PathBuf,
+    pub right: PathBuf,
+    pub velodyne: PathBuf,
+    /// Object layout: per-frame calib; odometry: the sequence's calib.txt.
+    pub calib: PathBuf,
+}
+
+/// Errors of one frame; the frame is skipped.
+#[derive(Debug, thiserror::Error)]
+pub enum FrameError {
+    #[error(transparent)]
+    Kitti(#[from] KittiError),
+    #[error("{path}: {reason}")]
+    Bad { path: PathBuf, reason: String },
+    #[error("publishing: {0}")]
+    Bus(#[from] prop3d_bus::BusError),
+}
+
+/// Lists the frames of a dataset.
+pub fn list_frames(cfg: &SourceConfig) -> anyhow::Result<Vec<FrameFiles>> {
+    match cfg.layout {
+        Layout::Object => {
+            let root = cfg.dataset.join(&cfg.split);
+            let ids: Vec<String> = match &cfg.ids {
+                Some(list) => prop3d_kitti::read_id_list(list)
+                    .with_context(|| format!("reading the id list {}", list.display()))?,
+                None => list_stems(&root.join("image_2"))?,
+            };
+            Ok(ids
+                .into_iter()
+                .map(|id| FrameFiles {
+                    left: root.join("image_2").join(format!("{id}.png")),
+                    right: root.join("image_3").join(format!("{id}.png")),
+                    velodyne: root.join("velodyne").join(format!("{id}.bin")),
+                    calib: root.join("calib").join(format!("{id}.txt")),
+                    id,
+                })
+                .collect())
+        }
+        Layout::Odometry => {
+            let root = cfg.dataset.join("sequences").join(&cfg.sequence);
+            let ids = list_stems(&root.join("image_2"))?;
+            Ok(ids
+                .into_iter()
+                .map(|id| FrameFiles {
+                    left: root.join("image_2").join(format!("{id}.png")),
+                    right: root.join("image_3").join(format!("{id}.png")),
+                    velodyne: root.join("velodyne").join(format!("{id}.bin")),
+                    calib: root.join("calib.txt"),
+                    id,
+                })
+                .collect())
+        }
+    }
+}
+
+fn list_stems(dir: &Path) -> anyhow::Result<Vec<String>> {
+    let mut ids = Vec::new();
+    for e in std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))? {
+        let p = e
+            .with_context(|| format!("listing {}", dir.display()))?
+            .path();
+        if p.extension().is_some_and(|x| x == "png")
+            && let Some(stem) = p.file_stem().and_then(|s| s.to_str())
+        {
+            ids.push(stem.to_string());
+        }
+    }
+    ids.sort();
+    if ids.is_empty() {
+        anyhow::bail!("{}: no PNG images", dir.display());
+    }
+    Ok(ids)
+}
+
+/// Reads the calibration of a frame into the wire form.
+pub fn read_calib(layout: Layout, path: &Path) -> Result<Calib, KittiError> {
+    let c = match layout {
+        Layout::Object => prop3d_kitti::read_object_calib(path)?,
+        Layout::Odometry => prop3d_kitti::read_odometry_calib(path)?.color()?,
+    };
+    let (p2, p3, r0_rect, tr_velo_to_cam) = c.to_arrays();
+    Ok(Calib {
+        p2,
+        p3,
+        r0_rect,
+        tr_velo_to_cam,
+    })
+}
+
+/// The source: its ports, counters and reusable buffers.
+#[derive(Debug)]
+pub struct Source {
+    cfg: SourceConfig,
+    mode: InputMode,
+    frames: Vec<FrameFiles>,
+    stereo: Option<Pub<StereoFrame>>,
+    lidar: Option<Pub<LidarScan>>,
+    stats: StatsReporter,
+    scratch: Vec<u8>,
+    next_frame_id: u64,
+    /// Calibration cache for the odometry layout (one file for the whole sequence).
+    calib_cache: Option<(PathBuf, Calib)>,
+}
+
+impl Source {
+    /// Lists the dataset and creates the ports.
+    pub fn new(
+        bus: &Bus,
+        cfg: SourceConfig,
+        mode: InputMode,
+        instance: &str,
+    ) -> anyhow::Result<Self> {
+        let frames = list_frames(&cfg)?;
+        let stereo = match mode {
+            InputMode::Stereo | InputMode::Hybrid => Some(
+                bus.publisher(prop3d_bus::STEREO, StageId::Source, 2 * 1242 * 375 * 3)
+                    .context("creating the stereo publisher")?,
+            ),
+            InputMode::Lidar => None,
+        };
+        let lidar = match mode {
+            InputMode::Lidar | InputMode::Hybrid => Some(
+                bus.publisher(prop3d_bus::LIDAR, StageId::Source, 130_000)
+                    .context("creating the LIDAR publisher")?,
+            ),
+            InputMode::Stereo => None,
+        };
+        let stats = StatsReporter::new(bus, StageId::Source, instance)?;
+        Ok(Self {
+            cfg,
+            mode,
+            frames,
+            stereo,
+            lidar,
+            stats,
+            scratch: Vec::with_capacity(130_000 * 16),
+            next_frame_id: now_ns() / 1000,
+            calib_cache: None,
+        })
+    }
+
+    /// The frames it will replay.
+    pub fn frames(&self) -> &[FrameFiles] {
+        &self.frames
+    }
+
+    fn calib(&mut self, f: &FrameFiles) -> Result<Calib, KittiError> {
+        if self.cfg.layout == Layout::Odometry
+            && let Some((p, c)) = &self.calib_cache
+            && *p == f.calib
+        {
+            return Ok(*c);
+        }
+        let c = read_calib(self.cfg.layout, &f.calib)?;
+        self.calib_cache = Some((f.calib.clone(), c));
+        Ok(c)
+    }
+
+    /// Publishes one frame. On error nothing of it is published on the failing topic.
+    pub fn publish_frame(&mut self, index: usize) -> Result<(), FrameError> {
+        let f = self.frames[index].clone();
+        let captured = now_ns();
+        let calib = self.calib(&f)?;
+        let mut frame = FrameHeader::new(self.next_frame_id, captured);
+        frame.sample_id = f.id.parse().unwrap_or(FrameHeader::LIVE);
+        // Read and check every file before publishing anything, so a bad frame is skipped whole.
+        let lidar_points = match self.lidar {
+            Some(_) => Some(prop3d_kitti::velodyne_point_count(&f.velodyne)?),
+            None => None,
+        };
+        let image = match self.stereo {
+            Some(_) => {
+                let a = prop3d_kitti::png_info(&f.left)?;
+                let b = prop3d_kitti::png_info(&f.right)?;
+                prop3d_kitti::check_pair(&f.left, &f.right, a, b)?;
+                Some(a)
+            }
+            None => None,
+        };
+        if let (Some(n), Some(p)) = (lidar_points, self.lidar.as_mut()) {
+            self.scratch.clear();
+            std::fs::File::open(&f.velodyne)
+                .and_then(|mut file| file.read_to_end(&mut self.scratch))
+                .map_err(|e| FrameError::Bad {
+                    path: f.velodyne.clone(),
+                    reason: e.to_string(),
+                })?;
+            if self.scratch.len() != n * 16 {
+                return Err(FrameError::Bad {
+                    path: f.velodyne.clone(),
+                    reason: "file changed while reading".into(),
+                });
+            }
+            let header = LidarHeader {
+                frame,
+                n_points: n as u32,
+                _reserved: 0,
+                calib,
+            };
+            let bytes = &self.scratch;
+            p.publish(
+                n,
+                header,
+                captured,
+                |_, dst: &mut [MaybeUninit<LidarPoint>]| {
+                    for (d, rec) in dst.iter_mut().zip(bytes.chunks_exact(16)) {
+                        let g = |i: usize| {
+                            f32::from_le_bytes([rec[i], rec[i + 1], rec[i + 2], rec[i + 3]])
+                        };
+                        d.write(LidarPoint {
+                            x: g(0),
+                            y: g(4),
+                            z: g(8),
+                            reflectance: g(12),
+                        });
+                    }
+                    Ok::<(), FrameError>(())
+                },
+            )
+            .map_err(publish_err)?;
+        }
+        if let (Some((w, h, c)), Some(p)) = (image, self.stereo.as_mut()) {
+            let format = if c == 3 {
+                PixelFormat::Rgb8
+            } else {
+                PixelFormat::Gray8
+            };
+            let header = StereoHeader {
+                frame,
+                width: w,
+                height: h,
+                format: format as u32,
+                _reserved: 0,
+                calib,
+            };
+            let n = w as usize * h as usize * c as usize;
+            let (left, right) = (&f.left, &f.right);
+            p.publish(2 * n, header, captured, |_, dst: &mut [MaybeUninit<u8>]| {
+                dst.fill(MaybeUninit::new(0));
+                // SAFETY: every element was just initialised; MaybeUninit<u8> and u8 share a layout.
+                let bytes: &mut [u8] =
+                    unsafe { &mut *(dst as *mut [MaybeUninit<u8>] as *mut [u8]) };
+                let (l, r) = bytes.split_at_mut(n);
+                prop3d_kitti::decode_png_into(left, l)?;
+                prop3d_kitti::decode_png_into(right, r)?;
+                Ok::<(), FrameError>(())
+            })
+            .map_err(publish_err)?;
+        }
+        self.next_frame_id += 1;
+        Ok(())
+    }
+
+    /// Replays until done (or forever with `loop`), or until SIGTERM/SIGINT. Returns the number of frames
+    /// published.
+    pub fn run(&mut self) -> anyhow::Result<u64> {
+        let rate = Rate::parse(&self.cfg.rate).with_context(|| {
+            format!(
+                "[source] rate: {:?} is neither a positive number of frames per second nor \"max\"",
+                self.cfg.rate
+            )
+        })?;
+        self.stats.maybe_publish(true);
+        tracing::info!(
+            frames = self.frames.len(),
+            mode = ?self.mode,
+            rate = %self.cfg.rate,
+            looping = self.cfg.looping,
+            "source ready"
+        );
+        let period_ns = match rate {
+            Rate::Hz(hz) => (1e9 / hz) as u64,
+            Rate::Max => 0,
+        };
+        let mut published = 0u64;
+        let mut next_ns = now_ns();
+        'outer: loop {
+            for i in 0..self.frames.len() {
+                if self.cfg.max_frames > 0 && published >= self.cfg.max_frames {
+                    break 'outer;
+                }
+                if period_ns > 0 {
+                    let now = now_ns();
+                    if next_ns > now
+                        && !prop3d_bus::sleep_unless_shutdown(Duration::from_nanos(next_ns - now))
+                    {
+                        break 'outer;
+                    }
+                    // Never burst to catch up: schedule from now when we fell behind.
+                    next_ns = next_ns.max(now) + period_ns;
+                } else if prop3d_bus::shutdown_requested() {
+                    break 'outer;
+                }
+                let started = now_ns();
+                match self.publish_frame(i) {
+                    Ok(()) => {
+                        published += 1;
+                        let s = self.stats.stats_mut();
+                        s.frames_out = published;
+                        self.stats.record_busy(now_ns() - started);
+                    }
+                    Err(e) => {
+                        self.stats.stats_mut().rejected += 1;
+                        tracing::warn!(frame = %self.frames[i].id, "skipped: {e}");
+                    }
+                }
+                self.stats.maybe_publish(false);
+            }
+            if !self.cfg.looping {
+                break;
+            }
+        }
+        self.stats.maybe_publish(true);
+        let s = self.stats.stats();
+        tracing::info!(published, rejected = s.rejected, "source finished");
+        Ok(published)
+    }
+}
+
+fn publish_err(e: PublishError<FrameError>) -> FrameError {
+    match e {
+        PublishError::Bus(b) => FrameError::Bus(b),
+        PublishError::Fill(f) => f,
+    }
+}
+
+/// Resolves the `[source]` section, command-line overrides and paths relative to the config file.
+pub fn resolve_config(
+    file: &ConfigFile,
+    o: &Overrides,
+) -> anyhow::Result<(SourceConfig, InputMode)> {
+    let mut cfg: SourceConfig = file.section("source")?;
+    let pipeline: PipelineSection = file.section("pipeline")?;
+    let base = file
+        .path()
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
+    if file.has("source") {
+        if cfg.dataset.is_relative() {
+            cfg.dataset = base.join(&cfg.dataset);
+        }
+        if let Some(ids) = &cfg.ids
+            && ids.is_relative()
+        {
+            cfg.ids = Some(base.join(ids));
+        }
+    }
+    if let Some(d) = &o.dataset {
+        cfg.dataset = d.clone();
+    }
+    if let Some(l) = o.layout {
+        cfg.layout = l;
+    }
+    if let Some(r) = &o.rate {
+        cfg.rate = r.clone();
+    }
+    if o.looping {
+        cfg.looping = true;
+    }
+    if let Some(i) = &o.ids {
+        cfg.ids = Some(i.clone());
+    }
+    if let Some(s) = &o.sequence {
+        cfg.sequence = s.clone();
+    }
+    if let Some(m) = o.max_frames {
+        cfg.max_frames = m;
+    }
+    if Rate::parse(&cfg.rate).is_none() {
+        return Err(file
+            .bad_value(
+                "source",
+                "rate",
+                format!("{:?}: expected frames per second or \"max\"", cfg.rate),
+            )
+            .into());
+    }
+    Ok((cfg, o.mode.unwrap_or(pipeline.mode)))
+}
+
+/// The stage's entry point: config, bus, replay.
+pub fn main(args: &StageArgs, o: &Overrides) -> anyhow::Result<()> {
+    let file = args.config_file()?;
+    let (cfg, mode) = resolve_config(&file, o)?;
+    let instance = args.instance.clone().unwrap_or_else(|| "source".into());
+    let bus = Bus::with_prefix(&instance, &args.prefix())?;
+    let mut source = Source::new(&bus, cfg, mode, &instance)?;
+    source.run()?;
+    Ok(())
+}

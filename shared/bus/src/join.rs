@@ -6,6 +6,9 @@ use prop3d_frames::{Message, now_ns};
 
 use crate::{BusError, Received, Sub};
 
+/// A joined pair of messages with the same frame id.
+pub type Pair<A, B> = (Received<A>, Received<B>);
+
 /// Pairs messages of two topics that carry the same frame id.
 ///
 /// - Pending messages wait at most `timeout_ns` for their partner, then are dropped (counted as skipped
@@ -40,11 +43,7 @@ impl<A: Message, B: Message> Join2<A, B> {
     }
 
     /// Pulls everything available from both subscribers and returns the newest complete pair, if any.
-    pub fn poll(
-        &mut self,
-        sa: &Sub<A>,
-        sb: &Sub<B>,
-    ) -> Result<Option<(Received<A>, Received<B>)>, BusError> {
+    pub fn poll(&mut self, sa: &Sub<A>, sb: &Sub<B>) -> Result<Option<Pair<A, B>>, BusError> {
         while let Some(r) = sa.receive()? {
             push_capped(&mut self.a, r, self.cap, sa);
         }

@@ -38,7 +38,7 @@ use prop3d_frames::{
 };
 
 mod join;
-pub use join::Join2;
+pub use join::{Join2, Pair};
 
 /// The iceoryx2 service flavour prop3d uses: inter-process.
 pub type Svc = ipc::Service;
@@ -139,6 +139,13 @@ pub enum BusError {
     Wait { reason: String },
 }
 
+/// The two services behind a topic (data and wake-up events) and the full service name.
+type Ports<M> = (
+    PubSubFactory<Svc, [<M as Message>::Elem], <M as Message>::Header>,
+    iceoryx2::service::port_factory::event::PortFactory<Svc>,
+    String,
+);
+
 /// One process's connection to the bus.
 #[derive(Debug)]
 pub struct Bus {
@@ -189,17 +196,7 @@ impl Bus {
         &self.node
     }
 
-    fn open<M: Message>(
-        &self,
-        topic: Topic<M>,
-    ) -> Result<
-        (
-            PubSubFactory<Svc, [M::Elem], M::Header>,
-            iceoryx2::service::port_factory::event::PortFactory<Svc>,
-            String,
-        ),
-        BusError,
-    > {
+    fn open<M: Message>(&self, topic: Topic<M>) -> Result<Ports<M>, BusError> {
         let full = self.service_name(topic);
         let name = ServiceName::new(&full).map_err(|e| BusError::Name {
             topic: full.clone(),

@@ -1,7 +1,7 @@
 //! prop3d-telemetry: logging set-up and latency statistics.
 //!
 //! - [`init`] installs a `tracing` subscriber that writes to stderr: compact, no colours when stderr is
-//!   not a terminal (journald-friendly), filtered by `RUST_LOG` (default `info`). iceoryx2's own log goes
+//!   not a terminal (journald-friendly), filtered by `RUST_LOG` (default `info`, with iceoryx2 at `error`). iceoryx2's own log goes
 //!   through `tracing` too (its `tracing` feature).
 //! - [`LatencyRecorder`] keeps samples in a buffer allocated once and reports p50/p99/max.
 //!
@@ -12,7 +12,7 @@ use std::io::IsTerminal;
 /// Installs the process-wide subscriber. Safe to call more than once (later calls do nothing).
 pub fn init(process: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,iceoryx2_bb_loggers=error"));
     let ansi = std::io::stderr().is_terminal();
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)

@@ -1,0 +1,149 @@
+//! The `prop3d` command line.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+use prop3d_config::{InputMode, StageArgs};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "prop3d",
+    version,
+    about = "3DOP 3D object detection as a streaming service over shared memory"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the pipeline: one process per stage, supervised (or all in one process with --in-process).
+    Run(RunArgs),
+    /// List the stages of a running pipeline: pids, uptime, restarts, frames.
+    Status(StatusArgs),
+    /// Run one stage process (what `prop3d run` spawns; systemd units may use it too).
+    #[command(hide = true)]
+    Stage(StageCmd),
+    /// KITTI detection / proposal evaluation (the official devkit's protocol).
+    Eval(prop3d_kitti::cli::EvalArgs),
+    /// Stereo depth on one pair (and a LIDAR cloud): KITTI disparity PNG and point cloud.
+    Depth(prop3d_depth::cli::Args),
+    /// Disparity accuracy (D1, density) against KITTI ground truth.
+    DepthEval(prop3d_depth::cli::EvalArgs),
+    /// Ground plane of one frame, in the KITTI `planes` format.
+    Ground(prop3d_ground::cli::Args),
+    /// Ground-plane accuracy against reference planes and the box-bottom oracle.
+    GroundEval(prop3d_ground::cli::EvalArgs),
+    /// 3D object proposals of a frame (or a list of frames) as KITTI result files.
+    Proposals(prop3d_proposals::cli::Args),
+    /// Learn a model file under deploy/models/.
+    #[command(subcommand)]
+    Train(TrainCmd),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum TrainCmd {
+    /// The road-superpixel MLP.
+    Ground(prop3d_ground::cli::TrainArgs),
+    /// Box templates per class (the paper's clustering).
+    Templates(prop3d_proposals::train::TemplatesArgs),
+    /// Height priors per class (MLE).
+    Priors(prop3d_proposals::train::PriorsArgs),
+    /// Energy weights by structured SVM with the 3D-IoU loss.
+    Weights(prop3d_proposals::train::WeightsArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    /// Pipeline config (deploy/config/*.toml); the embedded sample pipeline without it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Run the stage libraries one after another in this process (the baseline for the IPC cost).
+    #[arg(long)]
+    pub in_process: bool,
+    /// Prefix for every iceoryx2 service name (several pipelines on one machine).
+    #[arg(long)]
+    pub bus_prefix: Option<String>,
+    /// Input mode (overrides `[pipeline] mode`).
+    #[arg(long, value_enum)]
+    pub mode: Option<InputMode>,
+    /// Replay rate in frames per second, or `max` (overrides `[source] rate`).
+    #[arg(long)]
+    pub rate: Option<String>,
+    /// Replay in a loop until stopped.
+    #[arg(long = "loop")]
+    pub looping: bool,
+    /// Dataset to replay (overrides `[source] dataset`).
+    #[arg(long)]
+    pub dataset: Option<PathBuf>,
+    /// Stop after this many frames (overrides `[source] max_frames`).
+    #[arg(long)]
+    pub max_frames: Option<u64>,
+    /// Write KITTI result files here (overrides `[sink] output`).
+    #[arg(long)]
+    pub output: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+pub struct StatusArgs {
+    /// The bus prefix of the pipeline to show.
+    #[arg(long)]
+    pub bus_prefix: Option<String>,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct StageCmd {
+    /// source, depth, ground, proposals, scoring or sink.
+    pub name: String,
+    #[command(flatten)]
+    pub stage: StageArgs,
+}
+
+/// The stages `prop3d stage` can run, in pipeline order.
+pub const STAGES: &[&str] = &["source", "depth", "sink"];
+
+/// Runs one stage in this process.
+pub fn run_stage(name: &str, args: &StageArgs) -> anyhow::Result<()> {
+    match name {
+        "source" => prop3d_source::main(args, &prop3d_source::Overrides::default()),
+        "depth" => prop3d_depth::stage::daemon::run(args, None),
+        "sink" => prop3d_sink::main(args, &prop3d_sink::Overrides::default()),
+        other => anyhow::bail!("unknown stage {other:?} (known: {})", STAGES.join(", ")),
+    }
+}
+
+pub fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
+    match cli.command {
+        Command::Run(a) if a.in_process => crate::inprocess::run(&a),
+        Command::Run(a) => crate::supervise::run(&a),
+        Command::Status(a) => crate::status::run(&a),
+        Command::Stage(s) => run_stage(&s.name, &s.stage).map(|()| ExitCode::SUCCESS),
+        Command::Eval(a) => prop3d_kitti::cli::run(&a).map(|()| ExitCode::SUCCESS),
+        Command::Depth(a) => prop3d_depth::cli::run(&a).map(|()| ExitCode::SUCCESS),
+        Command::DepthEval(a) => prop3d_depth::cli::run_eval(&a).map(|()| ExitCode::SUCCESS),
+        Command::Ground(a) => prop3d_ground::cli::run(&a).map(|()| ExitCode::SUCCESS),
+        Command::GroundEval(a) => {
+            let rows = prop3d_ground::cli::eval(&a)?;
+            print!("{}", prop3d_ground::cli::eval_table(&rows));
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Proposals(a) => prop3d_proposals::cli::run(&a).map(|()| ExitCode::SUCCESS),
+        Command::Train(t) => {
+            match t {
+                TrainCmd::Ground(a) => {
+                    let report = prop3d_ground::cli::train(&a)?;
+                    println!("{report:?}");
+                }
+                TrainCmd::Templates(a) => prop3d_proposals::train::train_templates(&a)?,
+                TrainCmd::Priors(a) => prop3d_proposals::train::train_priors(&a)?,
+                TrainCmd::Weights(a) => prop3d_proposals::train::train_weights(&a)?,
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}

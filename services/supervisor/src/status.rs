@@ -1,0 +1,195 @@
+//! The status file the supervisor writes every second, and `prop3d status`, which reads it.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::Context;
+use prop3d_frames::StageStats;
+
+use crate::cli::StatusArgs;
+
+/// Where a pipeline with this bus prefix keeps its effective config and status
+/// (`$PROP3D_RUN_DIR`, else `/tmp/prop3d`, then the prefix or `default`).
+pub fn run_dir(prefix: &str) -> PathBuf {
+    let root = std::env::var_os("PROP3D_RUN_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("/tmp/prop3d"));
+    let name: String = prefix
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    root.join(if name.is_empty() {
+        "default".into()
+    } else {
+        name
+    })
+}
+
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct StageStatus {
+    pub name: String,
+    pub pid: Option<u32>,
+    pub state: String,
+    pub uptime_s: f64,
+    pub restarts: u32,
+    pub last_exit: Option<String>,
+    pub frames_in: u64,
+    pub frames_out: u64,
+    pub skipped: u64,
+    pub lost: u64,
+    pub rejected: u64,
+    pub duplicates: u64,
+    pub errors: u64,
+    pub busy_mean_ms: f64,
+    pub busy_max_ms: f64,
+}
+
+impl StageStatus {
+    pub fn new(
+        name: String,
+        pid: Option<u32>,
+        uptime: Duration,
+        restarts: u32,
+        last_exit: Option<String>,
+        t: Option<&StageStats>,
+    ) -> Self {
+        let d = StageStats::default();
+        let t = t.unwrap_or(&d);
+        let busy_mean_ms = if t.frames_out > 0 {
+            t.busy_ns_total as f64 / t.frames_out as f64 / 1e6
+        } else {
+            0.0
+        };
+        Self {
+            state: if pid.is_some() { "running" } else { "stopped" }.into(),
+            name,
+            pid,
+            uptime_s: if pid.is_some() {
+                uptime.as_secs_f64()
+            } else {
+                0.0
+            },
+            restarts,
+            last_exit,
+            frames_in: t.frames_in,
+            frames_out: t.frames_out,
+            skipped: t.skipped,
+            lost: t.lost,
+            rejected: t.rejected,
+            duplicates: t.duplicates,
+            errors: t.errors,
+            busy_mean_ms,
+            busy_max_ms: t.busy_ns_max as f64 / 1e6,
+        }
+    }
+}
+
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Status {
+    pub supervisor_pid: u32,
+    pub pipeline: String,
+    pub bus_prefix: String,
+    pub mode: String,
+    pub stages: Vec<StageStatus>,
+}
+
+impl Status {
+    /// Writes `status.json` atomically (write, then rename).
+    pub fn write(&self, dir: &Path) -> std::io::Result<()> {
+        let tmp = dir.join("status.json.tmp");
+        let json = serde_json::to_vec_pretty(self).map_err(std::io::Error::other)?;
+        std::fs::write(&tmp, json)?;
+        std::fs::rename(&tmp, dir.join("status.json"))
+    }
+}
+
+pub fn remove(dir: &Path) {
+    let _ = std::fs::remove_file(dir.join("status.json"));
+}
+
+fn alive(pid: u32) -> bool {
+    // SAFETY: signal 0 only checks that the process exists.
+    unsafe { libc::kill(pid as libc::pid_t, 0) == 0 }
+}
+
+pub fn render(s: &Status) -> String {
+    use std::fmt::Write;
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "pipeline {} (mode {}, bus prefix {:?}, supervisor pid {})",
+        s.pipeline, s.mode, s.bus_prefix, s.supervisor_pid
+    );
+    let _ = writeln!(
+        out,
+        "{:<10} {:>8} {:>8} {:>9} {:>8} {:>9} {:>9} {:>8} {:>6} {:>8} {:>9}",
+        "stage",
+        "pid",
+        "state",
+        "uptime_s",
+        "restarts",
+        "frames_in",
+        "frames_out",
+        "skipped",
+        "lost",
+        "rejected",
+        "busy_ms"
+    );
+    for st in &s.stages {
+        let _ = writeln!(
+            out,
+            "{:<10} {:>8} {:>8} {:>9.1} {:>8} {:>9} {:>9} {:>8} {:>6} {:>8} {:>9.2}",
+            st.name,
+            st.pid.map_or("-".to_string(), |p| p.to_string()),
+            st.state,
+            st.uptime_s,
+            st.restarts,
+            st.frames_in,
+            st.frames_out,
+            st.skipped,
+            st.lost,
+            st.rejected,
+            st.busy_mean_ms
+        );
+    }
+    out
+}
+
+pub fn run(a: &StatusArgs) -> anyhow::Result<ExitCode> {
+    let prefix = a
+        .bus_prefix
+        .clone()
+        .or_else(|| std::env::var(prop3d_bus::PREFIX_ENV).ok())
+        .unwrap_or_default();
+    let path = run_dir(&prefix).join("status.json");
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(_) => {
+            println!("no pipeline running (no {})", path.display());
+            return Ok(ExitCode::from(3));
+        }
+    };
+    let status: Status =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    if !alive(status.supervisor_pid) {
+        println!(
+            "no pipeline running (the supervisor {} of {} is gone)",
+            status.supervisor_pid,
+            path.display()
+        );
+        return Ok(ExitCode::from(3));
+    }
+    if a.json {
+        println!("{text}");
+    } else {
+        print!("{}", render(&status));
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,494 @@
+//! `prop3d run`: start the configured stage processes, watch them, restart the ones that die, stop them
+//! in order.
+//!
+//! - The effective config (the file plus command-line overrides, with paths made absolute) is written
+//!   to the run directory, and every stage reads that one file: a restarted stage gets exactly the
+//!   config its predecessor had.
+//! - Stages start downstream first (sink ... source), each only after the previous one is ready (its
+//!   first telemetry message arrived), so no frame is published before its subscribers exist.
+//! - A stage that dies is restarted after a back-off that doubles while it keeps dying young, and the
+//!   shared-memory resources of the dead process are cleaned up.
+//! - When the source finishes a replay, or on SIGTERM/SIGINT, the source is stopped first; the others
+//!   stop once the sink has received what was published (bounded by `drain_timeout_s`), so nothing
+//!   already accepted is lost.
+//! - Each stage runs in its own process group (Ctrl-C reaches the supervisor only, which then stops the
+//!   stages in order) and gets SIGTERM if the supervisor dies.
+
+use std::collections::BTreeMap;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitCode, ExitStatus};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use prop3d_bus::{Bus, Sub, TELEMETRY};
+use prop3d_config::{ConfigFile, PipelineSection};
+use prop3d_frames::{StageId, StageStats, StatsMsg};
+
+use crate::cli::{RunArgs, STAGES};
+use crate::status::{StageStatus, Status, run_dir};
+
+/// One supervised stage.
+#[derive(Debug)]
+struct Stage {
+    name: String,
+    child: Option<Child>,
+    started: Instant,
+    restarts: u32,
+    backoff: Duration,
+    restart_at: Option<Instant>,
+    /// The source finished its replay (exit 0).
+    finished: bool,
+    last_exit: Option<String>,
+    stats: Option<StageStats>,
+}
+
+/// The effective configuration: the file with overrides applied and relative paths resolved.
+pub fn effective_config(a: &RunArgs) -> anyhow::Result<(toml::Table, PathBuf)> {
+    let (mut table, base) = match &a.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            let table: toml::Table =
+                toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+            let base = path
+                .parent()
+                .map(Path::to_path_buf)
+                .unwrap_or_default()
+                .canonicalize()
+                .unwrap_or_default();
+            (table, base)
+        }
+        None => (
+            toml::Table::new(),
+            std::env::current_dir().unwrap_or_default(),
+        ),
+    };
+    let section = |t: &mut toml::Table, name: &str| -> anyhow::Result<toml::Table> {
+        match t.remove(name) {
+            None => Ok(toml::Table::new()),
+            Some(toml::Value::Table(s)) => Ok(s),
+            Some(_) => bail!("[{name}] is not a table"),
+        }
+    };
+    let mut source = section(&mut table, "source")?;
+    let mut sink = section(&mut table, "sink")?;
+    let mut pipeline = section(&mut table, "pipeline")?;
+    let abs = |v: &mut toml::Table, key: &str| {
+        if let Some(toml::Value::String(s)) = v.get(key) {
+            let p = Path::new(s);
+            if p.is_relative() {
+                let joined = base.join(p).to_string_lossy().into_owned();
+                v.insert(key.into(), toml::Value::String(joined));
+            }
+        }
+    };
+    abs(&mut source, "dataset");
+    abs(&mut source, "ids");
+    abs(&mut sink, "output");
+    let path_value = |p: &Path| {
+        let p = if p.is_relative() {
+            std::env::current_dir().unwrap_or_default().join(p)
+        } else {
+            p.to_path_buf()
+        };
+        toml::Value::String(p.to_string_lossy().into_owned())
+    };
+    if let Some(m) = a.mode {
+        let name = match m {
+            prop3d_config::InputMode::Stereo => "stereo",
+            prop3d_config::InputMode::Lidar => "lidar",
+            prop3d_config::InputMode::Hybrid => "hybrid",
+        };
+        pipeline.insert("mode".into(), toml::Value::String(name.into()));
+    }
+    if let Some(r) = &a.rate {
+        source.insert("rate".into(), toml::Value::String(r.clone()));
+    }
+    if a.looping {
+        source.insert("loop".into(), toml::Value::Boolean(true));
+    }
+    if let Some(d) = &a.dataset {
+        source.insert("dataset".into(), path_value(d));
+    }
+    if let Some(n) = a.max_frames {
+        source.insert("max_frames".into(), toml::Value::Integer(n as i64));
+    }
+    if let Some(o) = &a.output {
+        sink.insert("output".into(), path_value(o));
+    }
+    table.insert("pipeline".into(), toml::Value::Table(pipeline));
+    table.insert("source".into(), toml::Value::Table(source));
+    table.insert("sink".into(), toml::Value::Table(sink));
+    Ok((table, base))
+}
+
+/// Checks every section the supervisor can check before anything starts.
+fn validate(file: &ConfigFile) -> anyhow::Result<PipelineSection> {
+    let pipeline: PipelineSection = file.section("pipeline")?;
+    if pipeline.stages.first().map(String::as_str) != Some("source")
+        || pipeline.stages.last().map(String::as_str) != Some("sink")
+    {
+        return Err(file
+            .bad_value(
+                "pipeline",
+                "stages",
+                "must start with \"source\" and end with \"sink\"",
+            )
+            .into());
+    }
+    for s in &pipeline.stages {
+        if !STAGES.contains(&s.as_str()) {
+            return Err(file
+                .bad_value(
+                    "pipeline",
+                    "stages",
+                    format!("unknown stage {s:?} (known: {})", STAGES.join(", ")),
+                )
+                .into());
+        }
+    }
+    prop3d_source::resolve_config(file, &prop3d_source::Overrides::default())?;
+    prop3d_sink::resolve_config(file, &prop3d_sink::Overrides::default())?;
+    Ok(pipeline)
+}
+
+fn spawn(name: &str, config: &Path, prefix: &str) -> anyhow::Result<Child> {
+    let exe = std::env::current_exe().context("locating the prop3d executable")?;
+    let mut cmd = Command::new(exe);
+    cmd.arg("stage")
+        .arg(name)
+        .arg("--config")
+        .arg(config)
+        .arg("--bus-prefix")
+        .arg(prefix)
+        .arg("--instance")
+        .arg(name)
+        .process_group(0);
+    // SAFETY: prctl is async-signal-safe; it only asks the kernel to send SIGTERM to this child when
+    // the supervisor dies, so stages never outlive it.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
+    cmd.spawn()
+        .with_context(|| format!("starting stage {name}"))
+}
+
+fn describe(status: ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("exit code {c}"),
+        (None, Some(s)) => format!("killed by signal {s}"),
+        _ => "unknown exit".into(),
+    }
+}
+
+fn absorb(telemetry: &Sub<StatsMsg>, latest: &mut BTreeMap<u32, StageStats>) {
+    while let Ok(Some(t)) = telemetry.receive() {
+        if let Some(s) = t.payload().first() {
+            latest.insert(s.pid, *s);
+        }
+    }
+}
+
+fn signal(child: &Child, sig: libc::c_int) {
+    // SAFETY: kill on a pid we spawned and have not reaped yet.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, sig);
+    }
+}
+
+/// Sends SIGTERM, waits up to `grace`, then SIGKILL.
+fn stop(stage: &mut Stage, grace: Duration) {
+    let Some(mut child) = stage.child.take() else {
+        return;
+    };
+    signal(&child, libc::SIGTERM);
+    let end = Instant::now() + grace;
+    loop {
+        match child.try_wait() {
+            Ok(Some(st)) => {
+                stage.last_exit = Some(describe(st));
+                tracing::info!(stage = %stage.name, status = %describe(st), "stopped");
+                return;
+            }
+            Ok(None) if Instant::now() < end => std::thread::sleep(Duration::from_millis(10)),
+            _ => {
+                tracing::warn!(stage = %stage.name, "did not stop in time; killing");
+                let _ = child.kill();
+                let _ = child.wait();
+                return;
+            }
+        }
+    }
+}
+
+fn wait_ready(
+    stage: &mut Stage,
+    telemetry: &Sub<StatsMsg>,
+    latest: &mut BTreeMap<u32, StageStats>,
+    timeout: Duration,
+) -> anyhow::Result<()> {
+    let Some(child) = stage.child.as_mut() else {
+        bail!("stage {} has no process", stage.name);
+    };
+    let pid = child.id();
+    let end = Instant::now() + timeout;
+    loop {
+        absorb(telemetry, latest);
+        if latest.contains_key(&pid) {
+            tracing::info!(stage = %stage.name, pid, "ready");
+            return Ok(());
+        }
+        if let Some(st) = child.try_wait()? {
+            if stage.name == "source" && st.success() {
+                // A replay shorter than the start-up: done already.
+                return Ok(());
+            }
+            bail!(
+                "stage {} exited during start-up ({})",
+                stage.name,
+                describe(st)
+            );
+        }
+        if Instant::now() > end {
+            bail!("stage {} was not ready within {:?}", stage.name, timeout);
+        }
+        if prop3d_bus::shutdown_requested() {
+            bail!("interrupted during start-up");
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+fn write_status(
+    dir: &Path,
+    pipeline: &PipelineSection,
+    prefix: &str,
+    stages: &[Stage],
+    latest: &BTreeMap<u32, StageStats>,
+) {
+    let status = Status {
+        supervisor_pid: std::process::id(),
+        pipeline: pipeline.name.clone(),
+        bus_prefix: prefix.to_string(),
+        mode: format!("{:?}", pipeline.mode).to_lowercase(),
+        stages: stages
+            .iter()
+            .map(|s| {
+                let pid = s.child.as_ref().map(Child::id);
+                let t = pid.and_then(|p| latest.get(&p)).or(s.stats.as_ref());
+                StageStatus::new(
+                    s.name.clone(),
+                    pid,
+                    s.started.elapsed(),
+                    s.restarts,
+                    s.last_exit.clone(),
+                    t,
+                )
+            })
+            .collect(),
+    };
+    if let Err(e) = status.write(dir) {
+        tracing::debug!("cannot write the status file: {e}");
+    }
+}
+
+pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
+    let (table, _base) = effective_config(a)?;
+    let prefix = a
+        .bus_prefix
+        .clone()
+        .or_else(|| std::env::var(prop3d_bus::PREFIX_ENV).ok())
+        .unwrap_or_default();
+    let dir = run_dir(&prefix);
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let config_path = dir.join("pipeline.toml");
+    let text = toml::to_string(&table).context("writing the effective config")?;
+    let shown = a
+        .config
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("<embedded default>"));
+    // Validate against the user's file name, so errors name it.
+    let user_view = ConfigFile::parse(&shown, &text)?;
+    let pipeline = validate(&user_view)?;
+    std::fs::write(&config_path, &text)
+        .with_context(|| format!("writing {}", config_path.display()))?;
+
+    let bus = Bus::with_prefix("prop3d-supervisor", &prefix)?;
+    let cleaned = bus.cleanup_dead_nodes();
+    if cleaned > 0 {
+        tracing::info!(
+            cleaned,
+            "removed the resources of dead processes from an earlier run"
+        );
+    }
+    let telemetry = bus.subscriber(TELEMETRY)?;
+    let mut latest: BTreeMap<u32, StageStats> = BTreeMap::new();
+    let backoff0 = Duration::from_millis(pipeline.restart_backoff_ms.max(10));
+    let backoff_max = Duration::from_millis(pipeline.restart_max_backoff_ms.max(10));
+    let ready_timeout = Duration::from_secs_f64(pipeline.ready_timeout_s.max(0.1));
+    let mut stages: Vec<Stage> = pipeline
+        .stages
+        .iter()
+        .map(|name| Stage {
+            name: name.clone(),
+            child: None,
+            started: Instant::now(),
+            restarts: 0,
+            backoff: backoff0,
+            restart_at: None,
+            finished: false,
+            last_exit: None,
+            stats: None,
+        })
+        .collect();
+    tracing::info!(
+        pipeline = %pipeline.name,
+        mode = ?pipeline.mode,
+        stages = ?pipeline.stages,
+        config = %config_path.display(),
+        "starting"
+    );
+
+    // Downstream first.
+    let start_result = (|| -> anyhow::Result<()> {
+        for k in (0..stages.len()).rev() {
+            let child = spawn(&stages[k].name, &config_path, &prefix)?;
+            stages[k].child = Some(child);
+            stages[k].started = Instant::now();
+            wait_ready(&mut stages[k], &telemetry, &mut latest, ready_timeout)?;
+        }
+        Ok(())
+    })();
+    if let Err(e) = start_result {
+        for s in stages.iter_mut() {
+            stop(s, Duration::from_secs(2));
+        }
+        bus.cleanup_dead_nodes();
+        return Err(e);
+    }
+    tracing::info!("all stages ready");
+
+    let mut draining_since: Option<Instant> = None;
+    let mut last_status = Instant::now() - Duration::from_secs(10);
+    let drain_timeout = Duration::from_secs_f64(pipeline.drain_timeout_s.max(0.0));
+    let mut failed = false;
+    let exit = prop3d_bus::wait_loop(&[telemetry.listener()], Duration::from_millis(100), |_| {
+        absorb(&telemetry, &mut latest);
+        let now = Instant::now();
+        for s in stages.iter_mut() {
+            if let Some(child) = s.child.as_mut() {
+                if let Some(t) = latest.get(&child.id()) {
+                    s.stats = Some(*t);
+                }
+                match child.try_wait() {
+                    Ok(None) => {}
+                    Ok(Some(st)) => {
+                        s.child = None;
+                        s.last_exit = Some(describe(st));
+                        if s.name == "source" && st.success() {
+                            tracing::info!("the source finished its replay; draining");
+                            s.finished = true;
+                            draining_since.get_or_insert(now);
+                        } else if s.name == "sink" && st.success() {
+                            tracing::info!("the sink finished");
+                            draining_since.get_or_insert(now - drain_timeout);
+                        } else {
+                            let ran = s.started.elapsed();
+                            s.backoff = if ran > Duration::from_secs(10) {
+                                backoff0
+                            } else {
+                                (s.backoff * 2).min(backoff_max)
+                            };
+                            tracing::error!(
+                                stage = %s.name,
+                                status = %describe(st),
+                                restart_in = ?s.backoff,
+                                "stage died; restarting"
+                            );
+                            s.restart_at = Some(now + s.backoff);
+                        }
+                    }
+                    Err(e) => tracing::warn!(stage = %s.name, "cannot poll the process: {e}"),
+                }
+            }
+            if let Some(at) = s.restart_at
+                && now >= at
+                && draining_since.is_none()
+            {
+                bus.cleanup_dead_nodes();
+                match spawn(&s.name, &config_path, &prefix) {
+                    Ok(child) => {
+                        tracing::info!(stage = %s.name, pid = child.id(), "restarted");
+                        s.child = Some(child);
+                        s.started = now;
+                        s.restarts += 1;
+                        s.restart_at = None;
+                    }
+                    Err(e) => {
+                        tracing::error!(stage = %s.name, "restart failed: {e:#}");
+                        s.restart_at = Some(now + s.backoff);
+                    }
+                }
+            }
+        }
+        if now - last_status > Duration::from_secs(1) {
+            last_status = now;
+            write_status(&dir, &pipeline, &prefix, &stages, &latest);
+        }
+        if let Some(since) = draining_since {
+            let published = stages
+                .iter()
+                .find(|s| s.name == "source")
+                .and_then(|s| s.stats)
+                .map_or(0, |t| t.frames_out);
+            let received = stages
+                .iter()
+                .find(|s| s.name == "sink")
+                .and_then(|s| s.stats)
+                .map_or(0, |t| {
+                    t.frames_in + t.skipped + t.lost + t.rejected + t.duplicates
+                });
+            let upstream_drops: u64 = stages
+                .iter()
+                .filter(|s| s.name != "source" && s.name != "sink")
+                .filter_map(|s| s.stats)
+                .map(|t| t.skipped + t.lost + t.rejected + t.errors)
+                .sum();
+            if received + upstream_drops >= published || now - since >= drain_timeout {
+                if received + upstream_drops < published {
+                    tracing::warn!(published, received, "drain timed out");
+                }
+                return false;
+            }
+        }
+        failed = false;
+        true
+    })?;
+    if exit == prop3d_bus::LoopExit::Signal {
+        tracing::info!("stop requested");
+    }
+    // Stop in pipeline order: the source first, then the rest once in-flight frames are through.
+    if let Some(src) = stages.iter_mut().find(|s| s.name == "source") {
+        stop(src, Duration::from_secs(5));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    for s in stages.iter_mut().filter(|s| s.name != "source") {
+        stop(s, Duration::from_secs(5));
+    }
+    absorb(&telemetry, &mut latest);
+    write_status(&dir, &pipeline, &prefix, &stages, &latest);
+    bus.cleanup_dead_nodes();
+    tracing::info!("pipeline stopped");
+    crate::status::remove(&dir);
+    let _ = StageId::Source;
+    Ok(if failed {
+        ExitCode::FAILURE
+    } else {
+        ExitCode::SUCCESS
+    })
+}

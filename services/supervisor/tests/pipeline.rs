@@ -1,0 +1,175 @@
+//! The real `prop3d` binary, real stage processes, real iceoryx2 services, the embedded KITTI sample.
+//! Each test uses its own bus prefix and run directory.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn prop3d() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_prop3d"))
+}
+
+fn prefix(tag: &str) -> String {
+    format!(
+        "t-{tag}-{}-{}",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.subsec_nanos())
+    )
+}
+
+fn run_to_end(args: &[&str], run_dir: &Path) -> Output {
+    prop3d()
+        .args(args)
+        .env("PROP3D_RUN_DIR", run_dir)
+        .env("RUST_LOG", "info")
+        .output()
+        .expect("run prop3d")
+}
+
+fn summary_counts(stdout: &str) -> (u64, u64, u64, u64) {
+    let line = stdout
+        .lines()
+        .rev()
+        .find(|l| l.starts_with("frames: published"))
+        .unwrap_or_else(|| panic!("no summary in:\n{stdout}"));
+    let num = |key: &str| -> u64 {
+        let rest = &line[line.find(key).expect(key) + key.len()..];
+        rest.trim_start()
+            .split(|c: char| !c.is_ascii_digit())
+            .next()
+            .and_then(|d| d.parse().ok())
+            .expect("number")
+    };
+    (
+        num("published"),
+        num("received"),
+        num("skipped"),
+        num("lost"),
+    )
+}
+
+#[test]
+fn the_default_pipeline_runs_the_embedded_sample_as_separate_processes() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let p = prefix("default");
+    let out = run_to_end(&["run", "--bus-prefix", &p], dir.path());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "stdout:\n{stdout}\nstderr:\n{stderr}");
+    let (published, received, _skipped, lost) = summary_counts(&stdout);
+    assert_eq!(published, 5, "{stdout}");
+    assert_eq!(received, 5, "{stdout}");
+    assert_eq!(lost, 0);
+    assert!(
+        stdout.contains("end-to-end") && stdout.contains("p99"),
+        "{stdout}"
+    );
+    assert_eq!(
+        stdout
+            .lines()
+            .filter(|l| l.starts_with("frame 0000"))
+            .count(),
+        5
+    );
+    // Separate processes: the supervisor reported a distinct pid for each stage.
+    assert!(
+        stderr.contains("ready stage=sink pid=") && stderr.contains("ready stage=source pid="),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn the_in_process_baseline_runs_the_same_sample() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let out = run_to_end(&["run", "--in-process"], dir.path());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    let (published, received, _, _) = summary_counts(&stdout);
+    assert_eq!((published, received), (5, 5));
+}
+
+fn write(path: &Path, bytes: &[u8]) {
+    std::fs::create_dir_all(path.parent().expect("parent")).expect("mkdir");
+    std::fs::write(path, bytes).expect("write");
+}
+
+#[test]
+fn corrupt_input_files_are_named_skipped_and_counted_while_the_source_goes_on() {
+    let sample =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/sample/kitti/object/training");
+    let data = tempfile::tempdir().expect("tmp");
+    let t = data.path().join("training");
+    let png = std::fs::read(sample.join("image_2/000107.png")).expect("png");
+    let png3 = std::fs::read(sample.join("image_3/000107.png")).expect("png");
+    let calib = std::fs::read_to_string(sample.join("calib/000107.txt")).expect("calib");
+    let velo = std::fs::read(sample.join("velodyne/000107.bin")).expect("bin");
+    // 000001: good. 000002: truncated left PNG. 000003: calib without P2. 000004: .bin of 15 bytes extra.
+    // 000005: good.
+    for id in ["000001", "000002", "000003", "000004", "000005"] {
+        write(&t.join(format!("image_2/{id}.png")), &png);
+        write(&t.join(format!("image_3/{id}.png")), &png3);
+        write(&t.join(format!("calib/{id}.txt")), calib.as_bytes());
+        write(&t.join(format!("velodyne/{id}.bin")), &velo);
+    }
+    write(&t.join("image_2/000002.png"), &png[..png.len() / 3]);
+    let no_p2: String = calib
+        .lines()
+        .filter(|l| !l.starts_with("P2:"))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    write(&t.join("calib/000003.txt"), no_p2.as_bytes());
+    let mut bad = velo.clone();
+    bad.extend_from_slice(&[0u8; 15]);
+    write(&t.join("velodyne/000004.bin"), &bad);
+
+    let cfg = data.path().join("pipeline.toml");
+    std::fs::write(
+        &cfg,
+        "[pipeline]\nmode = \"hybrid\"\n[source]\ndataset = \".\"\nlayout = \"object\"\nrate = \"max\"\n",
+    )
+    .expect("cfg");
+    let dir = tempfile::tempdir().expect("tmp");
+    let p = prefix("corrupt");
+    let out = run_to_end(
+        &[
+            "run",
+            "--config",
+            cfg.to_str().expect("utf8"),
+            "--bus-prefix",
+            &p,
+        ],
+        dir.path(),
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stdout}\n{stderr}");
+    assert!(stderr.contains("image_2/000002.png"), "{stderr}");
+    assert!(
+        stderr.contains("calib/000003.txt") && stderr.contains("P2"),
+        "{stderr}"
+    );
+    assert!(stderr.contains("velodyne/000004.bin"), "{stderr}");
+    let (published, received, _, lost) = summary_counts(&stdout);
+    assert_eq!((published, received, lost), (2, 2, 0), "{stdout}");
+    assert!(stdout.contains("rejected 3"), "{stdout}");
+}
+
+#[test]
+fn an_unknown_config_key_is_an_error_that_names_it() {
+    let d = tempfile::tempdir().expect("tmp");
+    let cfg = d.path().join("bad.toml");
+    std::fs::write(&cfg, "[source]\nrate = \"10\"\nframerate = 5\n").expect("cfg");
+    let out = run_to_end(&["run", "--config", cfg.to_str().expect("utf8")], d.path());
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("framerate") && stderr.contains("bad.toml") && stderr.contains("[source]"),
+        "{stderr}"
+    );
+
+    std::fs::write(&cfg, "[sorce]\nrate = \"10\"\n").expect("cfg");
+    let out = run_to_end(&["run", "--config", cfg.to_str().expect("utf8")], d.path());
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("sorce"));
+}

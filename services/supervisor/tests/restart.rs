@@ -1,0 +1,150 @@
+//! Restart and clean shutdown, in a test binary of its own: it compares /dev/shm before and after, so no
+//! other test of this process may create segments meanwhile (cargo test runs test binaries one by one).
+
+use std::io::{BufRead, BufReader, Read};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn prop3d() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_prop3d"))
+}
+
+fn prefix(tag: &str) -> String {
+    format!("t-{tag}-{}", std::process::id())
+}
+
+struct Guard(Child);
+impl Drop for Guard {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn sigterm(pid: u32) {
+    // SAFETY: sending a signal to a process we started.
+    unsafe {
+        libc::kill(pid as libc::pid_t, libc::SIGTERM);
+    }
+}
+
+fn sigkill(pid: u32) {
+    // SAFETY: as above.
+    unsafe {
+        libc::kill(pid as libc::pid_t, libc::SIGKILL);
+    }
+}
+
+fn shm_entries() -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with("iox2_"))
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+fn status_json(run_dir: &Path, prefix: &str) -> Option<serde_json::Value> {
+    let path: PathBuf = run_dir.join(prefix).join("status.json");
+    let text = std::fs::read_to_string(path).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
+fn stage<'a>(s: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
+    s["stages"]
+        .as_array()
+        .and_then(|a| a.iter().find(|x| x["name"] == name))
+        .expect("stage in status")
+}
+
+fn wait_for(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
+    let end = Instant::now() + timeout;
+    while Instant::now() < end {
+        if f() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    panic!("timed out waiting for {what}");
+}
+
+#[test]
+fn a_stage_killed_with_sigkill_is_restarted_and_sigterm_leaves_no_shared_memory() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let p = prefix("restart");
+    let before = shm_entries();
+    let child = prop3d()
+        .args(["run", "--loop", "--rate", "20", "--bus-prefix", &p])
+        .env("PROP3D_RUN_DIR", dir.path())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn");
+    let mut sup = Guard(child);
+    // Drain stdout so the sink never blocks on a full pipe.
+    let stdout = sup.0.stdout.take().expect("stdout");
+    let out_thread = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = BufReader::new(stdout).read_to_string(&mut s);
+        s
+    });
+    let stderr = sup.0.stderr.take().expect("stderr");
+    let err_thread = std::thread::spawn(move || {
+        BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+            .collect::<Vec<_>>()
+            .join("\n")
+    });
+
+    let mut sink_pid = 0u64;
+    wait_for("frames at the sink", Duration::from_secs(60), || {
+        status_json(dir.path(), &p).is_some_and(|s| {
+            let k = stage(&s, "sink");
+            sink_pid = k["pid"].as_u64().unwrap_or(0);
+            k["frames_in"].as_u64().unwrap_or(0) >= 3
+        })
+    });
+    sigkill(sink_pid as u32);
+    wait_for(
+        "the sink to be restarted and receive again",
+        Duration::from_secs(60),
+        || {
+            status_json(dir.path(), &p).is_some_and(|s| {
+                let k = stage(&s, "sink");
+                k["restarts"].as_u64() == Some(1)
+                    && k["pid"].as_u64().is_some_and(|pid| pid != sink_pid)
+                    && k["frames_in"].as_u64().unwrap_or(0) >= 3
+            })
+        },
+    );
+    // `prop3d status` sees the same.
+    let st = prop3d()
+        .args(["status", "--bus-prefix", &p])
+        .env("PROP3D_RUN_DIR", dir.path())
+        .output()
+        .expect("status");
+    let st_out = String::from_utf8_lossy(&st.stdout);
+    assert!(st.status.success(), "{st_out}");
+    assert!(
+        st_out.contains("sink") && st_out.contains("source") && st_out.contains("restarts"),
+        "{st_out}"
+    );
+
+    sigterm(sup.0.id());
+    let status = sup.0.wait().expect("wait");
+    let stdout = out_thread.join().expect("stdout");
+    let stderr = err_thread.join().expect("stderr");
+    assert!(status.success(), "exit {status:?}\n{stderr}");
+    assert!(stderr.contains("stage died; restarting"), "{stderr}");
+    // Every segment this run created is gone (the supervisor removed the dead sink's too).
+    let after = shm_entries();
+    let leaked: Vec<_> = after.iter().filter(|e| !before.contains(e)).collect();
+    assert!(leaked.is_empty(), "left in /dev/shm: {leaked:?}\n{stderr}");
+    assert!(stdout.contains("latency summary"), "{stdout}");
+}
