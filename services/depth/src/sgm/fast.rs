@@ -47,9 +47,10 @@ pub struct Sgm {
     /// Row states of the vertical path and the two diagonals, previous and current (`w * nd` each).
     st: [Vec<u8>; 6],
     cost_row: Vec<u8>,
-    rowsum: Vec<u16>,
     lr: Vec<u8>,
-    rl_tmp: Vec<u8>,
+    rl: Vec<u8>,
+    /// WTA scratch (`nd`).
+    wta_tmp: Vec<u16>,
     best: Vec<i32>,
     bcost: Vec<u32>,
     claim_d: Vec<i32>,
@@ -108,14 +109,14 @@ impl Sgm {
             },
             cost_tmp: vec![0; n_stripes * nd],
             st,
-            cost_row: vec![0; w * nd],
-            rowsum: vec![0; w * nd],
-            lr: vec![0; w * nd],
-            rl_tmp: vec![0; 2 * nd],
-            best: vec![-1; w],
-            bcost: vec![0; w],
-            claim_d: vec![0; w],
-            claim_c: vec![0; w],
+            cost_row: vec![0; 2 * w * nd],
+            lr: vec![0; 2 * w * nd],
+            rl: vec![0; 2 * nd],
+            wta_tmp: vec![0; nd],
+            best: vec![-1; w * h],
+            bcost: vec![0; w * h],
+            claim_d: vec![0; w * h],
+            claim_c: vec![0; w * h],
             post: PostProcessor::new(w, h),
             cfg,
         })
@@ -250,96 +251,83 @@ impl Sgm {
         }
     }
 
+    /// Bottom-to-top pass as a two-stage row pipeline: iteration `i` runs, at the same time, stage A on
+    /// row `h-1-i` (costs, bottom-up path(s), left-right path) and stage B on the row below it, which A
+    /// finished in the previous iteration (right-left path fused with the sum and the WTA). One
+    /// `rayon::join` per row; the row buffers A writes and B reads are double-buffered by row parity.
     fn pass2(&mut self, disp: &mut [f32]) {
         let (w, h, nd, sw, pw, isa) = (self.w, self.h, self.nd, self.sw, self.pw, self.isa);
         let (p1, lut, uniq) = (self.cfg.p1, &self.lut, self.cfg.uniqueness);
         let (cl, crr, img) = (&self.census_l, &self.crr, &self.pad_l);
         let geo = Geo { w, h, nd, pw };
         let eight = self.cfg.paths == Paths::Eight;
-        for y in (0..h).rev() {
+        let stored = Stored {
+            s8: &self.store8,
+            s16: &self.store16,
+            sw,
+        };
+        for it in 0..=h {
+            let ya = (it < h).then(|| h - 1 - it);
+            let yb = (it > 0).then(|| h - it);
+            // Row-parity halves: `x0` belongs to rows with slot 0, `x1` to slot 1.
             let [a0, a1, b0, b1, c0, c1] = &mut self.st;
-            let flip = (h - 1 - y) % 2 == 0;
-            let (v_p, v_c) = if flip { (&*a1, a0) } else { (&*a0, a1) };
-            // Diagonal states exist only with 8 paths (empty vectors otherwise).
-            let (da_p, da_c, db_p, db_c) = if flip {
-                (&*b1, b0, &*c1, c0)
+            let (cost0, cost1) = self.cost_row.split_at_mut(w * nd);
+            let (lr0, lr1) = self.lr.split_at_mut(w * nd);
+            // A writes the halves of its row's slot; B reads the other slot (row ya + 1).
+            // slot(ya) = it % 2, and B's row ya + 1 is in the other one (also when there is no ya).
+            let a_slot = it % 2;
+            let (v_c, v_p, da_c, da_p, db_c, db_p, cost_a, cost_b, lr_a, lr_b) = if a_slot == 0 {
+                (a0, &*a1, b0, &*b1, c0, &*c1, cost0, &*cost1, lr0, &*lr1)
             } else {
-                (&*b0, b1, &*c0, c1)
+                (a1, &*a0, b1, &*b0, c1, &*c0, cost1, &*cost0, lr1, &*lr0)
             };
             let prev = Prev3 {
                 v: v_p,
                 a: da_p,
                 b: db_p,
             };
-            let stored = Stored {
-                s8: &self.store8,
-                s16: &self.store16,
-                sw,
-            };
-            let chunk = sw * nd;
-            // (a) costs, bottom-up path(s), partial sums, in stripes.
-            let da_len = if eight { chunk } else { 1 };
-            self.cost_row
-                .par_chunks_mut(chunk)
-                .zip(v_c.par_chunks_mut(chunk))
-                .zip(self.rowsum.par_chunks_mut(chunk))
-                .zip(da_c.par_chunks_mut(da_len))
-                .zip(db_c.par_chunks_mut(da_len))
-                .enumerate()
-                .for_each(|(s, ((((cost, v), sum), da), db))| {
-                    pass2_row_a(
-                        isa,
-                        geo,
-                        y,
-                        s * sw,
-                        eight,
-                        cost,
-                        v,
-                        da,
-                        db,
-                        sum,
-                        prev,
-                        stored,
-                        cl,
-                        crr,
-                        img,
-                        p1,
-                        lut,
-                    );
-                });
-            // (b) left-right and right-left at the same time.
-            let (cost_row, lr, rowsum, rl_tmp) = (
-                &self.cost_row,
-                &mut self.lr,
-                &mut self.rowsum,
-                &mut self.rl_tmp,
-            );
+            let (rl, scratch) = (&mut self.rl, &mut self.wta_tmp);
+            let b_rows = yb.map(|y| {
+                (
+                    &mut disp[y * w..(y + 1) * w],
+                    &mut self.best[y * w..(y + 1) * w],
+                    &mut self.bcost[y * w..(y + 1) * w],
+                )
+            });
             rayon::join(
-                || horizontal_lr(isa, geo, y, cost_row, lr, img, p1, lut),
-                || horizontal_rl(isa, geo, y, cost_row, rowsum, rl_tmp, img, p1, lut),
-            );
-            // (c) winner-take-all in stripes.
-            let drow = &mut disp[y * w..(y + 1) * w];
-            let lr = &self.lr;
-            self.rowsum
-                .par_chunks_mut(chunk)
-                .zip(lr.par_chunks(chunk))
-                .zip(self.best.par_chunks_mut(sw))
-                .zip(self.bcost.par_chunks_mut(sw))
-                .zip(drow.par_chunks_mut(sw))
-                .for_each(|((((sum, lr), best), bcost), d)| {
-                    wta_stripe(isa, nd, uniq, sum, lr, best, bcost, d);
-                });
-            // (d) left-right check of the row.
-            lr_check_row(
-                &self.best,
-                &self.bcost,
-                drow,
-                &mut self.claim_d,
-                &mut self.claim_c,
-                self.cfg.lr_max_diff,
+                || {
+                    if let Some(y) = ya {
+                        row_a(
+                            isa, geo, y, eight, cost_a, v_c, da_c, db_c, lr_a, prev, cl, crr, img,
+                            p1, lut,
+                        );
+                    }
+                },
+                || {
+                    if let (Some(y), Some((d, best, bcost))) = (yb, b_rows) {
+                        let vert = Vert {
+                            stored,
+                            v: prev.v,
+                            a: prev.a,
+                            b: prev.b,
+                            eight,
+                        };
+                        row_b(
+                            isa, geo, y, uniq, cost_b, lr_b, vert, rl, scratch, best, bcost, d,
+                            img, p1, lut,
+                        );
+                    }
+                },
             );
         }
+        // Left-right check, rows in parallel.
+        let max_diff = self.cfg.lr_max_diff;
+        disp.par_chunks_mut(w)
+            .zip(self.best.par_chunks(w))
+            .zip(self.bcost.par_chunks(w))
+            .zip(self.claim_d.par_chunks_mut(w))
+            .zip(self.claim_c.par_chunks_mut(w))
+            .for_each(|((((d, b), c), cd), cc)| lr_check_row(b, c, d, cd, cc, max_diff));
     }
 }
 
@@ -367,17 +355,6 @@ struct Stored<'a> {
     s8: &'a [u8],
     s16: &'a [u16],
     sw: usize,
-}
-
-/// `dst[i] += src[i]` (u16 += u8) over a length that is a multiple of `LANES`.
-#[inline(always)]
-fn add_u8(dst: &mut [u16], src: &[u8]) {
-    for k in 0..src.len() / LANES {
-        let o = k * LANES;
-        let (a, b) = (ld16(dst, o), ld8(src, o));
-        let r: [u16; LANES] = std::array::from_fn(|i| a[i] + u16::from(b[i]));
-        dst[o..o + LANES].copy_from_slice(&r);
-    }
 }
 
 #[inline(always)]
@@ -504,8 +481,10 @@ multiversion! {
             for k in 0..nd / LANES {
                 let q = k * LANES;
                 let (a, b, c) = (ld8(&tb[r.clone()], q), ld8(&d1[r.clone()], q), ld8(&d2[r.clone()], q));
-                let v: [u16; LANES] =
-                    std::array::from_fn(|i| u16::from(a[i]) + u16::from(b[i]) + u16::from(c[i]));
+                let mut v = [0u16; LANES];
+                for i in 0..LANES {
+                    v[i] = u16::from(a[i]) + u16::from(b[i]) + u16::from(c[i]);
+                }
                 o[q..q + LANES].copy_from_slice(&v);
             }
         }
@@ -514,18 +493,16 @@ multiversion! {
 }
 
 multiversion! {
-    fn pass2_row_a(
+    fn row_a(
         geo: Geo,
         y: usize,
-        x0: usize,
         eight: bool,
         cost: &mut [u8],
         v: &mut [u8],
         da: &mut [u8],
         db: &mut [u8],
-        sum: &mut [u16],
+        lr: &mut [u8],
         prev: Prev3<'_>,
-        stored: Stored<'_>,
         cl: &[u64],
         crr: &[u64],
         img: &[u8],
@@ -533,24 +510,21 @@ multiversion! {
         lut: &[u8; 256],
     ) {
         let Geo { w, h, nd, pw } = geo;
-        let ws = v.len() / nd;
         let crow = &crr[y * (w + nd)..(y + 1) * (w + nd)];
-        let s = x0 / stored.sw;
-        for xl in 0..ws {
-            let x = x0 + xl;
-            let r = xl * nd..(xl + 1) * nd;
-            let c = &mut cost[r.clone()];
-            cost_pixel(cl[y * w + x], crow, x, w, c);
+        let mut mn_lr = 0u8;
+        for x in 0..w {
+            let r = x * nd..(x + 1) * nd;
+            cost_pixel(cl[y * w + x], crow, x, w, &mut cost[r.clone()]);
             let c = &cost[r.clone()];
             let i0 = pixel(img, pw, x, y);
+            // Bottom-up (and, with 8 paths, the two bottom diagonals).
             if y + 1 == h {
                 v[r.clone()].copy_from_slice(c);
             } else {
                 let di = (i0 - pixel(img, pw, x, y + 1)).unsigned_abs() as usize;
-                let p = &prev.v[x * nd..(x + 1) * nd];
+                let p = &prev.v[r.clone()];
                 path_step(p, min_u8(p), c, &mut v[r.clone()], p1, lut[di]);
             }
-            let srow = &mut sum[r.clone()];
             if eight {
                 if y + 1 == h || x == 0 {
                     da[r.clone()].copy_from_slice(c);
@@ -566,125 +540,133 @@ multiversion! {
                     let p = &prev.b[(x + 1) * nd..(x + 2) * nd];
                     path_step(p, min_u8(p), c, &mut db[r.clone()], p1, lut[di]);
                 }
-                let base = s * stored.sw * h * nd + (y * ws + xl) * nd;
-                let st = &stored.s16[base..base + nd];
-                for k in 0..nd / LANES {
-                    let q = k * LANES;
-                    let (a, b, c) = (ld8(&v[r.clone()], q), ld8(&da[r.clone()], q), ld8(&db[r.clone()], q));
-                    let t = ld16(st, q);
-                    let o: [u16; LANES] = std::array::from_fn(|i| {
-                        t[i] + u16::from(a[i]) + u16::from(b[i]) + u16::from(c[i])
-                    });
-                    srow[q..q + LANES].copy_from_slice(&o);
-                }
+            }
+            // Left-right.
+            if x == 0 {
+                lr[..nd].copy_from_slice(c);
+                mn_lr = min_u8(c);
             } else {
-                let base = s * stored.sw * h * nd + (y * ws + xl) * nd;
-                let st = &stored.s8[base..base + nd];
-                for k in 0..nd / LANES {
-                    let q = k * LANES;
-                    let (a, t) = (ld8(&v[r.clone()], q), ld8(st, q));
-                    let o: [u16; LANES] = std::array::from_fn(|i| u16::from(t[i]) + u16::from(a[i]));
-                    srow[q..q + LANES].copy_from_slice(&o);
-                }
+                let (done, rest) = lr.split_at_mut(x * nd);
+                let p = &done[(x - 1) * nd..];
+                let di = (i0 - pixel(img, pw, x - 1, y)).unsigned_abs() as usize;
+                mn_lr = path_step(p, mn_lr, c, &mut rest[..nd], p1, lut[di]);
             }
         }
     }
 }
 
-multiversion! {
-    fn horizontal_lr(
-        geo: Geo,
-        y: usize,
-        cost_row: &[u8],
-        lr: &mut [u8],
-        img: &[u8],
-        p1: u8,
-        lut: &[u8; 256],
-    ) {
-        let Geo { w, nd, pw, .. } = geo;
-        lr[..nd].copy_from_slice(&cost_row[..nd]);
-        let mut mn = min_u8(&lr[..nd]);
-        for x in 1..w {
-            let (done, rest) = lr.split_at_mut(x * nd);
-            let prev = &done[(x - 1) * nd..];
-            let di = (pixel(img, pw, x, y) - pixel(img, pw, x - 1, y)).unsigned_abs() as usize;
-            mn = path_step(prev, mn, &cost_row[x * nd..(x + 1) * nd], &mut rest[..nd], p1, lut[di]);
-        }
-    }
+/// Read access to the vertical (and diagonal) path costs of the row stage B works on.
+#[derive(Debug, Clone, Copy)]
+struct Vert<'a> {
+    stored: Stored<'a>,
+    /// Bottom-up path of the row, and with 8 paths the two bottom diagonals.
+    v: &'a [u8],
+    a: &'a [u8],
+    b: &'a [u8],
+    eight: bool,
 }
 
 multiversion! {
-    fn horizontal_rl(
+    fn row_b(
         geo: Geo,
         y: usize,
-        cost_row: &[u8],
-        rowsum: &mut [u16],
-        tmp: &mut [u8],
-        img: &[u8],
-        p1: u8,
-        lut: &[u8; 256],
-    ) {
-        let Geo { w, nd, pw, .. } = geo;
-        let (mut a, mut b) = tmp.split_at_mut(nd);
-        a.copy_from_slice(&cost_row[(w - 1) * nd..]);
-        add_u8(&mut rowsum[(w - 1) * nd..], a);
-        let mut mn = min_u8(a);
-        for x in (0..w - 1).rev() {
-            let di = (pixel(img, pw, x, y) - pixel(img, pw, x + 1, y)).unsigned_abs() as usize;
-            mn = path_step(a, mn, &cost_row[x * nd..(x + 1) * nd], b, p1, lut[di]);
-            add_u8(&mut rowsum[x * nd..(x + 1) * nd], b);
-            std::mem::swap(&mut a, &mut b);
-        }
-    }
-}
-
-multiversion! {
-    fn wta_stripe(
-        nd: usize,
         uniq: u8,
-        sum: &mut [u16],
+        cost: &[u8],
         lr: &[u8],
+        vert: Vert<'_>,
+        rl: &mut [u8],
+        scratch: &mut [u16],
         best: &mut [i32],
         bcost: &mut [u32],
         disp: &mut [f32],
+        img: &[u8],
+        p1: u8,
+        lut: &[u8; 256],
     ) {
-        for (xl, ((b, bc), out)) in best.iter_mut().zip(bcost.iter_mut()).zip(disp.iter_mut()).enumerate() {
-            let s = &mut sum[xl * nd..(xl + 1) * nd];
-            let l = &lr[xl * nd..(xl + 1) * nd];
-            add_u8(s, l);
-            // Argmin with the lowest index on ties: minimum of (cost << 16 | d).
-            let mut acc = [u32::MAX; LANES];
+        let Geo { w, h, nd, pw } = geo;
+        let sw = vert.stored.sw;
+        let (mut ra, mut rb) = rl.split_at_mut(nd);
+        let mut mn = 0u8;
+        let sc = &mut scratch[..nd];
+        for x in (0..w).rev() {
+            let r = x * nd..(x + 1) * nd;
+            let c = &cost[r.clone()];
+            // Right-left, into `rb` (its predecessor is in `ra`).
+            if x + 1 == w {
+                rb[..nd].copy_from_slice(c);
+                mn = min_u8(c);
+            } else {
+                let di = (pixel(img, pw, x, y) - pixel(img, pw, x + 1, y)).unsigned_abs() as usize;
+                mn = path_step(&ra[..nd], mn, c, &mut rb[..nd], p1, lut[di]);
+            }
+            // S(x, d) = every path, and its minimum.
+            let (s, xl) = (x / sw, x % sw);
+            let ws = sw.min(w - s * sw);
+            let base = s * sw * h * nd + (y * ws + xl) * nd;
+            let (l, q, v) = (&lr[r.clone()], &rb[..nd], &vert.v[r.clone()]);
+            let mut macc = [u16::MAX; LANES];
             for k in 0..nd / LANES {
-                let v = ld16(s, k * LANES);
+                let o = k * LANES;
+                let (lv, qv, vv) = (ld8(l, o), ld8(q, o), ld8(v, o));
+                let mut t = if vert.eight {
+                    let (av, bv) = (ld8(&vert.a[r.clone()], o), ld8(&vert.b[r.clone()], o));
+                    let mut t = ld16(vert.stored.s16, base + o);
+                    for i in 0..LANES {
+                        t[i] += u16::from(av[i]) + u16::from(bv[i]);
+                    }
+                    t
+                } else {
+                    let sv = ld8(vert.stored.s8, base + o);
+                    let mut t = [0u16; LANES];
+                    for i in 0..LANES {
+                        t[i] = u16::from(sv[i]);
+                    }
+                    t
+                };
                 for i in 0..LANES {
-                    acc[i] = acc[i].min((u32::from(v[i]) << 16) | (k * LANES + i) as u32);
+                    t[i] += u16::from(lv[i]) + u16::from(qv[i]) + u16::from(vv[i]);
+                    macc[i] = macc[i].min(t[i]);
+                }
+                sc[o..o + LANES].copy_from_slice(&t);
+            }
+            std::mem::swap(&mut ra, &mut rb);
+            let mn_s = macc.iter().fold(u16::MAX, |a, &b| a.min(b));
+            // The lowest disparity reaching it (ties go to the smaller disparity).
+            let mut bd = 0;
+            for k in 0..nd / LANES {
+                let t = ld16(sc, k * LANES);
+                let mut mask = 0u32;
+                for i in 0..LANES {
+                    mask |= u32::from(t[i] == mn_s) << i;
+                }
+                if mask != 0 {
+                    bd = k * LANES + mask.trailing_zeros() as usize;
+                    break;
                 }
             }
-            let packed = acc.iter().fold(u32::MAX, |a, &b| a.min(b));
-            let (mn, bd) = ((packed >> 16) as u16, (packed & 0xffff) as usize);
             if uniq > 0 {
                 let mut acc = [u16::MAX; LANES];
                 let bd16 = bd as u16;
                 for k in 0..nd / LANES {
-                    let v = ld16(s, k * LANES);
+                    let t = ld16(sc, k * LANES);
                     for i in 0..LANES {
                         let d = (k * LANES + i) as u16;
                         let near = d.abs_diff(bd16) <= 1;
-                        acc[i] = acc[i].min(if near { u16::MAX } else { v[i] });
+                        acc[i] = acc[i].min(if near { u16::MAX } else { t[i] });
                     }
                 }
                 let second = acc.iter().fold(u16::MAX, |a, &b| a.min(b));
-                if u32::from(second) * (100 - u32::from(uniq)) < u32::from(mn) * 100 {
-                    *b = -1;
-                    *bc = u32::MAX;
-                    *out = INVALID_DISP;
+                if u32::from(second) * (100 - u32::from(uniq)) < u32::from(mn_s) * 100 {
+                    best[x] = -1;
+                    bcost[x] = u32::MAX;
+                    disp[x] = INVALID_DISP;
                     continue;
                 }
             }
-            *b = bd as i32;
-            *bc = u32::from(mn);
-            *out = if bd > 0 && bd + 1 < nd {
-                subpixel(bd, u32::from(s[bd - 1]), u32::from(mn), u32::from(s[bd + 1]))
+            best[x] = bd as i32;
+            bcost[x] = u32::from(mn_s);
+            disp[x] = if bd > 0 && bd + 1 < nd {
+                subpixel(bd, u32::from(sc[bd - 1]), u32::from(mn_s), u32::from(sc[bd + 1]))
             } else {
                 bd as f32
             };

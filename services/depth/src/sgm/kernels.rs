@@ -165,34 +165,45 @@ pub(crate) fn cost_pixel(cl: u64, crr_row: &[u64], x: usize, w: usize, out: &mut
 
 /// One SGM path step in u8 lanes: `out[d] = cost[d] + min(prev[d], prev[d±1] + p1, mn + p2) - mn` with
 /// `mn = min(prev)` given by the caller; returns `min(out)`. Exact for the bounds in the module docs
-/// (saturation never changes a minimum; the out-of-range neighbours read as 255, which never wins).
+/// (saturation never changes a minimum).
+///
+/// The interior `1..n-1` runs in `LANES`-wide blocks whose three loads (`d-1`, `d`, `d+1`) all stay
+/// inside the slice (the last block is moved back to end at `n-1` and overlaps the one before: it
+/// recomputes the same values); the two edges, which have one neighbour, are scalar.
 #[inline(always)]
 pub(crate) fn path_step(prev: &[u8], mn: u8, cost: &[u8], out: &mut [u8], p1: u8, p2: u8) -> u8 {
     let n = cost.len();
-    let kn = n / LANES;
+    let prev = &prev[..n];
+    let out = &mut out[..n];
     let big = mn.saturating_add(p2);
+    let f = |c: u8, l: u8, r: u8, co: u8| {
+        co.wrapping_add(c.min(l.min(r).saturating_add(p1)).min(big).wrapping_sub(mn))
+    };
+    out[0] = f(prev[0], u8::MAX, prev[1], cost[0]);
+    out[n - 1] = f(prev[n - 1], prev[n - 2], u8::MAX, cost[n - 1]);
+    let mut m = out[0].min(out[n - 1]);
+    if n < LANES + 2 {
+        for d in 1..n - 1 {
+            out[d] = f(prev[d], prev[d - 1], prev[d + 1], cost[d]);
+            m = m.min(out[d]);
+        }
+        return m;
+    }
     let mut acc = [u8::MAX; LANES];
-    for k in 0..kn {
-        let o = k * LANES;
-        let c = ld8(prev, o);
-        let l: [u8; LANES] = if k == 0 {
-            std::array::from_fn(|i| if i == 0 { u8::MAX } else { c[i - 1] })
-        } else {
-            ld8(prev, o - 1)
-        };
-        let r: [u8; LANES] = if k + 1 == kn {
-            std::array::from_fn(|i| if i + 1 == LANES { u8::MAX } else { c[i + 1] })
-        } else {
-            ld8(prev, o + 1)
-        };
-        let co = ld8(cost, o);
+    for k in 0..(n - 2).div_ceil(LANES) {
+        let o = (1 + k * LANES).min(n - 1 - LANES);
+        let (c, l, r, co) = (
+            ld8(prev, o),
+            ld8(prev, o - 1),
+            ld8(prev, o + 1),
+            ld8(cost, o),
+        );
         let mut res = [0u8; LANES];
         for i in 0..LANES {
-            let m = c[i].min(l[i].min(r[i]).saturating_add(p1)).min(big);
-            res[i] = co[i].wrapping_add(m.wrapping_sub(mn));
+            res[i] = f(c[i], l[i], r[i], co[i]);
             acc[i] = acc[i].min(res[i]);
         }
         out[o..o + LANES].copy_from_slice(&res);
     }
-    acc.iter().fold(u8::MAX, |a, &b| a.min(b))
+    acc.iter().fold(m, |a, &b| a.min(b))
 }
