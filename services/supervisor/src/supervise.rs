@@ -28,6 +28,11 @@ use prop3d_frames::{StageId, StageStats, StatsMsg};
 use crate::cli::{RunArgs, STAGES};
 use crate::status::{StageStatus, Status, run_dir};
 
+/// The pipeline `prop3d run` runs without `--config` (deploy/config/default.toml, built in).
+pub const EMBEDDED_CONFIG: &str = include_str!("../../../deploy/config/default.toml");
+/// Where its relative paths point from: the config folder of this source tree.
+pub const EMBEDDED_CONFIG_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/config");
+
 /// One supervised stage.
 #[derive(Debug)]
 struct Stage {
@@ -59,10 +64,11 @@ pub fn effective_config(a: &RunArgs) -> anyhow::Result<(toml::Table, PathBuf)> {
                 .unwrap_or_default();
             (table, base)
         }
-        None => (
-            toml::Table::new(),
-            std::env::current_dir().unwrap_or_default(),
-        ),
+        None => {
+            let table: toml::Table =
+                toml::from_str(EMBEDDED_CONFIG).context("parsing the embedded default config")?;
+            (table, PathBuf::from(EMBEDDED_CONFIG_DIR))
+        }
     };
     let section = |t: &mut toml::Table, name: &str| -> anyhow::Result<toml::Table> {
         match t.remove(name) {

@@ -78,8 +78,25 @@ fn a_stage_killed_with_sigkill_is_restarted_and_sigterm_leaves_no_shared_memory(
     let dir = tempfile::tempdir().expect("tmp");
     let p = prefix("restart");
     let before = shm_entries();
+    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/sample/kitti/odometry");
+    let cfg = dir.path().join("pipeline.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[pipeline]\nstages = [\"source\", \"sink\"]\nrestart_backoff_ms = 100\n\
+             [source]\ndataset = {:?}\nrate = \"20\"\nloop = true\n",
+            sample.to_string_lossy()
+        ),
+    )
+    .expect("config");
     let child = prop3d()
-        .args(["run", "--loop", "--rate", "20", "--bus-prefix", &p])
+        .args([
+            "run",
+            "--config",
+            cfg.to_str().expect("utf8"),
+            "--bus-prefix",
+            &p,
+        ])
         .env("PROP3D_RUN_DIR", dir.path())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())

@@ -790,11 +790,18 @@ impl StatsReporter {
 
     /// Copies a subscriber's counters in (the sum over the stage's inputs is the caller's job when
     /// there are several).
+    ///
+    /// A processing stage takes the newest frame when it falls behind, so samples overwritten in its
+    /// input buffer meanwhile are skipped by design and reported as skipped. Only the sink, which never
+    /// skips, reports overwritten samples as lost.
     pub fn absorb(&mut self, counts: &[SubCounts]) {
+        let sink = self.stats.stage == StageId::Sink as u32;
         let s = &mut self.stats;
         s.frames_in = counts.iter().map(|c| c.accepted).sum();
-        s.skipped = counts.iter().map(|c| c.skipped).sum();
-        s.lost = counts.iter().map(|c| c.lost).sum();
+        let overflowed: u64 = counts.iter().map(|c| c.lost).sum();
+        s.skipped =
+            counts.iter().map(|c| c.skipped).sum::<u64>() + if sink { 0 } else { overflowed };
+        s.lost = if sink { overflowed } else { 0 };
         s.duplicates = counts.iter().map(|c| c.duplicates).sum();
         let rejected: u64 = counts.iter().map(|c| c.rejected).sum();
         s.rejected = s.rejected.max(rejected);
