@@ -334,11 +334,12 @@ impl ProposalStage {
                         continue;
                     };
                     let g = &groups[sl.group];
-                    let first_iz = if shape.plane == 0 {
+                    let far = if shape.plane == 0 {
                         0
                     } else {
                         sweep::far_start(grids, &shape, ix)
                     };
+                    let first_iz = far.max(sweep::view_start(grids, &shape, ix, &camera));
                     let job = RowJob {
                         grids,
                         prior: g.prior,

@@ -318,3 +318,34 @@ pub fn far_start(grids: &VoxelGrids, sh: &BoxShape, ix: usize) -> usize {
     let iz = ((zc - spec.z_min) / s - sh.lz as f32 * 0.5).floor() + 1.0;
     iz.max(0.0) as usize
 }
+
+/// Lateral margin of [`view_start`] (m): more than the offset of camera 2 from the rectified frame's
+/// origin (6 cm in KITTI) and the rounding of the frustum test.
+pub const VIEW_MARGIN_M: f32 = 0.5;
+
+/// The first `iz` at which a candidate of row `ix` can overlap the camera's horizontal field of view.
+/// Before it the box lies entirely beside the view, where no in-image point can fall (the clouds are
+/// cropped to the image), so it is empty and is not evaluated. Uses the rectified `P2` (`u = fx x/z +
+/// cx`).
+pub fn view_start(grids: &VoxelGrids, sh: &BoxShape, ix: usize, cam: &crate::grid::Camera) -> usize {
+    let spec = grids.spec();
+    let s = spec.voxel_m;
+    let (fx, cx, w) = (cam.p2[0], cam.p2[2], cam.width as f32);
+    if !(fx > 0.0 && cx > 0.0 && w > cx) {
+        return 0;
+    }
+    let x_left = spec.x_min + ix as f32 * s;
+    let x_right = x_left + sh.lx as f32 * s;
+    // The box can be in view once its far face is deep enough: x_left < z (w - cx)/fx on the right,
+    // -x_right < z cx / fx on the left.
+    let z_need = if x_left > VIEW_MARGIN_M {
+        (x_left - VIEW_MARGIN_M) * fx / (w - cx)
+    } else if x_right < -VIEW_MARGIN_M {
+        (-x_right - VIEW_MARGIN_M) * fx / cx
+    } else {
+        return 0;
+    };
+    // far face z = z_min + (iz + lz) s >= z_need
+    let iz = ((z_need - spec.z_min) / s).floor() - sh.lz as f32;
+    iz.max(0.0) as usize
+}

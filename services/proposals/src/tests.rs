@@ -294,3 +294,55 @@ fn bad_inputs_are_errors_not_panics() {
     let (n, _) = stage.process(&pts, PLANE, camera(), &mut out[..3]).expect("ok");
     assert_eq!(n, 0);
 }
+
+#[test]
+fn boxes_skipped_beside_the_view_are_empty() {
+    let mut rng = Rng(5);
+    let gt = Box3d::new([4.0, 1.6, 6.0], 1.5, 1.6, 3.9, 0.0);
+    let cam = camera();
+    // Points of the scene that project inside the image, as the stage's inputs are.
+    let pts: Vec<[f32; 4]> = scene(&gt, &mut rng)
+        .into_iter()
+        .filter(|p| {
+            let (u, v, w) = cam.project(p[0], p[1], p[2]);
+            w > 0.5 && u >= 0.0 && u < 1242.0 && v >= 0.0 && v < 375.0
+        })
+        .collect();
+    let spec = GridSpec {
+        x_min: -12.0,
+        x_max: 12.0,
+        z_min: 0.0,
+        z_max: 30.0,
+        ..GridSpec::default()
+    };
+    let prior = [HeightPrior {
+        mean_m: 1.5,
+        sigma_m: 0.3,
+    }];
+    let mut g = VoxelGrids::new(spec, &prior, 1242, 375).expect("grids");
+    g.build(&pts, RoadPlane::new(PLANE).expect("plane"), cam)
+        .expect("build");
+    let grow = sweep::grow_voxels(0.2);
+    let mut skipped = 0;
+    for t in [[1.5f32, 1.6, 3.9], [1.7, 0.6, 0.8]] {
+        let tpl = Template {
+            class: 0,
+            size: t,
+            cluster_size: 1,
+        };
+        for orient in 0..2 {
+            let sh = sweep::box_shape(&g, &tpl, orient, 0, 1).expect("fits");
+            for ix in 0..=g.dims().nx - sh.lx {
+                let start = sweep::view_start(&g, &sh, ix, &cam);
+                for iz in 0..start.min(g.dims().nz + 1 - sh.lz) {
+                    skipped += 1;
+                    assert!(
+                        sweep::features(&g, 0, &sh, ix, iz, grow).is_none(),
+                        "non-empty box skipped at ix {ix} iz {iz}"
+                    );
+                }
+            }
+        }
+    }
+    assert!(skipped > 1000, "{skipped}");
+}

@@ -334,6 +334,9 @@ pub struct KittiProblem {
     stage: ProposalStage,
     frames: Vec<TrainFrame>,
     near_mask: Vec<bool>,
+    /// Most violating candidates used per frame and group (the constraints added per step).
+    pub negatives: usize,
+    heap: std::collections::BinaryHeap<std::cmp::Reverse<(u32, u32, u32)>>,
     /// Ground-truth boxes skipped (outside the grid, or no candidate with IoU >= `min_target_iou`).
     pub skipped: usize,
     pub used: usize,
@@ -455,6 +458,8 @@ impl KittiProblem {
             stage,
             frames,
             near_mask: vec![false; total],
+            negatives: 1,
+            heap: std::collections::BinaryHeap::new(),
             skipped,
             used,
         })
@@ -485,25 +490,30 @@ impl Problem for KittiProblem {
                     *m = true;
                 }
             }
-            // argmax_y [Delta(y) - E(y)]: far candidates have Delta = 1.
-            let mut best: Option<(f32, usize, f32)> = None;
+            // The `negatives` most violating y of argmax_y [Delta(y) - E(y)] (far candidates have
+            // Delta = 1): a bounded min-heap on the violation.
+            let m = self.negatives.max(1);
+            let heap = &mut self.heap;
+            heap.clear();
+            let mut offer = |v: f32, id: usize, loss: f32| {
+                let key = ordered(v);
+                if heap.len() < m {
+                    heap.push(std::cmp::Reverse((key, id as u32, loss.to_bits())));
+                } else if heap.peek().is_some_and(|r| key > r.0.0) {
+                    heap.pop();
+                    heap.push(std::cmp::Reverse((key, id as u32, loss.to_bits())));
+                }
+            };
             let mask = &self.near_mask;
             self.stage.for_each_candidate(g, |id, e| {
                 if !mask[id] {
-                    let v = 1.0 - e;
-                    if best.is_none_or(|b| v > b.0) {
-                        best = Some((v, id, 1.0));
-                    }
+                    offer(1.0 - e, id, 1.0);
                 }
             });
             for &(id, iou) in &f.near[g] {
                 let e = self.stage.energy_of(id as usize);
                 if e < f32::INFINITY {
-                    let loss = 1.0 - iou;
-                    let v = loss - e;
-                    if best.is_none_or(|b| v > b.0) {
-                        best = Some((v, id as usize, loss));
-                    }
+                    offer(1.0 - iou - e, id as usize, 1.0 - iou);
                 }
             }
             for &(id, _) in &f.near[g] {
@@ -511,23 +521,29 @@ impl Problem for KittiProblem {
                     *m = false;
                 }
             }
-            let Some((_, hat, loss)) = best else {
-                continue;
-            };
-            let Some(phi_hat) = self.stage.candidate_features(hat) else {
-                continue;
-            };
-            for t in f.targets.iter().filter(|t| t.0 == g) {
-                out.push(Pair {
-                    group: g,
-                    phi_gt: t.1,
-                    phi_hat,
-                    loss_hat: loss,
-                });
+            for std::cmp::Reverse((_, hat, loss)) in self.heap.drain() {
+                let Some(phi_hat) = self.stage.candidate_features(hat as usize) else {
+                    continue;
+                };
+                let loss = f32::from_bits(loss);
+                for t in f.targets.iter().filter(|t| t.0 == g) {
+                    out.push(Pair {
+                        group: g,
+                        phi_gt: t.1,
+                        phi_hat,
+                        loss_hat: loss,
+                    });
+                }
             }
         }
         Ok(())
     }
+}
+
+/// Order-preserving map of an f32 onto u32.
+fn ordered(v: f32) -> u32 {
+    let b = v.to_bits();
+    if b & 0x8000_0000 != 0 { !b } else { b | 0x8000_0000 }
 }
 
 #[derive(clap::Args, Debug)]
@@ -551,6 +567,10 @@ pub struct WeightsArgs {
     /// At most this many frames (0 = all).
     #[arg(long, default_value_t = 0)]
     pub max_frames: usize,
+    /// Most violating candidates per frame and class used as constraints in each step (1 = the
+    /// classic single most violated constraint).
+    #[arg(long, default_value_t = 64)]
+    pub negatives: usize,
 }
 
 /// `prop3d train weights`.
@@ -586,6 +606,7 @@ pub fn train_weights(args: &WeightsArgs) -> Result<()> {
     let mut loader = FrameLoader::new(args.mode, PlaneSource::Estimate, None);
     let t0 = std::time::Instant::now();
     let mut problem = KittiProblem::new(stage, &mut loader, &p.frames, &ids, &labels, variant)?;
+    problem.negatives = args.negatives;
     println!(
         "{} frames ({} with targets), {} targets, {} ground-truth boxes skipped, prepared in {:.1} s",
         ids.len(),
@@ -635,12 +656,13 @@ pub fn train_weights(args: &WeightsArgs) -> Result<()> {
     };
     let _ = writeln!(
         card,
-        "\n## {:?} weights, `prop3d train weights --mode {:?} --variant {:?} --epochs {} --c {}` (commit {})\n",
+        "\n## {:?} weights, `prop3d train weights --mode {:?} --variant {:?} --epochs {} --c {} --negatives {}` (commit {})\n",
         variant,
         args.mode,
         args.variant,
         args.epochs,
         args.c,
+        args.negatives,
         git_rev()
     );
     let _ = writeln!(
