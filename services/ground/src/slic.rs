@@ -4,8 +4,10 @@
 //! Differences from textbook SLIC, for speed and determinism on a 2-core ECU:
 //! - runs on the image downsampled by `downsample` (2x2 box filter for colour, mean of the valid
 //!   disparities for depth);
-//! - assignment is pixel-centric: each pixel compares itself with the 3x3 grid cells' centres around
-//!   its own cell (as in gSLICr), so rows are independent and run in parallel;
+//! - assignment is pixel-centric (as in gSLICr): each pixel compares itself with the centres of its own
+//!   grid cell and of the three neighbours on the side of the cell centre it lies on (2x2 instead of
+//!   3x3), so rows are independent and run in parallel, and the fast version streams each half cell
+//!   through its 4 candidates in branch-free loops;
 //! - the centre update sums in integers (colour, position, disparity in 1/16 px fixed point), so the
 //!   parallel version gives bit-identical labels to the scalar reference;
 //! - RGB instead of CIELAB, no connectivity post-pass (a disconnected fragment only adds pixels to its
@@ -20,6 +22,8 @@ const DISP_SCALE: f32 = 16.0;
 /// Fixed number of row chunks for the parallel update: independent of the thread count, so results do
 /// not depend on the machine.
 const N_CHUNKS: usize = 8;
+/// Largest grid step: the fast assignment keeps one grid cell's row segment (< 2 steps) on the stack.
+pub const MAX_STEP: u32 = 32;
 
 /// SLIC settings.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -44,7 +48,7 @@ impl Default for SlicConfig {
             step: 12,
             compactness: 12.0,
             disparity_weight: 4.0,
-            iterations: 4,
+            iterations: 3,
         }
     }
 }
@@ -122,7 +126,12 @@ pub struct Slic {
     rgb: Vec<u8>,
     /// Downsampled disparity (px), negative = invalid.
     disp: Vec<f32>,
+    /// The downsampled colour as f32, planar per row (`R[w] G[w] B[w]` for each row): what the fast
+    /// assignment streams through.
+    planar: Vec<f32>,
     labels: Vec<u32>,
+    /// Best distance so far per pixel (fast assignment).
+    best: Vec<f32>,
     centers: Vec<Center>,
     chunk_acc: Vec<Vec<Acc>>,
 }
@@ -136,7 +145,7 @@ impl Slic {
                 value: 0.0,
             });
         }
-        if cfg.step < 2 {
+        if cfg.step < 2 || cfg.step > MAX_STEP {
             return Err(SlicError::BadConfig {
                 field: "step",
                 value: f64::from(cfg.step),
@@ -176,8 +185,10 @@ impl Slic {
             grid_w,
             grid_h,
             rgb: vec![0; w * h * 3],
+            planar: vec![0.0; w * h * 3],
             disp: vec![-1.0; w * h],
             labels: vec![0; w * h],
+            best: vec![0.0; w * h],
             centers: vec![Center::default(); n],
             chunk_acc: vec![vec![Acc::default(); n]; N_CHUNKS],
         })
@@ -249,8 +260,9 @@ impl Slic {
         self.rgb
             .par_chunks_mut(w * 3)
             .zip(self.disp.par_chunks_mut(w))
+            .zip(self.planar.par_chunks_mut(w * 3))
             .enumerate()
-            .for_each(|(y, (rgb_row, disp_row))| {
+            .for_each(|(y, ((rgb_row, disp_row), planar_row))| {
                 for x in 0..w {
                     let mut s = [0u32; 3];
                     let (mut dsum, mut dn) = (0.0f32, 0u32);
@@ -275,7 +287,9 @@ impl Slic {
                         }
                     }
                     for k in 0..3 {
-                        rgb_row[x * 3 + k] = ((s[k] + area / 2) / area) as u8;
+                        let c = ((s[k] + area / 2) / area) as u8;
+                        rgb_row[x * 3 + k] = c;
+                        planar_row[k * w + x] = f32::from(c);
                     }
                     // Quantise to the fixed point used by the update, so both paths see the same values.
                     disp_row[x] = if dn > 0 {
@@ -318,7 +332,8 @@ impl Slic {
     ) -> Result<(), FrameError> {
         self.load(image, channels, disparity)?;
         self.init_centers();
-        for _ in 0..self.cfg.iterations.max(1) {
+        let iterations = self.cfg.iterations.max(1);
+        for it in 0..iterations {
             let ctx = Ctx::new(
                 &self.cfg,
                 &self.rgb,
@@ -327,13 +342,20 @@ impl Slic {
                 self.grid_w,
                 self.grid_h,
             );
-            let w = self.w;
+            let (w, h) = (self.w, self.h);
             let centers = &self.centers;
+            let planar = &self.planar;
+            let band = h.div_ceil(N_CHUNKS);
             self.labels
-                .par_chunks_mut(w)
+                .par_chunks_mut(band * w)
+                .zip(self.best.par_chunks_mut(band * w))
                 .enumerate()
-                .for_each(|(y, row)| ctx.assign_row(centers, y, row));
-            self.update(true);
+                .for_each(|(k, (labels, best))| {
+                    ctx.assign_band_fast(centers, k * band, labels, best, planar)
+                });
+            if it + 1 < iterations {
+                self.update(true);
+            }
         }
         Ok(())
     }
@@ -347,7 +369,8 @@ impl Slic {
     ) -> Result<(), FrameError> {
         self.load(image, channels, disparity)?;
         self.init_centers();
-        for _ in 0..self.cfg.iterations.max(1) {
+        let iterations = self.cfg.iterations.max(1);
+        for it in 0..iterations {
             let ctx = Ctx::new(
                 &self.cfg,
                 &self.rgb,
@@ -361,7 +384,10 @@ impl Slic {
                 let (centers, labels) = (&self.centers, &mut self.labels);
                 ctx.assign_row(centers, y, &mut labels[y * w..(y + 1) * w]);
             }
-            self.update(false);
+            // The centres after the last assignment are not used: no final update.
+            if it + 1 < iterations {
+                self.update(false);
+            }
         }
         Ok(())
     }
@@ -422,6 +448,18 @@ impl Slic {
     }
 }
 
+/// The candidate grid cells along one axis for a pixel at `pos` in cell `g` (of `n` cells of `step`):
+/// its own cell and the neighbour on the side of the cell centre it lies on (2 instead of 3, so 4
+/// candidate centres per pixel instead of 9; a centre rarely drifts by more than half a cell).
+#[inline]
+fn candidates(pos: usize, g: usize, n: usize, step: usize) -> (usize, usize) {
+    if pos < g * step + step / 2 {
+        (g.saturating_sub(1), g)
+    } else {
+        (g, (g + 1).min(n - 1))
+    }
+}
+
 /// Read-only context for the assignment step.
 struct Ctx<'a> {
     rgb: &'a [u8],
@@ -457,11 +495,91 @@ impl<'a> Ctx<'a> {
         }
     }
 
+    /// Pixel range `[lo, hi)` along one axis whose candidates (see [`candidates`]) include cell `g`.
+    #[inline]
+    fn window(g: usize, n: usize, step: usize, len: usize) -> (usize, usize) {
+        let lo = if g == 0 { 0 } else { (g - 1) * step + step / 2 };
+        let hi = if g + 1 >= n {
+            len
+        } else {
+            (g + 1) * step + step / 2
+        };
+        (lo, hi.min(len))
+    }
+
+    /// The assignment of the pixel rows `y0..y0 + labels.len() / w`, centre by centre (as textbook
+    /// SLIC) over each centre's window: long contiguous row runs, branch-free, so they vectorise. Each
+    /// pixel meets its candidate centres in increasing index with a strict `<`, exactly the order of the
+    /// pixel-centric [`Ctx::assign_row`], and every distance uses the same operations, so the labels are
+    /// identical.
+    fn assign_band_fast(
+        &self,
+        centers: &[Center],
+        y0: usize,
+        labels: &mut [u32],
+        best: &mut [f32],
+        planar: &[f32],
+    ) {
+        let w = self.w;
+        let rows = labels.len() / w;
+        let y1 = y0 + rows;
+        best.iter_mut().for_each(|b| *b = f32::INFINITY);
+        let (spatial, wd2) = (self.spatial, self.wd2);
+        for cy in 0..self.grid_h {
+            let (wy0, wy1) = Self::window(cy, self.grid_h, self.step, self.disp.len() / w);
+            let (ya, yb) = (wy0.max(y0), wy1.min(y1));
+            if ya >= yb {
+                continue;
+            }
+            for cx in 0..self.grid_w {
+                let k = cy * self.grid_w + cx;
+                let ctr = centers[k];
+                let (xa, xb) = Self::window(cx, self.grid_w, self.step, w);
+                let cvalid = if ctr.d > 0.0 { 1.0f32 } else { 0.0 };
+                let ku = k as u32;
+                for y in ya..yb {
+                    let dyy = (y as f32 - ctr.y).powi(2);
+                    let pr = &planar[y * 3 * w..(y + 1) * 3 * w];
+                    let (rs, gs, bs) = (
+                        &pr[xa..xb],
+                        &pr[w + xa..w + xb],
+                        &pr[2 * w + xa..2 * w + xb],
+                    );
+                    let ds = &self.disp[y * w + xa..y * w + xb];
+                    let o = (y - y0) * w;
+                    let be = &mut best[o + xa..o + xb];
+                    let la = &mut labels[o + xa..o + xb];
+                    let n = xb - xa;
+                    let (rs, gs, bs, ds, be, la) = (
+                        &rs[..n],
+                        &gs[..n],
+                        &bs[..n],
+                        &ds[..n],
+                        &mut be[..n],
+                        &mut la[..n],
+                    );
+                    for i in 0..n {
+                        let xf = (xa + i) as f32;
+                        let dc = (rs[i] - ctr.c[0]).powi(2)
+                            + (gs[i] - ctr.c[1]).powi(2)
+                            + (bs[i] - ctr.c[2]).powi(2);
+                        let dsp = (xf - ctr.x).powi(2) + dyy;
+                        let m = if ds[i] > 0.0 { cvalid } else { 0.0 };
+                        let dd = m * (ds[i] - ctr.d).powi(2);
+                        let dist = dc + spatial * dsp + wd2 * dd;
+                        let better = dist < be[i];
+                        be[i] = if better { dist } else { be[i] };
+                        la[i] = if better { ku } else { la[i] };
+                    }
+                }
+            }
+        }
+    }
+
     #[inline]
     fn assign_row(&self, centers: &[Center], y: usize, row: &mut [u32]) {
         let gy = (y / self.step).min(self.grid_h - 1);
-        let gy0 = gy.saturating_sub(1);
-        let gy1 = (gy + 1).min(self.grid_h - 1);
+        let (gy0, gy1) = candidates(y, gy, self.grid_h, self.step);
         let yf = y as f32;
         for (x, out) in row.iter_mut().enumerate() {
             let i = y * self.w + x;
@@ -472,8 +590,7 @@ impl<'a> Ctx<'a> {
             ];
             let d = self.disp[i];
             let gx = (x / self.step).min(self.grid_w - 1);
-            let gx0 = gx.saturating_sub(1);
-            let gx1 = (gx + 1).min(self.grid_w - 1);
+            let (gx0, gx1) = candidates(x, gx, self.grid_w, self.step);
             let xf = x as f32;
             let mut best = f32::INFINITY;
             let mut best_k = (gy * self.grid_w + gx) as u32;
