@@ -1,5 +1,8 @@
 //! `prop3d run --in-process`: the same stage libraries one after another in this process, without the
 //! bus. It is the baseline against which the cost of the process split is measured.
+//!
+//! Wired so far: source (decode into a reusable buffer) and depth (`DepthProcessor`, the code the depth
+//! daemon runs). Other stages in `[pipeline] stages` are reported as not run in-process.
 
 use std::process::ExitCode;
 use std::time::Instant;
@@ -25,6 +28,25 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     } else {
         frames.len()
     };
+    let pipeline: prop3d_config::PipelineSection = file.section("pipeline")?;
+    let mut depth = if pipeline.stages.iter().any(|s| s == "depth") {
+        let dcfg: prop3d_depth::config::DepthConfig = file.section("depth")?;
+        let dmode = match mode {
+            InputMode::Stereo => prop3d_depth::config::Mode::Stereo,
+            InputMode::Lidar => prop3d_depth::config::Mode::Lidar,
+            InputMode::Hybrid => prop3d_depth::config::Mode::Hybrid,
+        };
+        Some(prop3d_depth::stage::DepthProcessor::new(dcfg, dmode).context("[depth]")?)
+    } else {
+        None
+    };
+    for s in &pipeline.stages {
+        if !matches!(s.as_str(), "source" | "depth" | "sink") {
+            tracing::warn!(stage = %s, "not run in-process yet");
+        }
+    }
+    let mut depth_t = LatencyRecorder::new(n.max(1));
+    let mut lidar_pts: Vec<prop3d_frames::LidarPoint> = Vec::new();
     let mut source = LatencyRecorder::new(n.max(1));
     let mut e2e = LatencyRecorder::new(n.max(1));
     // Buffers allocated once, grown only by a larger frame.
@@ -34,15 +56,53 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     let mut rejected = 0u64;
     for f in frames.iter().take(n) {
         let t0 = Instant::now();
+        let mut t_depth = 0u64;
         let res = (|| -> anyhow::Result<()> {
-            prop3d_source::read_calib(cfg.layout, &f.calib)?;
+            let calib = prop3d_source::read_calib(cfg.layout, &f.calib)?;
+            let mut frame = prop3d_frames::FrameHeader::new(ok, 0);
+            frame.sample_id = f.id.parse().unwrap_or(prop3d_frames::FrameHeader::LIVE);
+            let mut stereo = None;
             if mode != InputMode::Lidar {
                 let (w, h, c) = prop3d_kitti::png_info(&f.left)?;
                 pair.resize(2 * (w * h * c) as usize, 0);
                 prop3d_kitti::decode_stereo_pair_into(&f.left, &f.right, &mut pair)?;
+                stereo = Some(prop3d_frames::StereoHeader {
+                    frame,
+                    width: w,
+                    height: h,
+                    format: if c == 3 { 3 } else { 1 },
+                    _reserved: 0,
+                    calib,
+                });
             }
+            let mut lidar = None;
             if mode != InputMode::Stereo {
                 prop3d_kitti::read_velodyne_into(&f.velodyne, &mut points)?;
+                lidar_pts.clear();
+                lidar_pts.extend(points.iter().map(|p| prop3d_frames::LidarPoint {
+                    x: p[0],
+                    y: p[1],
+                    z: p[2],
+                    reflectance: p[3],
+                }));
+                lidar = Some(prop3d_frames::LidarHeader {
+                    frame,
+                    n_points: lidar_pts.len() as u32,
+                    _reserved: 0,
+                    calib,
+                });
+            }
+            if let Some(d) = depth.as_mut() {
+                let t = Instant::now();
+                if let Some(h) = &stereo {
+                    d.process_stereo(h, &pair)
+                        .map_err(|e| anyhow::anyhow!("depth: {e}"))?;
+                }
+                if let Some(h) = &lidar {
+                    d.process_lidar(h, &lidar_pts)
+                        .map_err(|e| anyhow::anyhow!("depth: {e}"))?;
+                }
+                t_depth = t.elapsed().as_nanos() as u64;
             }
             Ok(())
         })();
@@ -50,14 +110,20 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         match res {
             Ok(()) => {
                 ok += 1;
-                source.record(dt);
+                let t_source = dt - t_depth;
+                source.record(t_source);
                 e2e.record(dt);
-                println!(
+                let mut line = format!(
                     "frame {}  e2e {:8.3} ms | source {:.3}",
                     f.id,
                     dt as f64 / 1e6,
-                    dt as f64 / 1e6
+                    t_source as f64 / 1e6
                 );
+                if depth.is_some() {
+                    depth_t.record(t_depth);
+                    line.push_str(&format!(" depth {:.3}", t_depth as f64 / 1e6));
+                }
+                println!("{line}");
             }
             Err(e) => {
                 rejected += 1;
@@ -70,7 +136,11 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         "  {:<22} {:>7} {:>10} {:>10} {:>10}",
         "", "frames", "p50", "p99", "max"
     );
-    for (name, r) in [("end-to-end", &e2e), ("stage source", &source)] {
+    let mut rows = vec![("end-to-end", &e2e), ("stage source", &source)];
+    if depth.is_some() {
+        rows.push(("stage depth", &depth_t));
+    }
+    for (name, r) in rows {
         let s = r.summary();
         println!(
             "  {name:<22} {:>7} {:>10.3} {:>10.3} {:>10.3}",
