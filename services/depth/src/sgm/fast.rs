@@ -42,12 +42,17 @@ pub struct Sgm {
     /// Pass-1 result, stripe-major `[stripe][y][x - x0][d]`: u8 with 4 paths, u16 with 8.
     store8: Vec<u8>,
     store16: Vec<u16>,
+    /// Per-column minimum of the vertical path state: pass 1 (`w`), pass 2 (two row slots of `w`).
+    vmin1: Vec<u8>,
+    vmin2: Vec<u8>,
     /// Per-stripe cost scratch (`nd` each).
     cost_tmp: Vec<u8>,
     /// Row states of the vertical path and the two diagonals, previous and current (`w * nd` each).
     st: [Vec<u8>; 6],
     cost_row: Vec<u8>,
     lr: Vec<u8>,
+    /// Stage A's partial path sums (all but right-left), two row slots.
+    psum: Vec<u16>,
     rl: Vec<u8>,
     /// WTA scratch (`nd`).
     wta_tmp: Vec<u16>,
@@ -107,10 +112,13 @@ impl Sgm {
             } else {
                 Vec::new()
             },
+            vmin1: vec![0; w],
+            vmin2: vec![0; 2 * w],
             cost_tmp: vec![0; n_stripes * nd],
             st,
             cost_row: vec![0; 2 * w * nd],
             lr: vec![0; 2 * w * nd],
+            psum: vec![0; 2 * w * nd],
             rl: vec![0; 2 * nd],
             wta_tmp: vec![0; nd],
             best: vec![-1; w * h],
@@ -197,10 +205,11 @@ impl Sgm {
         self.store8
             .par_chunks_mut(sw * h * nd)
             .zip(self.cost_tmp.par_chunks_mut(nd))
+            .zip(self.vmin1.par_chunks_mut(sw))
             .enumerate()
-            .for_each(|(s, (blk, cost))| {
+            .for_each(|(s, ((blk, cost), vmin))| {
                 let geo = Geo { w, h, nd, pw };
-                pass1_stripe(isa, geo, s * sw, blk, cost, cl, crr, img, p1, lut);
+                pass1_stripe(isa, geo, s * sw, blk, cost, vmin, cl, crr, img, p1, lut);
             });
     }
 
@@ -273,14 +282,21 @@ impl Sgm {
             let [a0, a1, b0, b1, c0, c1] = &mut self.st;
             let (cost0, cost1) = self.cost_row.split_at_mut(w * nd);
             let (lr0, lr1) = self.lr.split_at_mut(w * nd);
+            let (ps0, ps1) = self.psum.split_at_mut(w * nd);
+            let (vm0, vm1) = self.vmin2.split_at_mut(w);
             // A writes the halves of its row's slot; B reads the other slot (row ya + 1).
             // slot(ya) = it % 2, and B's row ya + 1 is in the other one (also when there is no ya).
             let a_slot = it % 2;
-            let (v_c, v_p, da_c, da_p, db_c, db_p, cost_a, cost_b, lr_a, lr_b) = if a_slot == 0 {
-                (a0, &*a1, b0, &*b1, c0, &*c1, cost0, &*cost1, lr0, &*lr1)
-            } else {
-                (a1, &*a0, b1, &*b0, c1, &*c0, cost1, &*cost0, lr1, &*lr0)
-            };
+            let (v_c, v_p, da_c, da_p, db_c, db_p, cost_a, cost_b, lr_a, ps_a, ps_b, vm_c, vm_p) =
+                if a_slot == 0 {
+                    (
+                        a0, &*a1, b0, &*b1, c0, &*c1, cost0, &*cost1, lr0, ps0, &*ps1, vm0, &*vm1,
+                    )
+                } else {
+                    (
+                        a1, &*a0, b1, &*b0, c1, &*c0, cost1, &*cost0, lr1, ps1, &*ps0, vm1, &*vm0,
+                    )
+                };
             let prev = Prev3 {
                 v: v_p,
                 a: da_p,
@@ -298,23 +314,16 @@ impl Sgm {
                 || {
                     if let Some(y) = ya {
                         row_a(
-                            isa, geo, y, eight, cost_a, v_c, da_c, db_c, lr_a, prev, cl, crr, img,
-                            p1, lut,
+                            isa, geo, y, eight, cost_a, v_c, da_c, db_c, lr_a, ps_a, vm_c, vm_p,
+                            stored, prev, cl, crr, img, p1, lut,
                         );
                     }
                 },
                 || {
                     if let (Some(y), Some((d, best, bcost))) = (yb, b_rows) {
-                        let vert = Vert {
-                            stored,
-                            v: prev.v,
-                            a: prev.a,
-                            b: prev.b,
-                            eight,
-                        };
                         row_b(
-                            isa, geo, y, uniq, cost_b, lr_b, vert, rl, scratch, best, bcost, d,
-                            img, p1, lut,
+                            isa, geo, y, uniq, cost_b, ps_b, rl, scratch, best, bcost, d, img, p1,
+                            lut,
                         );
                     }
                 },
@@ -401,6 +410,7 @@ multiversion! {
         x0: usize,
         blk: &mut [u8],
         cost: &mut [u8],
+        vmin: &mut [u8],
         cl: &[u64],
         crr: &[u64],
         img: &[u8],
@@ -418,11 +428,12 @@ multiversion! {
                 let out = &mut cur_row[xl * nd..(xl + 1) * nd];
                 if y == 0 {
                     cost_pixel(cl[y * w + x], crow, x, w, out);
+                    vmin[xl] = min_u8(out);
                 } else {
                     cost_pixel(cl[y * w + x], crow, x, w, cost);
                     let prev = &before[((y - 1) * ws + xl) * nd..((y - 1) * ws + xl + 1) * nd];
                     let di = (pixel(img, pw, x, y) - pixel(img, pw, x, y - 1)).unsigned_abs();
-                    path_step(prev, min_u8(prev), cost, out, p1, lut[di as usize]);
+                    vmin[xl] = path_step(prev, vmin[xl], cost, out, p1, lut[di as usize]);
                 }
             }
         }
@@ -502,6 +513,10 @@ multiversion! {
         da: &mut [u8],
         db: &mut [u8],
         lr: &mut [u8],
+        psum: &mut [u16],
+        vmin_c: &mut [u8],
+        vmin_p: &[u8],
+        stored: Stored<'_>,
         prev: Prev3<'_>,
         cl: &[u64],
         crr: &[u64],
@@ -520,10 +535,11 @@ multiversion! {
             // Bottom-up (and, with 8 paths, the two bottom diagonals).
             if y + 1 == h {
                 v[r.clone()].copy_from_slice(c);
+                vmin_c[x] = min_u8(c);
             } else {
                 let di = (i0 - pixel(img, pw, x, y + 1)).unsigned_abs() as usize;
                 let p = &prev.v[r.clone()];
-                path_step(p, min_u8(p), c, &mut v[r.clone()], p1, lut[di]);
+                vmin_c[x] = path_step(p, vmin_p[x], c, &mut v[r.clone()], p1, lut[di]);
             }
             if eight {
                 if y + 1 == h || x == 0 {
@@ -551,19 +567,37 @@ multiversion! {
                 let di = (i0 - pixel(img, pw, x - 1, y)).unsigned_abs() as usize;
                 mn_lr = path_step(p, mn_lr, c, &mut rest[..nd], p1, lut[di]);
             }
+            // Partial sum of every path but right-left, for stage B.
+            let sw = stored.sw;
+            let (s, xl) = (x / sw, x % sw);
+            let ws = sw.min(w - s * sw);
+            let base = s * sw * h * nd + (y * ws + xl) * nd;
+            let (l, vv) = (&lr[r.clone()], &v[r.clone()]);
+            for k in 0..nd / LANES {
+                let o = k * LANES;
+                let (lv, vv) = (ld8(l, o), ld8(vv, o));
+                let mut t = if eight {
+                    let (av, bv) = (ld8(&da[r.clone()], o), ld8(&db[r.clone()], o));
+                    let mut t = ld16(stored.s16, base + o);
+                    for i in 0..LANES {
+                        t[i] += u16::from(av[i]) + u16::from(bv[i]);
+                    }
+                    t
+                } else {
+                    let sv = ld8(stored.s8, base + o);
+                    let mut t = [0u16; LANES];
+                    for i in 0..LANES {
+                        t[i] = u16::from(sv[i]);
+                    }
+                    t
+                };
+                for i in 0..LANES {
+                    t[i] += u16::from(lv[i]) + u16::from(vv[i]);
+                }
+                psum[x * nd + o..x * nd + o + LANES].copy_from_slice(&t);
+            }
         }
     }
-}
-
-/// Read access to the vertical (and diagonal) path costs of the row stage B works on.
-#[derive(Debug, Clone, Copy)]
-struct Vert<'a> {
-    stored: Stored<'a>,
-    /// Bottom-up path of the row, and with 8 paths the two bottom diagonals.
-    v: &'a [u8],
-    a: &'a [u8],
-    b: &'a [u8],
-    eight: bool,
 }
 
 multiversion! {
@@ -572,8 +606,7 @@ multiversion! {
         y: usize,
         uniq: u8,
         cost: &[u8],
-        lr: &[u8],
-        vert: Vert<'_>,
+        psum: &[u16],
         rl: &mut [u8],
         scratch: &mut [u16],
         best: &mut [i32],
@@ -583,8 +616,7 @@ multiversion! {
         p1: u8,
         lut: &[u8; 256],
     ) {
-        let Geo { w, h, nd, pw } = geo;
-        let sw = vert.stored.sw;
+        let Geo { w, nd, pw, .. } = geo;
         let (mut ra, mut rb) = rl.split_at_mut(nd);
         let mut mn = 0u8;
         let sc = &mut scratch[..nd];
@@ -600,31 +632,13 @@ multiversion! {
                 mn = path_step(&ra[..nd], mn, c, &mut rb[..nd], p1, lut[di]);
             }
             // S(x, d) = every path, and its minimum.
-            let (s, xl) = (x / sw, x % sw);
-            let ws = sw.min(w - s * sw);
-            let base = s * sw * h * nd + (y * ws + xl) * nd;
-            let (l, q, v) = (&lr[r.clone()], &rb[..nd], &vert.v[r.clone()]);
+            let q = &rb[..nd];
             let mut macc = [u16::MAX; LANES];
             for k in 0..nd / LANES {
                 let o = k * LANES;
-                let (lv, qv, vv) = (ld8(l, o), ld8(q, o), ld8(v, o));
-                let mut t = if vert.eight {
-                    let (av, bv) = (ld8(&vert.a[r.clone()], o), ld8(&vert.b[r.clone()], o));
-                    let mut t = ld16(vert.stored.s16, base + o);
-                    for i in 0..LANES {
-                        t[i] += u16::from(av[i]) + u16::from(bv[i]);
-                    }
-                    t
-                } else {
-                    let sv = ld8(vert.stored.s8, base + o);
-                    let mut t = [0u16; LANES];
-                    for i in 0..LANES {
-                        t[i] = u16::from(sv[i]);
-                    }
-                    t
-                };
+                let (qv, mut t) = (ld8(q, o), ld16(psum, x * nd + o));
                 for i in 0..LANES {
-                    t[i] += u16::from(lv[i]) + u16::from(qv[i]) + u16::from(vv[i]);
+                    t[i] += u16::from(qv[i]);
                     macc[i] = macc[i].min(t[i]);
                 }
                 sc[o..o + LANES].copy_from_slice(&t);
