@@ -26,6 +26,7 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().cmd {
         Cmd::Ground(a) => prop3d_ground::cli::run(&a),
         Cmd::Train(a) => prop3d_ground::cli::train(&a).map(|_| ()),
-        Cmd::Eval(a) => prop3d_ground::cli::eval(&a).map(|_| ()),
+        Cmd::Eval(a) => prop3d_ground::cli::eval(&a)
+            .map(|rows| print!("{}", prop3d_ground::cli::eval_table(&rows))),
     }
 }

@@ -183,11 +183,22 @@ pub struct TrainArgs {
 }
 
 /// Labelled superpixels of a set of frames.
-#[derive(Debug, Default)]
+#[derive(Default)]
 pub struct Samples {
     pub x: Vec<[f32; FEATURE_DIM]>,
     pub y: Vec<bool>,
     pub frames: Vec<String>,
+}
+
+impl std::fmt::Debug for Samples {
+    /// Counts only: the feature vectors are tens of thousands of rows.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Samples")
+            .field("superpixels", &self.y.len())
+            .field("road", &self.positives())
+            .field("frames", &self.frames.len())
+            .finish()
+    }
 }
 
 impl Samples {
@@ -213,7 +224,6 @@ impl Samples {
 }
 
 /// Result of a training run.
-#[derive(Debug)]
 pub struct TrainReport {
     pub model: mlp::ModelFile,
     pub train: Samples,
@@ -223,6 +233,21 @@ pub struct TrainReport {
     pub held_out_road_recall: f64,
     pub held_out_road_precision: f64,
     pub final_loss: f64,
+}
+
+impl std::fmt::Debug for TrainReport {
+    /// The summary, not the weights (they are in the model file).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TrainReport")
+            .field("train", &self.train)
+            .field("held_out", &self.held_out)
+            .field("train_accuracy", &self.train_accuracy)
+            .field("held_out_accuracy", &self.held_out_accuracy)
+            .field("held_out_road_recall", &self.held_out_road_recall)
+            .field("held_out_road_precision", &self.held_out_road_precision)
+            .field("final_loss", &self.final_loss)
+            .finish()
+    }
 }
 
 fn kitti_root(arg: Option<&Path>) -> Result<PathBuf> {
@@ -702,6 +727,5 @@ pub fn eval(args: &EvalArgs) -> Result<Vec<EvalRow>> {
         }
         rows.extend(r);
     }
-    println!("{}", eval_table(&rows));
     Ok(rows)
 }

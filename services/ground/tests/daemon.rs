@@ -1,0 +1,244 @@
+//! The ground daemon loop over real iceoryx2 services (unique prefix per test).
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use prop3d_bus::{Bus, DEPTH, GROUND, STEREO};
+use prop3d_config::InputMode;
+use prop3d_frames::{
+    Calib, DepthHeader, FrameHeader, GroundPlane, PixelFormat, StageId, StereoHeader,
+};
+use prop3d_ground::daemon::{GroundSection, run_on};
+use prop3d_ground::plane::SplitMix64;
+
+fn calib() -> Calib {
+    Calib {
+        p2: [
+            721.5377,
+            0.0,
+            609.5593,
+            44.85728,
+            0.0,
+            721.5377,
+            172.854,
+            0.2163791,
+            0.0,
+            0.0,
+            1.0,
+            0.002745884,
+        ],
+        p3: [
+            721.5377,
+            0.0,
+            609.5593,
+            -339.5242,
+            0.0,
+            721.5377,
+            172.854,
+            2.199936,
+            0.0,
+            0.0,
+            1.0,
+            0.002729905,
+        ],
+        ..Calib::default()
+    }
+}
+
+/// Flattened LIDAR points: on the plane y = 1.7 + 0.01 z (with ground) or only a wall and a roof slab.
+fn cloud(ground: bool, seed: u64) -> Vec<f32> {
+    let mut rng = SplitMix64::new(seed);
+    let mut v = Vec::new();
+    for i in 0..20_000 {
+        let x = (rng.unit_f64() * 14.0 - 7.0) as f32;
+        let z = (rng.unit_f64() * 35.0 + 4.0) as f32;
+        let p = if ground {
+            [
+                x,
+                1.7 + 0.01 * z + (rng.unit_f64() as f32 - 0.5) * 0.04,
+                z,
+                0.3,
+            ]
+        } else if i % 2 == 0 {
+            [6.0, (rng.unit_f64() * 3.0 - 1.5) as f32, z, 0.3]
+        } else {
+            [x, (rng.unit_f64() * 0.6 - 0.2) as f32, z, 0.3]
+        };
+        v.extend_from_slice(&p);
+    }
+    v
+}
+
+fn spawn(
+    prefix: &str,
+    mode: InputMode,
+    stop: Arc<AtomicBool>,
+) -> std::thread::JoinHandle<anyhow::Result<()>> {
+    let prefix = prefix.to_owned();
+    std::thread::Builder::new()
+        .name("ground-daemon".into())
+        .spawn(move || {
+            let bus = Bus::with_prefix("ground-under-test", &prefix)?;
+            run_on(&bus, &GroundSection::default(), mode, "ground-test", || {
+                stop.load(Ordering::Relaxed)
+            })
+        })
+        .expect("spawn")
+}
+
+/// Receive the plane of frame `id`, re-sending with `send` until it arrives (the daemon may still be
+/// connecting).
+fn plane_of(
+    sub: &prop3d_bus::Sub<prop3d_frames::GroundPlaneMsg>,
+    id: u64,
+    mut send: impl FnMut(),
+) -> GroundPlane {
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(30) {
+        send();
+        let t1 = Instant::now();
+        while t1.elapsed() < Duration::from_millis(500) {
+            if let Some(r) = sub.receive().expect("receive")
+                && r.frame().frame_id == id
+            {
+                return r.payload()[0];
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+    panic!("no plane for frame {id} within 30 s");
+}
+
+#[test]
+fn lidar_mode_publishes_fallback_then_valid_planes() {
+    let prefix = format!("ground-test-lidar-{}", std::process::id());
+    let stop = Arc::new(AtomicBool::new(false));
+    let daemon = spawn(&prefix, InputMode::Lidar, stop.clone());
+    let bus = Bus::with_prefix("ground-test-driver", &prefix).expect("bus");
+    let mut depth = bus
+        .publisher(DEPTH, StageId::Depth, 4 * 20_000)
+        .expect("publisher");
+    let ground = bus.subscriber(GROUND).expect("subscriber");
+    let mut send = |id: u64, pts: &[f32]| {
+        let h = DepthHeader {
+            frame: FrameHeader::new(id, id * 100),
+            source: 2,
+            n_lidar_points: (pts.len() / 4) as u32,
+            calib: calib(),
+            ..DepthHeader::default()
+        };
+        depth
+            .publish_copy(h, prop3d_frames::now_ns(), pts)
+            .expect("publish");
+    };
+    let (bad, good) = (cloud(false, 1), cloud(true, 2));
+    let p = plane_of(&ground, 1, || send(1, &bad));
+    assert_eq!(
+        p.flags,
+        GroundPlane::FALLBACK,
+        "no ground: the prior, marked fallback"
+    );
+    assert_eq!(p.offset, 1.65);
+    let p = plane_of(&ground, 2, || send(2, &good));
+    assert_eq!(p.flags, GroundPlane::VALID);
+    assert!((p.offset - 1.7).abs() < 0.03, "{p:?}");
+    assert!(p.sigma > 0.0 && p.inlier_fraction > 0.8, "{p:?}");
+    let p2 = plane_of(&ground, 3, || send(3, &bad));
+    assert_eq!(p2.flags, GroundPlane::FALLBACK);
+    assert_eq!(
+        (p2.normal, p2.offset),
+        (p.normal, p.offset),
+        "the last good plane"
+    );
+    stop.store(true, Ordering::Relaxed);
+    daemon
+        .join()
+        .expect("daemon thread")
+        .expect("daemon exits cleanly");
+}
+
+#[test]
+fn stereo_mode_pairs_image_and_depth_of_a_real_frame() {
+    let Some(kitti) = prop3d_kitti::kitti_root() else {
+        eprintln!("shared/data/kitti not found: skipping");
+        return;
+    };
+    let frame =
+        prop3d_ground::data::load_frame(&kitti.join("object/training"), "000107", true, true)
+            .expect("frame");
+    let mut sgm = None;
+    let disp = prop3d_ground::data::stereo_disparity(&frame, &mut sgm)
+        .expect("sgm")
+        .to_vec();
+    let (p2, p3, r0, tr) = frame.calib.to_arrays();
+    let calib = Calib {
+        p2,
+        p3,
+        r0_rect: r0,
+        tr_velo_to_cam: tr,
+    };
+    let (w, h) = (frame.width as u32, frame.height as u32);
+    let prefix = format!("ground-test-stereo-{}", std::process::id());
+    let stop = Arc::new(AtomicBool::new(false));
+    let daemon = spawn(&prefix, InputMode::Stereo, stop.clone());
+    let bus = Bus::with_prefix("ground-test-driver", &prefix).expect("bus");
+    let n_img = (w * h * 3) as usize;
+    let mut stereo = bus
+        .publisher(STEREO, StageId::Source, 2 * n_img)
+        .expect("publisher");
+    let mut depth = bus
+        .publisher(DEPTH, StageId::Depth, (w * h) as usize)
+        .expect("publisher");
+    let ground = bus.subscriber(GROUND).expect("subscriber");
+    let mut payload = frame.left_rgb.clone();
+    payload.extend_from_slice(frame.right_rgb.as_deref().expect("right image"));
+    let mut id = 10;
+    let p = plane_of(&ground, 10, || {
+        let sh = StereoHeader {
+            frame: FrameHeader::new(id, id * 100),
+            width: w,
+            height: h,
+            format: PixelFormat::Rgb8 as u32,
+            _reserved: 0,
+            calib,
+        };
+        stereo
+            .publish_copy(sh, prop3d_frames::now_ns(), &payload)
+            .expect("publish");
+        let dh = DepthHeader {
+            frame: FrameHeader::new(id, id * 100),
+            source: 1,
+            width: w,
+            height: h,
+            focal_px: p2[0],
+            baseline_m: 0.54,
+            calib,
+            ..DepthHeader::default()
+        };
+        depth
+            .publish_copy(dh, prop3d_frames::now_ns(), &disp)
+            .expect("publish");
+        id = 10;
+    });
+    assert_eq!(p.flags, GroundPlane::VALID, "{p:?}");
+    // Against the LIDAR fit of the same frame.
+    let mut est = prop3d_ground::data::estimator_for(
+        Default::default(),
+        prop3d_ground::data::unused_mlp(),
+        &frame,
+    )
+    .expect("estimator");
+    let lidar = est.process_lidar(0, frame.lidar_rect.as_deref().expect("lidar"));
+    let plane = [p.normal[0], p.normal[1], p.normal[2], p.offset];
+    assert!(
+        prop3d_ground::plane::normal_angle_deg(&plane, &lidar.plane) < 2.0,
+        "{plane:?} vs {:?}",
+        lidar.plane
+    );
+    stop.store(true, Ordering::Relaxed);
+    daemon
+        .join()
+        .expect("daemon thread")
+        .expect("daemon exits cleanly");
+}
