@@ -23,10 +23,11 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     let file = ConfigFile::parse(&shown, &text)?;
     let (cfg, mode) = prop3d_source::resolve_config(&file, &prop3d_source::Overrides::default())?;
     let frames = prop3d_source::list_frames(&cfg)?;
-    let n = if cfg.max_frames > 0 {
-        frames.len().min(cfg.max_frames as usize)
-    } else {
-        frames.len()
+    // Like the source: once through, or `max_frames` frames round the list with `loop`.
+    let n = match (cfg.looping, cfg.max_frames) {
+        (true, m) if m > 0 => m as usize,
+        (_, m) if m > 0 => frames.len().min(m as usize),
+        _ => frames.len(),
     };
     let pipeline: prop3d_config::PipelineSection = file.section("pipeline")?;
     let mut depth = if pipeline.stages.iter().any(|s| s == "depth") {
@@ -54,7 +55,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     let mut points: Vec<[f32; 4]> = Vec::new();
     let mut ok = 0u64;
     let mut rejected = 0u64;
-    for f in frames.iter().take(n) {
+    for f in frames.iter().cycle().take(n) {
         let t0 = Instant::now();
         let mut t_depth = 0u64;
         let res = (|| -> anyhow::Result<()> {
