@@ -366,6 +366,25 @@ struct Stored<'a> {
     sw: usize,
 }
 
+/// How far ahead (pixels) stage A prefetches the stored top-down path.
+const PREFETCH_PX: usize = 6;
+
+/// Hints the CPU to fetch the cache line of `s[i]` (no effect on other targets or out of range).
+#[inline(always)]
+fn prefetch(s: &[u8], i: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(p) = s.get(i) {
+        // SAFETY: a prefetch has no architectural effect and never faults; `p` is a valid reference.
+        unsafe {
+            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                (p as *const u8).cast::<i8>(),
+            );
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (s, i);
+}
+
 #[inline(always)]
 fn pixel(img: &[u8], pw: usize, x: usize, y: usize) -> i32 {
     i32::from(img[(y + CENSUS_RY) * pw + x + CENSUS_RX])
@@ -572,6 +591,12 @@ multiversion! {
             let (s, xl) = (x / sw, x % sw);
             let ws = sw.min(w - s * sw);
             let base = s * sw * h * nd + (y * ws + xl) * nd;
+            // The stored rows come from DRAM (60 MB): ask for the one PREFETCH_PX pixels ahead.
+            if !eight && xl + PREFETCH_PX < ws {
+                for line in (0..nd).step_by(64) {
+                    prefetch(stored.s8, base + PREFETCH_PX * nd + line);
+                }
+            }
             let (l, vv) = (&lr[r.clone()], &v[r.clone()]);
             for k in 0..nd / LANES {
                 let o = k * LANES;
