@@ -258,12 +258,22 @@ pub struct BuildStats {
     pub occupied_voxels: usize,
 }
 
-/// Index of the occupancy volume.
-pub const VOL_OCC: usize = 0;
-/// Index of the "not free" volume (`1 - F`).
-pub const VOL_NOT_FREE: usize = 1;
+/// Index of the packed occupancy / not-free volume: each voxel holds `P + (1 - F) << 16`. Box sums of
+/// both fit their 16 bits for boxes under 65 536 voxels (checked by the stage for its templates), and the
+/// wrapping inclusion-exclusion keeps each half exact, so one accumulator serves both potentials.
+pub const VOL_OCC_NF: usize = 0;
+/// Shift of the not-free count in [`VOL_OCC_NF`].
+pub const NF_SHIFT: u32 = 16;
+/// Largest box (voxels) whose packed sums are exact.
+pub const MAX_PACKED_BOX_VOXELS: usize = 65_535;
 /// Index of the first height-prior volume (one per prior, in the order given to [`VoxelGrids::new`]).
-pub const VOL_HEIGHT: usize = 2;
+pub const VOL_HEIGHT: usize = 1;
+
+/// Splits a packed [`VOL_OCC_NF`] box sum into `(sum P, sum (1 - F))`.
+#[inline]
+pub fn unpack_occ_nf(v: u32) -> (u32, u32) {
+    (v & 0xFFFF, v >> NF_SHIFT)
+}
 
 /// All grids of one frame and their accumulators, allocated once.
 #[derive(Debug)]
@@ -340,7 +350,7 @@ impl VoxelGrids {
         self.dims
     }
 
-    /// Number of volumes (2 + number of height priors).
+    /// Number of volumes (1 packed occupancy / free-space + number of height priors).
     pub fn volumes(&self) -> usize {
         self.nv
     }
@@ -384,6 +394,12 @@ impl VoxelGrids {
         let nz1 = self.dims.nz + 1;
         let start = ((vol * (self.dims.nx + 1) + x) * (self.dims.nl + 1) + l) * nz1;
         &self.integral[start..start + nz1]
+    }
+
+    /// `(sum P, sum (1 - F))` over a box of fewer than 65 536 voxels.
+    #[inline]
+    pub fn occ_nf_sums(&self, x0: usize, x1: usize, l0: usize, l1: usize, z0: usize, z1: usize) -> (u32, u32) {
+        unpack_occ_nf(self.box_sum(VOL_OCC_NF, x0, x1, l0, l1, z0, z1))
     }
 
     /// Sum of volume `vol` over the half-open voxel box `[x0,x1) x [l0,l1) x [z0,z1)`.
@@ -588,7 +604,7 @@ impl VoxelGrids {
                     let (done, todo) = data.split_at_mut((ix + 1) * vplane);
                     let slab = &mut todo[..vplane];
                     let xc = spec.x_min + (ix as f32 + 0.5) * s;
-                    if vol == VOL_NOT_FREE {
+                    if vol == VOL_OCC_NF {
                         for iz in 0..nz {
                             let zc = spec.z_min + (iz as f32 + 0.5) * s;
                             col_y[iz] = plane.y_at(xc, zc);
@@ -602,12 +618,7 @@ impl VoxelGrids {
                         let orow = &occ[(ix * nl + l) * nz..(ix * nl + l + 1) * nz];
                         let dst = &mut slab[(l + 1) * (nz + 1) + 1..(l + 2) * (nz + 1)];
                         match vol {
-                            VOL_OCC => {
-                                for (d, &o) in dst.iter_mut().zip(orow) {
-                                    *d = o as u32;
-                                }
-                            }
-                            VOL_NOT_FREE => {
+                            VOL_OCC_NF => {
                                 let hl = spec.layer_center_height(l);
                                 let p = &cam.p2;
                                 for iz in 0..nz {
@@ -631,7 +642,7 @@ impl VoxelGrids {
                                             + ((u / ds) as usize).min(dw - 1);
                                         w < depth[pi]
                                     };
-                                    dst[iz] = (!free) as u32;
+                                    dst[iz] = orow[iz] as u32 | (((!free) as u32) << NF_SHIFT);
                                 }
                             }
                             _ => {

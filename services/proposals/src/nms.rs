@@ -45,6 +45,18 @@ pub struct Nms {
     /// Nodes: (kept box, next node).
     nodes: Vec<(u32, u32)>,
     boxes: Vec<[f32; 4]>,
+    /// `cell_size(b)` for `b` in `BIN_MIN..BIN_MIN + cell_sizes.len()`.
+    cell_sizes: Vec<f32>,
+}
+
+/// Smallest size bin with a precomputed cell size (sides below 1 px share the bins around 0).
+const BIN_MIN: i32 = -64;
+
+/// `floor(x) as i32` without libm (the build's baseline x86-64 has no SSE4.1 `roundss`).
+#[inline]
+fn ifloor(x: f32) -> i32 {
+    let i = x as i32;
+    if (i as f32) > x { i - 1 } else { i }
 }
 
 const EMPTY: u64 = u64::MAX;
@@ -53,7 +65,15 @@ impl Nms {
     pub fn new(delta: f32, capacity: usize, _width: u32, _height: u32) -> Self {
         let log_step = if delta > 0.5 { (1.0 / delta).ln() } else { f32::INFINITY };
         let slots = (capacity * 9 * 2).next_power_of_two().max(64);
+        let cell_sizes = if log_step.is_finite() {
+            (BIN_MIN..BIN_MIN + 160)
+                .map(|b| (1.0 - delta) * ((b + 1) as f32 * log_step).exp())
+                .collect()
+        } else {
+            Vec::new()
+        };
         Self {
+            cell_sizes,
             delta,
             capacity,
             log_step,
@@ -88,13 +108,14 @@ impl Nms {
 
     #[inline]
     fn size_bin(&self, side: f32) -> i32 {
-        (side.max(1e-3).ln() / self.log_step).floor() as i32
+        let max = BIN_MIN + self.cell_sizes.len() as i32 - 2;
+        ifloor(side.max(1e-3).ln() / self.log_step).clamp(BIN_MIN + 1, max)
     }
 
     /// Cell size of size bin `b`: `(1 - delta)` times the bin's largest side.
     #[inline]
     fn cell_size(&self, b: i32) -> f32 {
-        (1.0 - self.delta) * ((b + 1) as f32 * self.log_step).exp()
+        self.cell_sizes[(b - BIN_MIN) as usize]
     }
 
     #[inline]
@@ -163,7 +184,7 @@ impl Nms {
         let (mx, my) = (0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3]));
         let (bw, bh) = (self.size_bin(w), self.size_bin(h));
         let (sx, sy) = (self.cell_size(bw), self.cell_size(bh));
-        let (cx, cy) = ((mx / sx).floor() as i32, (my / sy).floor() as i32);
+        let (cx, cy) = (ifloor(mx / sx), ifloor(my / sy));
         // The centre cell first; a suppressing box moves to the front of its list, since the next
         // candidates (its 3D neighbours) are most likely suppressed by it again.
         const ORDER: [(i32, i32); 9] = [
@@ -203,7 +224,7 @@ impl Nms {
             let sy = self.cell_size(nbh);
             for nbw in bw - 1..=bw + 1 {
                 let sx = self.cell_size(nbw);
-                let key = Self::key(nbw, nbh, (mx / sx).floor() as i32, (my / sy).floor() as i32);
+                let key = Self::key(nbw, nbh, ifloor(mx / sx), ifloor(my / sy));
                 self.push(key, id);
             }
         }

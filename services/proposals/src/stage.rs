@@ -181,6 +181,17 @@ impl ProposalStage {
                 nms: Nms::new(cfg.nms_delta, cfg.k, max_width, max_height),
             });
         }
+        if let Some(big) = slots
+            .iter()
+            .filter_map(|s| s.shape)
+            .find(|s| s.voxels() > crate::grid::MAX_PACKED_BOX_VOXELS)
+        {
+            let _ = big;
+            return Err(Error::BadConfig {
+                field: "templates",
+                reason: "a template box exceeds 65535 voxels (the packed occupancy sums)",
+            });
+        }
         let rows = d.nx * slots.len();
         if rows * d.nz > u32::MAX as usize {
             return Err(Error::BadConfig {
@@ -485,28 +496,55 @@ fn decode(
 }
 
 /// The clipped 2D box of an axis-aligned (yaw 0 / 90 deg) candidate, `None` if it crosses the camera
-/// plane or misses the image.
+/// plane or misses the image. The extremes of the projection are at the box's corners; for a rectified
+/// `P2` (`p1 = p8 = p9 = 0`) `u` depends on `(x, z)` only and `v` on `(y, z)` only, so 4 + 4 corner
+/// projections with one division per face depth suffice. Other cameras take all 8 corners.
 pub fn project_box(c: &CandidateBox, cam: &Camera) -> Option<[f32; 4]> {
     let [h, w, l] = c.size;
     let (dx, dz) = if c.yaw == 0.0 { (l, w) } else { (w, l) };
     let [x, y, z] = c.location;
-    let mut b = [
-        f32::INFINITY,
-        f32::INFINITY,
-        f32::NEG_INFINITY,
-        f32::NEG_INFINITY,
-    ];
-    for cx in [x - 0.5 * dx, x + 0.5 * dx] {
-        for cy in [y, y - h] {
-            for cz in [z - 0.5 * dz, z + 0.5 * dz] {
-                let (u, v, ww) = cam.project(cx, cy, cz);
-                if ww < 0.5 {
-                    return None;
+    let p = &cam.p2;
+    let (xa, xb) = (x - 0.5 * dx, x + 0.5 * dx);
+    let (za, zb) = (z - 0.5 * dz, z + 0.5 * dz);
+    let (ya, yb) = (y - h, y);
+    let b = if p[1] == 0.0 && p[8] == 0.0 && p[9] == 0.0 {
+        let (wa, wb) = (p[10] * za + p[11], p[10] * zb + p[11]);
+        if wa < 0.5 || wb < 0.5 {
+            return None;
+        }
+        let (ia, ib) = (1.0 / wa, 1.0 / wb);
+        let u = |x: f32, z: f32, iw: f32| (p[0] * x + p[2] * z + p[3]) * iw;
+        let v = |y: f32, z: f32, iw: f32| (p[5] * y + p[6] * z + p[7]) * iw;
+        let us = [u(xa, za, ia), u(xb, za, ia), u(xa, zb, ib), u(xb, zb, ib)];
+        let vs = [v(ya, za, ia), v(yb, za, ia), v(ya, zb, ib), v(yb, zb, ib)];
+        let fold = |a: [f32; 4]| {
+            (
+                a[0].min(a[1]).min(a[2].min(a[3])),
+                a[0].max(a[1]).max(a[2].max(a[3])),
+            )
+        };
+        let ((u0, u1), (v0, v1)) = (fold(us), fold(vs));
+        [u0, v0, u1, v1]
+    } else {
+        let mut b = [
+            f32::INFINITY,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NEG_INFINITY,
+        ];
+        for cx in [xa, xb] {
+            for cy in [ya, yb] {
+                for cz in [za, zb] {
+                    let (u, v, ww) = cam.project(cx, cy, cz);
+                    if ww < 0.5 {
+                        return None;
+                    }
+                    b = [b[0].min(u), b[1].min(v), b[2].max(u), b[3].max(v)];
                 }
-                b = [b[0].min(u), b[1].min(v), b[2].max(u), b[3].max(v)];
             }
         }
-    }
+        b
+    };
     let (wm, hm) = (cam.width as f32 - 1.0, cam.height as f32 - 1.0);
     let b = [
         b[0].clamp(0.0, wm),

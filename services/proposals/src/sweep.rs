@@ -21,7 +21,7 @@
 //! candidates (fixed template, orientation, plane and `x`) for all `z` positions from 4 accumulator rows
 //! per box sum, in loops the compiler vectorises; [`features`] is the scalar reference.
 
-use crate::grid::{HEIGHT_PRIOR_SCALE, VOL_HEIGHT, VOL_NOT_FREE, VOL_OCC, VoxelGrids};
+use crate::grid::{HEIGHT_PRIOR_SCALE, NF_SHIFT, VOL_HEIGHT, VOL_OCC_NF, VoxelGrids};
 use crate::model::{Template, Weights};
 
 /// Growth of the height-contrast box on every face (m), Sec. 3.1.
@@ -125,9 +125,10 @@ pub fn box_sums(
     let (x1, l1, z1) = (ix + sh.lx, sh.l0 + sh.lh, iz + sh.lz);
     let vh = VOL_HEIGHT + prior;
     let g = grown(grids, sh, ix, iz, grow);
+    let (p, nf) = grids.occ_nf_sums(ix, x1, sh.l0, l1, iz, z1);
     [
-        grids.box_sum(VOL_OCC, ix, x1, sh.l0, l1, iz, z1),
-        grids.box_sum(VOL_NOT_FREE, ix, x1, sh.l0, l1, iz, z1),
+        p,
+        nf,
         grids.box_sum(vh, ix, x1, sh.l0, l1, iz, z1),
         grids.box_sum(vh, g[0], g[1], g[2], g[3], g[4], g[5]),
     ]
@@ -265,8 +266,7 @@ pub fn sweep_row(job: &RowJob<'_>, out: &mut [f32]) -> (f32, f32) {
     let gw = job.grow;
     let (gx0, gx1) = (x0.saturating_sub(gw), (x1 + gw).min(d.nx));
     let (gl0, gl1) = (l0.saturating_sub(gw), (l1 + gw).min(d.nl));
-    let r_occ = rows(VOL_OCC, x0, x1, l0, l1);
-    let r_nf = rows(VOL_NOT_FREE, x0, x1, l0, l1);
+    let r_occ = rows(VOL_OCC_NF, x0, x1, l0, l1);
     let r_h = rows(vh, x0, x1, l0, l1);
     let r_hg = rows(vh, gx0, gx1, gl0, gl1);
     let inv = 1.0 / sh.voxels() as f32;
@@ -279,19 +279,18 @@ pub fn sweep_row(job: &RowJob<'_>, out: &mut [f32]) -> (f32, f32) {
     while i0 < n {
         let m = CHUNK.min(n - i0);
         let mut sp = [0u32; CHUNK];
-        let mut snf = [0u32; CHUNK];
         let mut shi = [0u32; CHUNK];
         let mut shg = [0u32; CHUNK];
         window_sums(r_occ, sh.lz, 0, d.nz, i0, &mut sp[..m]);
-        window_sums(r_nf, sh.lz, 0, d.nz, i0, &mut snf[..m]);
         window_sums(r_h, sh.lz, 0, d.nz, i0, &mut shi[..m]);
         window_sums(r_hg, sh.lz, gw, d.nz, i0, &mut shg[..m]);
         let o = &mut out[i0..i0 + m];
         for k in 0..m {
             let h = shi[k] as f32;
             let shell = shg[k].wrapping_sub(shi[k]) as f32;
-            let e = w0 * sp[k] as f32 + w1 * snf[k] as f32 + w2 * h + w3 * h / (shell + eps);
-            let e = if sp[k] == 0 { f32::INFINITY } else { e };
+            let (p, nf) = (sp[k] & 0xFFFF, sp[k] >> NF_SHIFT);
+            let e = w0 * p as f32 + w1 * nf as f32 + w2 * h + w3 * h / (shell + eps);
+            let e = if p == 0 { f32::INFINITY } else { e };
             o[k] = e;
             if e < f32::INFINITY {
                 lo = lo.min(e);

@@ -109,9 +109,12 @@ fn fused_grid_build_matches_scalar_reference() {
         for l in 0..d.nl {
             for z in (0..d.nz).step_by(3) {
                 let want = grids.reference_values(x, l, z).expect("built");
-                let got: Vec<u32> = (0..grids.volumes())
-                    .map(|v| grids.box_sum(v, x, x + 1, l, l + 1, z, z + 1))
-                    .collect();
+                let (p, nf) = grids.occ_nf_sums(x, x + 1, l, l + 1, z, z + 1);
+                let mut got = vec![p, nf];
+                got.extend(
+                    (crate::grid::VOL_HEIGHT..grids.volumes())
+                        .map(|v| grids.box_sum(v, x, x + 1, l, l + 1, z, z + 1)),
+                );
                 assert_eq!(got, want, "voxel {x} {l} {z}");
                 n_occ += want[0] as usize;
                 n_free += (want[1] == 0) as usize;
@@ -122,7 +125,7 @@ fn fused_grid_build_matches_scalar_reference() {
     // Re-building with other points leaves no trace of the previous frame.
     grids.build(&pts[..10], plane, camera()).expect("rebuild");
     assert_eq!(grids.occupied_list().len(), 10.min(grids.occupied_list().len()));
-    let total = grids.box_sum(0, 0, d.nx, 0, d.nl, 0, d.nz);
+    let (total, _) = grids.occ_nf_sums(0, d.nx, 0, d.nl, 0, d.nz);
     assert_eq!(total as usize, grids.occupied_list().len());
 }
 
@@ -143,9 +146,11 @@ fn free_space_behind_a_wall_is_not_free_and_in_front_is() {
     let l = g.spec().below_road_layers + 5;
     let iz_front = ((6.0 - 2.0) / 0.2) as usize;
     let iz_back = ((15.0 - 2.0) / 0.2) as usize;
-    assert_eq!(g.box_sum(1, ix, ix + 1, l, l + 1, iz_front, iz_front + 1), 0);
-    assert_eq!(g.box_sum(1, ix, ix + 1, l, l + 1, iz_back, iz_back + 1), 1);
-    assert_eq!(g.box_sum(0, ix, ix + 1, l, l + 1, iz_back, iz_back + 1), 0);
+    assert_eq!(g.occ_nf_sums(ix, ix + 1, l, l + 1, iz_front, iz_front + 1), (0, 0));
+    assert_eq!(g.occ_nf_sums(ix, ix + 1, l, l + 1, iz_back, iz_back + 1), (0, 1));
+    // The wall itself: occupied, not free.
+    let iz_wall = ((10.05 - 2.0) / 0.2) as usize;
+    assert_eq!(g.occ_nf_sums(ix, ix + 1, l, l + 1, iz_wall, iz_wall + 1), (1, 1));
 }
 
 #[test]
@@ -345,4 +350,51 @@ fn boxes_skipped_beside_the_view_are_empty() {
         }
     }
     assert!(skipped > 1000, "{skipped}");
+}
+
+#[test]
+fn fast_2d_projection_matches_the_eight_corners_and_the_geometry_crate() {
+    use crate::stage::{CandidateBox, project_box};
+    let cam = camera();
+    let mut skewed = cam;
+    skewed.p2[1] = 1e-3; // not rectified: forces the 8-corner path
+    let calib = prop3d_geometry::Calibration::from_projections(&P2, &P2).expect("calib");
+    let mut rng = Rng(11);
+    let mut n = 0;
+    for _ in 0..2000 {
+        let c = CandidateBox {
+            class: 0,
+            template: 0,
+            location: [rng.f() * 40.0 - 20.0, 1.0 + rng.f(), rng.f() * 60.0],
+            size: [0.5 + rng.f() * 2.0, 0.4 + rng.f() * 2.0, 0.4 + rng.f() * 5.0],
+            yaw: if rng.f() < 0.5 { 0.0 } else { std::f32::consts::FRAC_PI_2 },
+        };
+        let fast = project_box(&c, &cam);
+        let slow = project_box(&c, &skewed);
+        if let (Some(a), Some(b)) = (fast, slow) {
+            for k in 0..4 {
+                assert!((a[k] - b[k]).abs() < 2.0, "{a:?} vs {b:?}");
+            }
+        }
+        // Boxes fully in front of the camera agree with the geometry crate's projection.
+        if let Some(a) = fast
+            && c.location[2] - 0.5 * c.size[2].max(c.size[1]) > 1.0
+        {
+            let b = prop3d_geometry::Box3d::new(
+                c.location.map(f64::from),
+                c.size[0] as f64,
+                c.size[1] as f64,
+                c.size[2] as f64,
+                c.yaw as f64,
+            );
+            if let Some(g) = b.project_to_image(&calib, 1242, 375) {
+                let g = g.to_f32();
+                for k in 0..4 {
+                    assert!((a[k] - g[k]).abs() < 0.05, "{a:?} vs {g:?}");
+                }
+                n += 1;
+            }
+        }
+    }
+    assert!(n > 200, "{n}");
 }
