@@ -410,3 +410,119 @@ pub mod daemon {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn calib() -> Calib {
+        Calib {
+            p2: [
+                700.0, 0.0, 32.0, 0.0, 0.0, 700.0, 16.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+            ],
+            p3: [
+                700.0, 0.0, 32.0, -350.0, 0.0, 700.0, 16.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+            ],
+            tr_velo_to_cam: [0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0],
+            ..Calib::default()
+        }
+    }
+
+    fn processor(mode: Mode) -> DepthProcessor {
+        let mut cfg = DepthConfig {
+            width: 64,
+            height: 32,
+            ..DepthConfig::default()
+        };
+        cfg.sgm.num_disparities = 32;
+        DepthProcessor::new(cfg, mode).expect("processor")
+    }
+
+    #[test]
+    fn wrong_size_and_malformed_frames_give_named_errors() {
+        let mut p = processor(Mode::Hybrid);
+        let h = StereoHeader {
+            frame: FrameHeader::new(7, 0),
+            width: 48,
+            height: 32,
+            format: PixelFormat::Gray8 as u32,
+            _reserved: 0,
+            calib: calib(),
+        };
+        let err = p
+            .process_stereo(&h, &vec![0u8; 2 * 48 * 32])
+            .expect_err("wrong size");
+        assert!(matches!(
+            err,
+            FrameError::WrongSize {
+                frame_id: 7,
+                width: 48,
+                expected_w: 64,
+                ..
+            }
+        ));
+        assert!(err.to_string().contains("frame 7"), "{err}");
+        // A payload shorter than the header says is caught by the wire validation.
+        let h = StereoHeader { width: 64, ..h };
+        let err = p.process_stereo(&h, &[0u8; 10]).expect_err("short payload");
+        assert!(matches!(err, FrameError::Wire { frame_id: 7, .. }), "{err}");
+        // A LIDAR header whose point count disagrees with the payload.
+        let lh = LidarHeader {
+            frame: FrameHeader::new(8, 0),
+            n_points: 3,
+            _reserved: 0,
+            calib: calib(),
+        };
+        let err = p
+            .process_lidar(&lh, &[LidarPoint::default()])
+            .expect_err("count mismatch");
+        assert!(matches!(err, FrameError::Wire { frame_id: 8, .. }), "{err}");
+    }
+
+    #[test]
+    fn hybrid_frame_carries_both_clouds_in_their_segments() {
+        let mut p = processor(Mode::Hybrid);
+        let lh = LidarHeader {
+            frame: FrameHeader::new(9, 0),
+            n_points: 2,
+            _reserved: 0,
+            calib: calib(),
+        };
+        // One point 10 m ahead (in view), one behind the camera.
+        let pts = [
+            LidarPoint {
+                x: 10.0,
+                y: 0.0,
+                z: 0.0,
+                reflectance: 0.5,
+            },
+            LidarPoint {
+                x: -10.0,
+                y: 0.0,
+                z: 0.0,
+                reflectance: 0.5,
+            },
+        ];
+        p.process_lidar(&lh, &pts).expect("lidar");
+        let h = StereoHeader {
+            frame: FrameHeader::new(9, 0),
+            width: 64,
+            height: 32,
+            format: PixelFormat::Gray8 as u32,
+            _reserved: 0,
+            calib: calib(),
+        };
+        let img: Vec<u8> = (0..2 * 64 * 32).map(|i| ((i * 7919) % 251) as u8).collect();
+        p.process_stereo(&h, &img).expect("stereo");
+        let hdr = p.header(h.frame, h.calib);
+        assert_eq!(hdr.source, DepthSource::Hybrid as u32);
+        assert_eq!((hdr.width, hdr.height, hdr.n_lidar_points), (64, 32, 1));
+        let mut buf = vec![MaybeUninit::new(0f32); DepthProcessor::payload_len(&hdr)];
+        p.fill(&hdr, &mut buf);
+        // SAFETY: every element was initialised above.
+        let data: Vec<f32> = buf.iter().map(|v| unsafe { v.assume_init() }).collect();
+        let view = prop3d_frames::DepthFrame::view(&hdr, &data).expect("valid depth frame");
+        assert_eq!(view.lidar_points, &[0.0, 0.0, 10.0, 0.5]);
+        assert_eq!(view.stereo_points.len(), 4 * hdr.n_stereo_points as usize);
+    }
+}
