@@ -105,13 +105,14 @@ pub struct StageCmd {
 }
 
 /// The stages `prop3d stage` can run, in pipeline order.
-pub const STAGES: &[&str] = &["source", "depth", "proposals", "sink"];
+pub const STAGES: &[&str] = &["source", "depth", "ground", "proposals", "sink"];
 
 /// Runs one stage in this process.
 pub fn run_stage(name: &str, args: &StageArgs) -> anyhow::Result<()> {
     match name {
         "source" => prop3d_source::main(args, &prop3d_source::Overrides::default()),
         "depth" => prop3d_depth::stage::daemon::run(args, None),
+        "ground" => prop3d_ground::daemon::run(args),
         "proposals" => prop3d_proposals::daemon::run(args),
         "sink" => prop3d_sink::main(args, &prop3d_sink::Overrides::default()),
         other => anyhow::bail!("unknown stage {other:?} (known: {})", STAGES.join(", ")),
