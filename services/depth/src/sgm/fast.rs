@@ -159,7 +159,8 @@ impl Sgm {
         disp: &mut [f32],
     ) -> Result<(), DepthError> {
         self.compute_raw(left, right, disp)?;
-        self.post.run(disp, &self.cfg);
+        let (post, cfg) = (&mut self.post, &self.cfg);
+        rayon::scope(|_| post.run(disp, cfg));
         Ok(())
     }
 
@@ -173,13 +174,17 @@ impl Sgm {
         check_len("left image", left.len(), self.w, self.h)?;
         check_len("right image", right.len(), self.w, self.h)?;
         check_len("disparity map", disp.len(), self.w, self.h)?;
-        self.census(left, right);
-        if self.cfg.paths == Paths::Eight {
-            self.pass1_eight();
-        } else {
-            self.pass1_four();
-        }
-        self.pass2(disp);
+        // Run everything on a pool thread: a `rayon::join` from outside the pool is injected and the
+        // caller sleeps on a latch, which costs two thread wake-ups for each of pass 2's row joins.
+        rayon::scope(|_| {
+            self.census(left, right);
+            if self.cfg.paths == Paths::Eight {
+                self.pass1_eight();
+            } else {
+                self.pass1_four();
+            }
+            self.pass2(disp);
+        });
         Ok(())
     }
 
