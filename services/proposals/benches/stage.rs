@@ -65,7 +65,11 @@ fn bench(c: &mut Criterion) {
             b.iter(|| stage.score(&f.points, f.plane, f.camera).map(|s| s.scored))
         });
         g.bench_function("stage (grids + scoring + ranking + NMS, K=2000)", |b| {
-            b.iter(|| stage.process(&f.points, f.plane, f.camera, &mut out).map(|r| r.0))
+            b.iter(|| {
+                stage
+                    .process(&f.points, f.plane, f.camera, &mut out)
+                    .map(|r| r.0)
+            })
         });
         g.finish();
     }

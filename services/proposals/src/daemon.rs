@@ -9,7 +9,9 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use prop3d_bus::{Bus, DEPTH, GROUND, Join2, PROPOSALS, PublishError, StatsReporter, Wake, wait_loop};
+use prop3d_bus::{
+    Bus, DEPTH, GROUND, Join2, PROPOSALS, PublishError, StatsReporter, Wake, wait_loop,
+};
 use prop3d_config::{InputMode, PipelineSection, StageArgs};
 use prop3d_frames::{
     DepthFrame, DepthHeader, GroundPlaneMsg, Proposal, ProposalHeader, StageId, now_ns,
@@ -199,7 +201,11 @@ pub fn run_on(
                 match proc_.process(rd.header(), rd.payload(), rg.payload()) {
                     Ok(n) => {
                         let dh = rd.header();
-                        let (w, h) = if dh.width > 0 { (dh.width, dh.height) } else { proc_.image };
+                        let (w, h) = if dh.width > 0 {
+                            (dh.width, dh.height)
+                        } else {
+                            proc_.image
+                        };
                         let header = ProposalHeader {
                             frame: *rd.frame(),
                             count: n as u32,
@@ -218,7 +224,10 @@ pub fn run_on(
                         if let Err(e) = res {
                             match e {
                                 PublishError::Bus(b) => {
-                                    tracing::error!(frame = header.frame.frame_id, "publish failed: {b}")
+                                    tracing::error!(
+                                        frame = header.frame.frame_id,
+                                        "publish failed: {b}"
+                                    )
                                 }
                                 PublishError::Fill(never) => match never {},
                             }
@@ -242,6 +251,11 @@ pub fn run_on(
         !stop()
     })?;
     stats.maybe_publish(true);
-    tracing::info!(?exit, frames = publisher.sent(), rejected, "proposals stopped");
+    tracing::info!(
+        ?exit,
+        frames = publisher.sent(),
+        rejected,
+        "proposals stopped"
+    );
     Ok(())
 }

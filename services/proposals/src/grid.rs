@@ -213,12 +213,7 @@ impl RoadPlane {
             });
         }
         Ok(Self {
-            coeffs: [
-                coeffs[0] / n,
-                coeffs[1] / n,
-                coeffs[2] / n,
-                coeffs[3] / n,
-            ],
+            coeffs: [coeffs[0] / n, coeffs[1] / n, coeffs[2] / n, coeffs[3] / n],
         })
     }
 
@@ -398,12 +393,21 @@ impl VoxelGrids {
 
     /// `(sum P, sum (1 - F))` over a box of fewer than 65 536 voxels.
     #[inline]
-    pub fn occ_nf_sums(&self, x0: usize, x1: usize, l0: usize, l1: usize, z0: usize, z1: usize) -> (u32, u32) {
+    pub fn occ_nf_sums(
+        &self,
+        x0: usize,
+        x1: usize,
+        l0: usize,
+        l1: usize,
+        z0: usize,
+        z1: usize,
+    ) -> (u32, u32) {
         unpack_occ_nf(self.box_sum(VOL_OCC_NF, x0, x1, l0, l1, z0, z1))
     }
 
     /// Sum of volume `vol` over the half-open voxel box `[x0,x1) x [l0,l1) x [z0,z1)`.
     #[inline]
+    #[allow(clippy::too_many_arguments)] // a volume and the six box bounds
     pub fn box_sum(
         &self,
         vol: usize,
@@ -496,7 +500,9 @@ impl VoxelGrids {
     fn render_depth(&mut self, plane: RoadPlane, cam: Camera) {
         let w = (cam.width as usize).div_ceil(self.spec.depth_downsample as usize);
         let h = (cam.height as usize).div_ceil(self.spec.depth_downsample as usize);
-        self.depth[..w * h].iter_mut().for_each(|d| *d = f32::INFINITY);
+        self.depth[..w * h]
+            .iter_mut()
+            .for_each(|d| *d = f32::INFINITY);
         for k in 0..self.occupied.len() {
             let Some((i0, i1, j0, j1, wmin)) =
                 self.voxel_footprint(plane, cam, self.occupied[k] as usize)
@@ -627,16 +633,14 @@ impl VoxelGrids {
                                     // Same arithmetic as `Camera::project`; u and w do not depend on y
                                     // for a rectified P2, so they come from the column.
                                     let (u, v, w) = if rectified {
-                                        let v = (p[4] * xc + p[5] * yc + p[6] * zc + p[7]) * col_iw[iz];
+                                        let v =
+                                            (p[4] * xc + p[5] * yc + p[6] * zc + p[7]) * col_iw[iz];
                                         (col_u[iz], v, col_w[iz])
                                     } else {
                                         cam.project(xc, yc, zc)
                                     };
-                                    let inside = w > 0.1
-                                        && u >= 0.0
-                                        && u < img_w
-                                        && v >= 0.0
-                                        && v < img_h;
+                                    let inside =
+                                        w > 0.1 && u >= 0.0 && u < img_w && v >= 0.0 && v < img_h;
                                     let free = orow[iz] == 0 && inside && {
                                         let pi = ((v / ds) as usize).min(dh - 1) * dw
                                             + ((u / ds) as usize).min(dw - 1);
@@ -675,10 +679,11 @@ impl VoxelGrids {
         let (pi, pj) = ((u / ds).floor() as i64, (v / ds).floor() as i64);
         let blocked = inside
             && self.occupied.iter().any(|&idx| {
-                self.voxel_footprint(plane, cam, idx as usize)
-                    .is_some_and(|(i0, i1, j0, j1, wmin)| {
+                self.voxel_footprint(plane, cam, idx as usize).is_some_and(
+                    |(i0, i1, j0, j1, wmin)| {
                         (i0..=i1).contains(&pi) && (j0..=j1).contains(&pj) && wmin <= w
-                    })
+                    },
+                )
             });
         let free = !occupied && inside && !blocked;
         let mut out = vec![occupied as u32, (!free) as u32];

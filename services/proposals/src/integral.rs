@@ -273,7 +273,11 @@ mod tests {
             reference.build_reference(&values);
             let mut fast = IntegralVolume::new(dims.0, dims.1, dims.2);
             fast.build_parallel(&values);
-            assert_eq!(reference.data(), fast.data(), "fast build differs, dims {dims:?}");
+            assert_eq!(
+                reference.data(),
+                fast.data(),
+                "fast build differs, dims {dims:?}"
+            );
             for _ in 0..200 {
                 let (x0, x1) = random_range(&mut rng, dims.0);
                 let (l0, l1) = random_range(&mut rng, dims.1);

@@ -5,7 +5,10 @@ use std::process::ExitCode;
 use clap::Parser;
 
 #[derive(Debug, Parser)]
-#[command(name = "prop3d-proposals", about = "3DOP proposal stage: DepthFrame + GroundPlane -> ProposalSet")]
+#[command(
+    name = "prop3d-proposals",
+    about = "3DOP proposal stage: DepthFrame + GroundPlane -> ProposalSet"
+)]
 struct Cli {
     #[command(flatten)]
     stage: prop3d_config::StageArgs,

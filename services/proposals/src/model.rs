@@ -14,7 +14,10 @@ pub const CLASS_NAMES: [&str; 3] = ["Car", "Pedestrian", "Cyclist"];
 
 /// The class index of a KITTI type name.
 pub fn class_index(name: &str) -> Option<u32> {
-    CLASS_NAMES.iter().position(|n| *n == name).map(|i| i as u32)
+    CLASS_NAMES
+        .iter()
+        .position(|n| *n == name)
+        .map(|i| i as u32)
 }
 
 /// File names of the three artefacts (version 1).
@@ -170,7 +173,10 @@ impl TemplatesFile {
                 });
             }
             if t.iter().any(|t| {
-                t.class > 2 || t.size.iter().any(|s| !(s.is_finite() && *s >= 0.2 && *s <= 20.0))
+                t.class > 2
+                    || t.size
+                        .iter()
+                        .any(|s| !(s.is_finite() && *s >= 0.2 && *s <= 20.0))
             }) {
                 return Err(Error::BadModel {
                     path: path.to_path_buf(),

@@ -63,7 +63,11 @@ const EMPTY: u64 = u64::MAX;
 
 impl Nms {
     pub fn new(delta: f32, capacity: usize, _width: u32, _height: u32) -> Self {
-        let log_step = if delta > 0.5 { (1.0 / delta).ln() } else { f32::INFINITY };
+        let log_step = if delta > 0.5 {
+            (1.0 / delta).ln()
+        } else {
+            f32::INFINITY
+        };
         let slots = (capacity * 9 * 2).next_power_of_two().max(64);
         let cell_sizes = if log_step.is_finite() {
             (BIN_MIN..BIN_MIN + 160)
@@ -295,7 +299,10 @@ mod tests {
             let kept: Vec<usize> = (0..boxes.len()).filter(|&i| nms.offer(boxes[i])).collect();
             for (a, &i) in kept.iter().enumerate() {
                 for &j in &kept[a + 1..] {
-                    assert!(iou2d(&boxes[i], &boxes[j]) < delta + 1e-6, "pair above delta");
+                    assert!(
+                        iou2d(&boxes[i], &boxes[j]) < delta + 1e-6,
+                        "pair above delta"
+                    );
                 }
             }
             assert_eq!(kept, nms_reference(&boxes, delta, 2000), "seed {seed}");

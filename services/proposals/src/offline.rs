@@ -41,7 +41,12 @@ impl LoadedFrame {
 }
 
 /// LIDAR points (rectified frame) in front of the camera that project inside the image.
-pub fn crop_to_image(calib: &Calibration, pts: &[[f32; 4]], width: u32, height: u32) -> Vec<[f32; 4]> {
+pub fn crop_to_image(
+    calib: &Calibration,
+    pts: &[[f32; 4]],
+    width: u32,
+    height: u32,
+) -> Vec<[f32; 4]> {
     pts.iter()
         .filter(|p| {
             if !(p[2] > 0.5 && p.iter().all(|v| v.is_finite())) {
@@ -139,7 +144,11 @@ impl FrameLoader {
         })
     }
 
-    fn estimate_plane(&mut self, frame: &Frame, disparity: Option<&[f32]>) -> Result<([f32; 4], u32)> {
+    fn estimate_plane(
+        &mut self,
+        frame: &Frame,
+        disparity: Option<&[f32]>,
+    ) -> Result<([f32; 4], u32)> {
         let size = (frame.width, frame.height);
         if self.ground.as_ref().is_none_or(|g| (g.0, g.1) != size) {
             let mlp = if self.mode == Mode::Lidar {

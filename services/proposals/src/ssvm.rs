@@ -123,8 +123,8 @@ pub fn train<P: Problem>(
                     sum_h += h as f64;
                     if h > 0.0 {
                         n_viol += 1;
-                        for k in 0..4 {
-                            grad[k] += p.phi_gt[k] - p.phi_hat[k];
+                        for ((gk, a), b) in grad.iter_mut().zip(&p.phi_gt).zip(&p.phi_hat) {
+                            *gk += a - b;
                         }
                     }
                 }
@@ -133,7 +133,8 @@ pub fn train<P: Problem>(
                     continue;
                 }
                 for k in 0..4 {
-                    let gk = lambda * wg[k] / n.max(1) as f32 + cfg.c * grad[k] / (m * n.max(1)) as f32;
+                    let gk =
+                        lambda * wg[k] / n.max(1) as f32 + cfg.c * grad[k] / (m * n.max(1)) as f32;
                     g2[g][k] += gk * gk;
                     wg[k] -= cfg.eta0 * gk / g2[g][k].sqrt();
                 }

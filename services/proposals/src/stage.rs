@@ -292,7 +292,14 @@ impl ProposalStage {
         if ix + sh.lx > d.nx || iz + sh.lz > d.nz {
             return None;
         }
-        sweep::features(&self.grids, self.groups[sl.group].prior, &sh, ix, iz, self.grow)
+        sweep::features(
+            &self.grids,
+            self.groups[sl.group].prior,
+            &sh,
+            ix,
+            iz,
+            self.grow,
+        )
     }
 
     /// The KITTI box of candidate `id` (needs a scored frame).
@@ -567,7 +574,9 @@ fn rank_and_suppress(g: &mut GroupState, c: &RankCtx<'_>, out: &mut [Proposal]) 
     let group_rows = move || (0..nx).flat_map(move |ix| (s0..s1).map(move |s| ix * ns + s));
     let (lo, hi) = group_rows()
         .map(|r| c.row_range[r])
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |a, r| (a.0.min(r.0), a.1.max(r.1)));
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |a, r| {
+            (a.0.min(r.0), a.1.max(r.1))
+        });
     if lo == f32::INFINITY {
         return counts;
     }

@@ -271,7 +271,12 @@ pub fn sweep_row(job: &RowJob<'_>, out: &mut [f32]) -> (f32, f32) {
     let r_hg = rows(vh, gx0, gx1, gl0, gl1);
     let inv = 1.0 / sh.voxels() as f32;
     let w = job.weights;
-    let (w0, w1, w2, w3) = (w[0] * inv, w[1] * inv, w[2] * inv / HEIGHT_PRIOR_SCALE, w[3]);
+    let (w0, w1, w2, w3) = (
+        w[0] * inv,
+        w[1] * inv,
+        w[2] * inv / HEIGHT_PRIOR_SCALE,
+        w[3],
+    );
     let eps = HTC_EPS_VOXELS * HEIGHT_PRIOR_SCALE;
     let mut lo = f32::INFINITY;
     let mut hi = f32::NEG_INFINITY;
@@ -326,7 +331,12 @@ pub const VIEW_MARGIN_M: f32 = 0.5;
 /// Before it the box lies entirely beside the view, where no in-image point can fall (the clouds are
 /// cropped to the image), so it is empty and is not evaluated. Uses the rectified `P2` (`u = fx x/z +
 /// cx`).
-pub fn view_start(grids: &VoxelGrids, sh: &BoxShape, ix: usize, cam: &crate::grid::Camera) -> usize {
+pub fn view_start(
+    grids: &VoxelGrids,
+    sh: &BoxShape,
+    ix: usize,
+    cam: &crate::grid::Camera,
+) -> usize {
     let spec = grids.spec();
     let s = spec.voxel_m;
     let (fx, cx, w) = (cam.p2[0], cam.p2[2], cam.width as f32);

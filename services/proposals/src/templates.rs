@@ -42,7 +42,11 @@ pub fn size_iou(a: [f32; 3], b: [f32; 3]) -> f32 {
 }
 
 /// Clusters `sizes` (with their classes) into up to `cfg.count` templates, largest cluster first.
-pub fn cluster_templates(sizes: &[[f32; 3]], classes: &[u32], cfg: &ClusterConfig) -> Vec<Template> {
+pub fn cluster_templates(
+    sizes: &[[f32; 3]],
+    classes: &[u32],
+    cfg: &ClusterConfig,
+) -> Vec<Template> {
     let mut alive: Vec<usize> = (0..sizes.len())
         .filter(|&i| sizes[i].iter().all(|v| v.is_finite() && *v > 0.0))
         .collect();
@@ -110,7 +114,11 @@ mod tests {
     #[test]
     fn clustering_recovers_planted_size_modes() {
         // Three planted modes with different populations and +-4 cm uniform noise, plus outliers.
-        let modes = [([1.52f32, 1.63, 3.88], 600usize), ([1.75, 0.62, 0.85], 300), ([2.1, 1.9, 5.2], 120)];
+        let modes = [
+            ([1.52f32, 1.63, 3.88], 600usize),
+            ([1.75, 0.62, 0.85], 300),
+            ([2.1, 1.9, 5.2], 120),
+        ];
         let mut s = 12345u64;
         let mut r = move || {
             s ^= s << 13;

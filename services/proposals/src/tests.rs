@@ -10,7 +10,17 @@ use crate::sweep;
 
 /// KITTI 000000's P2.
 pub(crate) const P2: [f64; 12] = [
-    7.070493e2, 0.0, 6.040814e2, 4.575831e1, 0.0, 7.070493e2, 1.805066e2, -3.454157e-1, 0.0, 0.0, 1.0,
+    7.070493e2,
+    0.0,
+    6.040814e2,
+    4.575831e1,
+    0.0,
+    7.070493e2,
+    1.805066e2,
+    -3.454157e-1,
+    0.0,
+    0.0,
+    1.0,
     4.981016e-3,
 ];
 
@@ -55,11 +65,21 @@ pub(crate) fn scene(b: &Box3d, rng: &mut Rng) -> Vec<[f32; 4]> {
     for i in 0..=n(2.0 * hx) {
         for j in 0..=n(h) {
             // Front face (z = bz - hz).
-            pts.push([bx - hx + i as f32 * step, by - j as f32 * step, bz - hz, 0.0]);
+            pts.push([
+                bx - hx + i as f32 * step,
+                by - j as f32 * step,
+                bz - hz,
+                0.0,
+            ]);
         }
         for j in 0..=n(2.0 * hz) {
             // Top face.
-            pts.push([bx - hx + i as f32 * step, by - h, bz - hz + j as f32 * step, 0.0]);
+            pts.push([
+                bx - hx + i as f32 * step,
+                by - h,
+                bz - hz + j as f32 * step,
+                0.0,
+            ]);
         }
     }
     let side = if bx > 0.0 { bx - hx } else { bx + hx };
@@ -124,7 +144,10 @@ fn fused_grid_build_matches_scalar_reference() {
     assert!(n_occ > 100 && n_free > 1000, "occ {n_occ} free {n_free}");
     // Re-building with other points leaves no trace of the previous frame.
     grids.build(&pts[..10], plane, camera()).expect("rebuild");
-    assert_eq!(grids.occupied_list().len(), 10.min(grids.occupied_list().len()));
+    assert_eq!(
+        grids.occupied_list().len(),
+        10.min(grids.occupied_list().len())
+    );
     let (total, _) = grids.occ_nf_sums(0, d.nx, 0, d.nl, 0, d.nz);
     assert_eq!(total as usize, grids.occupied_list().len());
 }
@@ -146,11 +169,20 @@ fn free_space_behind_a_wall_is_not_free_and_in_front_is() {
     let l = g.spec().below_road_layers + 5;
     let iz_front = ((6.0 - 2.0) / 0.2) as usize;
     let iz_back = ((15.0 - 2.0) / 0.2) as usize;
-    assert_eq!(g.occ_nf_sums(ix, ix + 1, l, l + 1, iz_front, iz_front + 1), (0, 0));
-    assert_eq!(g.occ_nf_sums(ix, ix + 1, l, l + 1, iz_back, iz_back + 1), (0, 1));
+    assert_eq!(
+        g.occ_nf_sums(ix, ix + 1, l, l + 1, iz_front, iz_front + 1),
+        (0, 0)
+    );
+    assert_eq!(
+        g.occ_nf_sums(ix, ix + 1, l, l + 1, iz_back, iz_back + 1),
+        (0, 1)
+    );
     // The wall itself: occupied, not free.
     let iz_wall = ((10.05 - 2.0) / 0.2) as usize;
-    assert_eq!(g.occ_nf_sums(ix, ix + 1, l, l + 1, iz_wall, iz_wall + 1), (1, 1));
+    assert_eq!(
+        g.occ_nf_sums(ix, ix + 1, l, l + 1, iz_wall, iz_wall + 1),
+        (1, 1)
+    );
 }
 
 #[test]
@@ -160,7 +192,12 @@ fn sweep_matches_scalar_features_on_random_scene() {
     let mut pts = scene(&gt, &mut rng);
     // Add clutter.
     for _ in 0..3000 {
-        pts.push([rng.f() * 12.0 - 6.0, rng.f() * 3.0 - 1.0, 2.0 + rng.f() * 20.0, 0.0]);
+        pts.push([
+            rng.f() * 12.0 - 6.0,
+            rng.f() * 3.0 - 1.0,
+            2.0 + rng.f() * 20.0,
+            0.0,
+        ]);
     }
     let prior = [HeightPrior {
         mean_m: 1.5,
@@ -190,14 +227,17 @@ fn sweep_matches_scalar_features_on_random_scene() {
                         ix,
                         grow,
                         weights: w,
-                        first_iz: if plane == 0 { 0 } else { sweep::far_start(&g, &sh, ix) },
+                        first_iz: if plane == 0 {
+                            0
+                        } else {
+                            sweep::far_start(&g, &sh, ix)
+                        },
                     };
                     let mut row = vec![0f32; g.dims().nz];
                     sweep::sweep_row(&job, &mut row);
                     for (iz, &e) in row.iter().enumerate() {
-                        let want = if iz + sh.lz > g.dims().nz || ix + sh.lx > g.dims().nx {
-                            None
-                        } else if iz < job.first_iz {
+                        let outside = iz + sh.lz > g.dims().nz || ix + sh.lx > g.dims().nx;
+                        let want = if outside || iz < job.first_iz {
                             None
                         } else {
                             sweep::features(&g, 0, &sh, ix, iz, grow)
@@ -245,7 +285,11 @@ fn car_model(weights: [f32; 4]) -> ProposalModel {
 
 #[test]
 fn best_proposal_recovers_a_box_on_the_plane() {
-    for (seed, loc) in [(1u64, [2.1f64, 0.0, 14.3]), (2, [-3.2, 0.0, 8.9]), (3, [0.4, 0.0, 25.6])] {
+    for (seed, loc) in [
+        (1u64, [2.1f64, 0.0, 14.3]),
+        (2, [-3.2, 0.0, 8.9]),
+        (3, [0.4, 0.0, 25.6]),
+    ] {
         let mut rng = Rng(seed);
         let plane = RoadPlane::new(PLANE).expect("plane");
         let y = plane.y_at(loc[0] as f32, loc[2] as f32) as f64;
@@ -255,10 +299,12 @@ fn best_proposal_recovers_a_box_on_the_plane() {
             k: 50,
             ..StageConfig::default()
         };
-        let mut stage =
-            ProposalStage::new(cfg, &car_model([-1.0, -1.0, -1.0, -0.1]), 1242, 375).expect("stage");
+        let mut stage = ProposalStage::new(cfg, &car_model([-1.0, -1.0, -1.0, -0.1]), 1242, 375)
+            .expect("stage");
         let mut out = vec![Proposal::default(); stage.max_output()];
-        let (n, stats) = stage.process(&pts, PLANE, camera(), &mut out).expect("process");
+        let (n, stats) = stage
+            .process(&pts, PLANE, camera(), &mut out)
+            .expect("process");
         assert!(n > 10, "{stats:?}");
         let best = &out[0];
         let b = Box3d::new(
@@ -284,19 +330,33 @@ fn best_proposal_recovers_a_box_on_the_plane() {
 
 #[test]
 fn bad_inputs_are_errors_not_panics() {
-    let mut stage =
-        ProposalStage::new(StageConfig::default(), &car_model([-1.0; 4]), 1242, 375).expect("stage");
+    let mut stage = ProposalStage::new(StageConfig::default(), &car_model([-1.0; 4]), 1242, 375)
+        .expect("stage");
     let mut out = vec![Proposal::default(); stage.max_output()];
-    let pts = vec![[f32::NAN, 1.0, 5.0, 0.0], [1.0, f32::INFINITY, 5.0, 0.0], [0.0, 1.0, 1e30, 0.0]];
+    let pts = vec![
+        [f32::NAN, 1.0, 5.0, 0.0],
+        [1.0, f32::INFINITY, 5.0, 0.0],
+        [0.0, 1.0, 1e30, 0.0],
+    ];
     // Non-finite points are dropped; a plane pointing down is an error; a too-large image is an error.
     let (n, stats) = stage.process(&pts, PLANE, camera(), &mut out).expect("ok");
     assert_eq!((n, stats.build.points_in_grid), (0, 0));
-    assert!(stage.process(&pts, [0.0, 1.0, 0.0, 1.65], camera(), &mut out).is_err());
-    assert!(stage.process(&pts, [f32::NAN, -1.0, 0.0, 1.65], camera(), &mut out).is_err());
+    assert!(
+        stage
+            .process(&pts, [0.0, 1.0, 0.0, 1.65], camera(), &mut out)
+            .is_err()
+    );
+    assert!(
+        stage
+            .process(&pts, [f32::NAN, -1.0, 0.0, 1.65], camera(), &mut out)
+            .is_err()
+    );
     let big = Camera::new(&P2, 2000, 375).expect("camera");
     assert!(stage.process(&pts, PLANE, big, &mut out).is_err());
     // An output buffer smaller than k per group is fine.
-    let (n, _) = stage.process(&pts, PLANE, camera(), &mut out[..3]).expect("ok");
+    let (n, _) = stage
+        .process(&pts, PLANE, camera(), &mut out[..3])
+        .expect("ok");
     assert_eq!(n, 0);
 }
 
@@ -310,7 +370,7 @@ fn boxes_skipped_beside_the_view_are_empty() {
         .into_iter()
         .filter(|p| {
             let (u, v, w) = cam.project(p[0], p[1], p[2]);
-            w > 0.5 && u >= 0.0 && u < 1242.0 && v >= 0.0 && v < 375.0
+            w > 0.5 && (0.0..1242.0).contains(&u) && (0.0..375.0).contains(&v)
         })
         .collect();
     let spec = GridSpec {
@@ -366,8 +426,16 @@ fn fast_2d_projection_matches_the_eight_corners_and_the_geometry_crate() {
             class: 0,
             template: 0,
             location: [rng.f() * 40.0 - 20.0, 1.0 + rng.f(), rng.f() * 60.0],
-            size: [0.5 + rng.f() * 2.0, 0.4 + rng.f() * 2.0, 0.4 + rng.f() * 5.0],
-            yaw: if rng.f() < 0.5 { 0.0 } else { std::f32::consts::FRAC_PI_2 },
+            size: [
+                0.5 + rng.f() * 2.0,
+                0.4 + rng.f() * 2.0,
+                0.4 + rng.f() * 5.0,
+            ],
+            yaw: if rng.f() < 0.5 {
+                0.0
+            } else {
+                std::f32::consts::FRAC_PI_2
+            },
         };
         let fast = project_box(&c, &cam);
         let slow = project_box(&c, &skewed);

@@ -17,10 +17,10 @@ use crate::model::{
     CLASS_NAMES, PRIORS_FILE, PriorsFile, ProposalModel, TEMPLATES_FILE, TemplatesFile, Variant,
     Weights, WeightsFile, default_model_dir, write_toml,
 };
-use crate::ssvm::{self, Pair, Problem, SsvmConfig};
-use crate::stage::{CandidateBox, ProposalStage, StageConfig};
 use crate::offline::{FrameLoader, PlaneSource};
 use crate::priors::{gaussian_mle, height_above, height_prior};
+use crate::ssvm::{self, Pair, Problem, SsvmConfig};
+use crate::stage::{CandidateBox, ProposalStage, StageConfig};
 use crate::templates::{ClusterConfig, cluster_templates};
 
 /// The shared KITTI folder (`shared/data/kitti`), found above this crate.
@@ -183,8 +183,15 @@ pub fn train_templates(args: &TemplatesArgs) -> Result<()> {
         per[1].len(),
         per[2].len()
     );
-    let _ = writeln!(card, "- Made by: `prop3d train templates` at commit {}.", git_rev());
-    let _ = writeln!(card, "\n| set | class | h | w | l | cluster size |\n|---|---|---|---|---|---|");
+    let _ = writeln!(
+        card,
+        "- Made by: `prop3d train templates` at commit {}.",
+        git_rev()
+    );
+    let _ = writeln!(
+        card,
+        "\n| set | class | h | w | l | cluster size |\n|---|---|---|---|---|---|"
+    );
     for (set, ts) in [
         ("Car", &file.car),
         ("Pedestrian", &file.pedestrian),
@@ -199,7 +206,10 @@ pub fn train_templates(args: &TemplatesArgs) -> Result<()> {
             );
         }
     }
-    let _ = writeln!(card, "\nResulting recall: see docs/evaluation.md, \"Proposals\".");
+    let _ = writeln!(
+        card,
+        "\nResulting recall: see docs/evaluation.md, \"Proposals\"."
+    );
     std::fs::write(p.out.join("proposals-templates-v1.md"), &card)?;
     print!("{card}");
     println!("wrote {}", path.display());
@@ -290,7 +300,11 @@ pub fn train_priors(args: &PriorsArgs) -> Result<()> {
         used,
         ids.len()
     );
-    let _ = writeln!(card, "- Made by: `prop3d train priors` at commit {}.\n", git_rev());
+    let _ = writeln!(
+        card,
+        "- Made by: `prop3d train priors` at commit {}.\n",
+        git_rev()
+    );
     let _ = writeln!(card, "| prior | mean (m) | sigma (m) |\n|---|---|---|");
     for (n, h) in [
         ("Car height", file.car),
@@ -305,7 +319,10 @@ pub fn train_priors(args: &PriorsArgs) -> Result<()> {
         "| distance from road | {:.3} | {:.3} |",
         file.mean_road_m, file.sigma_road_m
     );
-    let _ = writeln!(card, "\nResulting recall: see docs/evaluation.md, \"Proposals\".");
+    let _ = writeln!(
+        card,
+        "\nResulting recall: see docs/evaluation.md, \"Proposals\"."
+    );
     std::fs::write(p.out.join("proposals-priors-v1.md"), &card)?;
     print!("{card}");
     println!("wrote {}", path.display());
@@ -543,7 +560,11 @@ impl Problem for KittiProblem {
 /// Order-preserving map of an f32 onto u32.
 fn ordered(v: f32) -> u32 {
     let b = v.to_bits();
-    if b & 0x8000_0000 != 0 { !b } else { b | 0x8000_0000 }
+    if b & 0x8000_0000 != 0 {
+        !b
+    } else {
+        b | 0x8000_0000
+    }
 }
 
 #[derive(clap::Args, Debug)]
@@ -588,7 +609,11 @@ pub fn train_weights(args: &WeightsArgs) -> Result<()> {
         ids.truncate(args.max_frames);
     }
     if ids.is_empty() {
-        bail!("no training frames for mode {:?} in {}", args.mode, p.frames.display());
+        bail!(
+            "no training frames for mode {:?} in {}",
+            args.mode,
+            p.frames.display()
+        );
     }
     let wpath = p.out.join(cloud.weights_file());
     let mut wfile = if wpath.exists() {
@@ -615,7 +640,11 @@ pub fn train_weights(args: &WeightsArgs) -> Result<()> {
         problem.skipped,
         t0.elapsed().as_secs_f64()
     );
-    let w0: Vec<Weights> = model.groups.iter().map(|_| WeightsFile::initial().car).collect();
+    let w0: Vec<Weights> = model
+        .groups
+        .iter()
+        .map(|_| WeightsFile::initial().car)
+        .collect();
     let cfg = SsvmConfig {
         c: args.c,
         epochs: args.epochs,
@@ -701,7 +730,10 @@ pub fn train_weights(args: &WeightsArgs) -> Result<()> {
 
 /// Writes the initial (untrained) weights file if none exists, so the stage can run before learning.
 pub fn ensure_weights(dir: &Path) -> Result<()> {
-    for cloud in [crate::model::CloudKind::Stereo, crate::model::CloudKind::Lidar] {
+    for cloud in [
+        crate::model::CloudKind::Stereo,
+        crate::model::CloudKind::Lidar,
+    ] {
         let path = dir.join(cloud.weights_file());
         if !path.exists() {
             write_toml(&path, &WeightsFile::initial())?;

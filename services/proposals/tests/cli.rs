@@ -37,7 +37,11 @@ fn offline_command_writes_kitti_result_files() {
     run(&args).expect("prop3d proposals");
     let path = out.path().join("000008.txt");
     let props = prop3d_kitti::read_results(&path).expect("a valid KITTI result file");
-    assert!(props.len() > 300 && props.len() <= 900, "{} boxes", props.len());
+    assert!(
+        props.len() > 300 && props.len() <= 900,
+        "{} boxes",
+        props.len()
+    );
     // Best first within each class: scores (= -energy) never increase.
     for class in ["Car", "Pedestrian", "Cyclist"] {
         let s: Vec<f64> = props
