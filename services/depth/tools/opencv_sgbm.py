@@ -101,6 +101,8 @@ def main():
     ap.add_argument("--kitti", default=None)
     ap.add_argument("--iters", type=int, default=20)
     ap.add_argument("--split", default="val", choices=["train", "val", "all"])
+    ap.add_argument("--speed-only", action="store_true", help="skip the accuracy tables")
+    ap.add_argument("--threads", type=int, nargs="*", default=[1, 2])
     args = ap.parse_args()
     root = args.kitti or find_kitti()
     obj = os.path.join(root, "object", "training")
@@ -110,7 +112,7 @@ def main():
     l = gray(os.path.join(obj, "image_2", "000107.png"))
     r = gray(os.path.join(obj, "image_3", "000107.png"))
     print(f"OpenCV {cv2.__version__}, pair {l.shape[1]}x{l.shape[0]}, numDisparities 128, blockSize 5")
-    for threads in (1, 2):
+    for threads in args.threads:
         cv2.setNumThreads(threads)
         for name, mode in modes[:1]:
             m = matcher(mode)
@@ -123,6 +125,8 @@ def main():
             t.sort()
             print(f"speed {name} threads {threads}: p50 {t[len(t) // 2]:.1f} ms  p99 {t[-1]:.1f} ms  (n={len(t)})")
     cv2.setNumThreads(2)
+    if args.speed_only:
+        return
 
     # Accuracy.
     frames = []
