@@ -234,7 +234,7 @@ impl Report {
         let rejected = self.sum_telemetry(|t| t.rejected, None) + own.rejected;
         let _ = writeln!(
             out,
-            "frames: published {published}, received {}, skipped {skipped}, lost {lost}, rejected {rejected}",
+            "frames: published {published}, received {}, skipped {skipped}, lost {lost}, rejected {rejected} (skipped/lost/rejected: summed over stages)",
             self.received
         );
         out

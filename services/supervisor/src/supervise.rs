@@ -383,6 +383,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     let mut last_status = Instant::now() - Duration::from_secs(10);
     let drain_timeout = Duration::from_secs_f64(pipeline.drain_timeout_s.max(0.0));
     let mut failed = false;
+    let mut last_progress = (0u64, Instant::now());
     let exit = prop3d_bus::wait_loop(&[telemetry.listener()], Duration::from_millis(100), |_| {
         absorb(&telemetry, &mut latest);
         let now = Instant::now();
@@ -447,6 +448,9 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
             write_status(&dir, &pipeline, &prefix, &stages, &latest);
         }
         if let Some(since) = draining_since {
+            // Done when the sink has everything the source published, or when nothing moved for a
+            // while: several stages can each skip the same frame (ground and proposals both consume
+            // depth), so drop counts cannot be summed against the published count.
             let published = stages
                 .iter()
                 .find(|s| s.name == "source")
@@ -456,17 +460,27 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                 .iter()
                 .find(|s| s.name == "sink")
                 .and_then(|s| s.stats)
-                .map_or(0, |t| {
-                    t.frames_in + t.skipped + t.lost + t.rejected + t.duplicates
-                });
-            let upstream_drops: u64 = stages
+                .map_or(0, |t| t.frames_in);
+            let progress: u64 = stages
                 .iter()
-                .filter(|s| s.name != "source" && s.name != "sink")
                 .filter_map(|s| s.stats)
-                .map(|t| t.skipped + t.lost + t.rejected + t.errors)
+                .map(|t| t.frames_in + t.frames_out + t.skipped + t.lost + t.rejected + t.errors)
                 .sum();
-            if received + upstream_drops >= published || now - since >= drain_timeout {
-                if received + upstream_drops < published {
+            if progress != last_progress.0 {
+                last_progress = (progress, now);
+            }
+            let slowest = stages
+                .iter()
+                .filter_map(|s| s.stats)
+                .map(|t| Duration::from_nanos(t.busy_ns_max))
+                .max()
+                .unwrap_or_default();
+            // Telemetry comes about once a second and not while a stage is inside a frame, which may take
+            // `slowest` (or longer for a first frame, before any busy time was reported).
+            let quiet = Duration::from_secs(10) + slowest * 3;
+            let idle = now - last_progress.1 >= quiet;
+            if received >= published || idle || now - since >= drain_timeout {
+                if received < published && !idle {
                     tracing::warn!(published, received, "drain timed out");
                 }
                 return false;

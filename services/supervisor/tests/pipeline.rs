@@ -61,9 +61,13 @@ fn the_default_pipeline_runs_the_embedded_sample_as_separate_processes() {
     let (published, received, skipped, lost) = summary_counts(&stdout);
     assert_eq!(published, 5, "{stdout}");
     assert_eq!(lost, 0, "{stdout}");
-    // Every frame is accounted for: delivered, or skipped by a stage that fell behind (newest wins).
-    assert_eq!(received + skipped, 5, "{stdout}");
-    assert!(received >= 1, "{stdout}");
+    // Frames are delivered or skipped by a stage that fell behind (newest wins; with two consumers of the
+    // depth frame, one frame can be skipped twice, so the counts need not add up to 5).
+    assert!(received >= 1 && received <= 5, "{stdout}");
+    assert!(
+        received == 5 || skipped > 0,
+        "frames vanished without a count:\n{stdout}"
+    );
     assert!(
         stdout.contains("end-to-end") && stdout.contains("stage depth"),
         "{stdout}"

@@ -246,7 +246,8 @@ pub struct PipelineSection {
     pub restart_max_backoff_ms: u64,
     /// How long a stage may take to become ready.
     pub ready_timeout_s: f64,
-    /// After the source finishes a replay, how long to wait for the sink to drain.
+    /// After the source finishes a replay, the longest wait for the sink to drain (it ends earlier when the
+    /// sink has every frame, or when no stage made progress for a while).
     pub drain_timeout_s: f64,
 }
 
@@ -259,7 +260,7 @@ impl Default for PipelineSection {
             restart_backoff_ms: 200,
             restart_max_backoff_ms: 10_000,
             ready_timeout_s: 30.0,
-            drain_timeout_s: 10.0,
+            drain_timeout_s: 60.0,
         }
     }
 }
