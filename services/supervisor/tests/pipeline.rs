@@ -63,7 +63,7 @@ fn the_default_pipeline_runs_the_embedded_sample_as_separate_processes() {
     assert_eq!(lost, 0, "{stdout}");
     // Frames are delivered or skipped by a stage that fell behind (newest wins; with two consumers of the
     // depth frame, one frame can be skipped twice, so the counts need not add up to 5).
-    assert!(received >= 1 && received <= 5, "{stdout}");
+    assert!((1..=5).contains(&received), "{stdout}");
     assert!(
         received == 5 || skipped > 0,
         "frames vanished without a count:\n{stdout}"
