@@ -185,6 +185,7 @@ fn recovers_a_subpixel_shift_of_a_textured_plane() {
         }
         let mean = errs.iter().sum::<f32>() / errs.len() as f32;
         let max = errs.iter().copied().fold(0.0, f32::max);
+        eprintln!("d {d}: mean {mean} max {max}");
         assert!(mean <= 0.25, "d {d}: mean error {mean} px > 0.25");
         assert!(max <= 0.6, "d {d}: max error {max} px");
     }
