@@ -209,3 +209,56 @@ pub fn fill_holes(disp: &mut [f32], w: usize, h: usize) {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const I: f32 = INVALID_DISP;
+
+    #[test]
+    fn speckle_removes_small_islands_and_keeps_large_regions() {
+        let (w, h) = (8, 4);
+        // A 2-pixel island at disparity 30 inside a 30-pixel region at disparity 10 (steps <= 1).
+        let mut d = vec![10.0f32; w * h];
+        for (i, v) in d.iter_mut().enumerate() {
+            *v += (i % 2) as f32 * 0.5;
+        }
+        d[9] = 30.0;
+        d[10] = 30.5;
+        let mut p = PostProcessor::new(w, h);
+        p.speckle(&mut d, 5, 1.0);
+        assert_eq!((d[9], d[10]), (I, I), "island removed");
+        assert_eq!(
+            d.iter().filter(|&&v| v >= 0.0).count(),
+            w * h - 2,
+            "region kept"
+        );
+        p.speckle(&mut d, 31, 1.0);
+        assert!(
+            d.iter().all(|&v| v == I),
+            "a 30-pixel region is below a 31-pixel limit"
+        );
+    }
+
+    #[test]
+    fn fill_holes_takes_the_background_and_extrapolates() {
+        let (w, h) = (6, 2);
+        let mut d = vec![I, 20.0, I, I, 8.0, I, I, I, I, I, I, I];
+        fill_holes(&mut d, w, h);
+        // Row 0: the gap between 20 and 8 takes 8; the ends copy their neighbour. Row 1 (empty) copies
+        // the column above.
+        assert_eq!(&d[..6], &[20.0, 20.0, 8.0, 8.0, 8.0, 8.0]);
+        assert_eq!(&d[6..], &d[..6].to_vec()[..]);
+    }
+
+    #[test]
+    fn median_ignores_invalid_neighbours_and_keeps_invalid_pixels() {
+        let (w, h) = (3, 3);
+        let mut d = vec![1.0, 1.0, 1.0, 1.0, 9.0, I, 1.0, 1.0, I];
+        let mut p = PostProcessor::new(w, h);
+        p.median(&mut d);
+        assert_eq!(d[4], 1.0, "outlier replaced by the median");
+        assert_eq!((d[5], d[8]), (I, I), "invalid stays invalid");
+    }
+}
