@@ -11,8 +11,12 @@ use rayon::prelude::*;
 pub struct PostProcessor {
     w: usize,
     h: usize,
-    visited: Vec<bool>,
+    /// Speckle: region label (index of its seed pixel, `u32::MAX` = none), BFS queue, region sizes and
+    /// union-find parents, all indexed by pixel.
+    labels: Vec<u32>,
     region: Vec<u32>,
+    size: Vec<u32>,
+    parent: Vec<u32>,
     tmp: Vec<f32>,
 }
 
@@ -22,8 +26,10 @@ impl PostProcessor {
         Self {
             w,
             h,
-            visited: vec![false; w * h],
+            labels: vec![u32::MAX; w * h],
             region: vec![0; w * h],
+            size: vec![0; w * h],
+            parent: vec![0; w * h],
             tmp: vec![0.0; w * h],
         }
     }
@@ -52,47 +58,61 @@ impl PostProcessor {
     }
 
     /// Invalidates 4-connected regions (neighbour steps <= `range`) of fewer than `max_size` pixels.
+    ///
+    /// The top and bottom halves are labelled at the same time (breadth-first within each half), then
+    /// the regions that touch across the middle row are merged (union-find, sizes added), so the
+    /// regions and their sizes are exactly those of a whole-image labelling.
     pub fn speckle(&mut self, disp: &mut [f32], max_size: usize, range: f32) {
         let (w, h) = (self.w, self.h);
-        self.visited.fill(false);
-        for start in 0..w * h {
-            if self.visited[start] || disp[start] < 0.0 {
-                continue;
-            }
-            self.visited[start] = true;
-            self.region[0] = start as u32;
-            let (mut head, mut len) = (0usize, 1usize);
-            while head < len {
-                let p = self.region[head] as usize;
-                head += 1;
-                let dp = disp[p];
-                let (x, y) = (p % w, p / w);
-                let mut visit = |q: usize| {
-                    if !self.visited[q] && disp[q] >= 0.0 && (disp[q] - dp).abs() <= range {
-                        self.visited[q] = true;
-                        self.region[len] = q as u32;
-                        len += 1;
-                    }
-                };
-                if x > 0 {
-                    visit(p - 1);
+        let m = h / 2;
+        self.labels.fill(u32::MAX);
+        {
+            let (lt, lb) = self.labels.split_at_mut(m * w);
+            let (rt, rb) = self.region.split_at_mut(m * w);
+            let (st, sb) = self.size.split_at_mut(m * w);
+            let (pt, pb) = self.parent.split_at_mut(m * w);
+            let (dt, db) = disp.split_at(m * w);
+            rayon::join(
+                || label_band(dt, w, 0, lt, rt, st, pt, range),
+                || label_band(db, w, m * w, lb, rb, sb, pb, range),
+            );
+        }
+        if m > 0 {
+            let find = |parent: &[u32], mut l: u32| {
+                while parent[l as usize] != l {
+                    l = parent[l as usize];
                 }
-                if x + 1 < w {
-                    visit(p + 1);
+                l
+            };
+            for x in 0..w {
+                let (p, q) = ((m - 1) * w + x, m * w + x);
+                let (lp, lq) = (self.labels[p], self.labels[q]);
+                if lp == u32::MAX || lq == u32::MAX || (disp[p] - disp[q]).abs() > range {
+                    continue;
                 }
-                if y > 0 {
-                    visit(p - w);
-                }
-                if y + 1 < h {
-                    visit(p + w);
-                }
-            }
-            if len < max_size {
-                for &q in &self.region[..len] {
-                    disp[q as usize] = INVALID_DISP;
+                let (a, b) = (find(&self.parent, lp), find(&self.parent, lq));
+                if a != b {
+                    self.parent[b as usize] = a;
+                    self.size[a as usize] += self.size[b as usize];
                 }
             }
         }
+        let (labels, parent, size) = (&self.labels, &self.parent, &self.size);
+        let max = max_size.min(u32::MAX as usize) as u32;
+        disp.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            for (x, d) in row.iter_mut().enumerate() {
+                let mut l = labels[y * w + x];
+                if l == u32::MAX {
+                    continue;
+                }
+                while parent[l as usize] != l {
+                    l = parent[l as usize];
+                }
+                if size[l as usize] < max {
+                    *d = INVALID_DISP;
+                }
+            }
+        });
     }
 
     /// Median 3x3 of each valid pixel, where invalid neighbours count as the centre's value (so they
@@ -160,6 +180,59 @@ fn med9(p: &mut [f32; 9]) -> f32 {
     s2!(6, 4);
     s2!(4, 2);
     p[4]
+}
+
+/// Breadth-first labelling of one band of rows (`disp`, starting at global pixel `offset`): every
+/// valid pixel gets the global index of its region's seed in `labels`; `size[seed]` is the region's
+/// size within the band and `parent[seed] = seed`.
+#[allow(clippy::too_many_arguments)]
+fn label_band(
+    disp: &[f32],
+    w: usize,
+    offset: usize,
+    labels: &mut [u32],
+    queue: &mut [u32],
+    size: &mut [u32],
+    parent: &mut [u32],
+    range: f32,
+) {
+    let n = disp.len();
+    for start in 0..n {
+        if labels[start] != u32::MAX || disp[start] < 0.0 {
+            continue;
+        }
+        let seed = (offset + start) as u32;
+        labels[start] = seed;
+        queue[0] = start as u32;
+        let (mut head, mut len) = (0usize, 1usize);
+        while head < len {
+            let p = queue[head] as usize;
+            head += 1;
+            let dp = disp[p];
+            let x = p % w;
+            let mut visit = |q: usize| {
+                if labels[q] == u32::MAX && disp[q] >= 0.0 && (disp[q] - dp).abs() <= range {
+                    labels[q] = seed;
+                    queue[len] = q as u32;
+                    len += 1;
+                }
+            };
+            if x > 0 {
+                visit(p - 1);
+            }
+            if x + 1 < w {
+                visit(p + 1);
+            }
+            if p >= w {
+                visit(p - w);
+            }
+            if p + w < n {
+                visit(p + w);
+            }
+        }
+        size[start] = len as u32;
+        parent[start] = seed;
+    }
 }
 
 /// KITTI devkit `interpolateBackground`: along each row, an invalid run between two valid pixels takes
@@ -239,6 +312,75 @@ mod tests {
             d.iter().all(|&v| v == I),
             "a 30-pixel region is below a 31-pixel limit"
         );
+    }
+
+    /// The whole-image flood fill the banded version must reproduce.
+    fn speckle_serial(d: &mut [f32], w: usize, h: usize, max: usize, range: f32) {
+        let mut seen = vec![false; w * h];
+        for s in 0..w * h {
+            if seen[s] || d[s] < 0.0 {
+                continue;
+            }
+            seen[s] = true;
+            let mut region = vec![s];
+            let mut i = 0;
+            while i < region.len() {
+                let p = region[i];
+                i += 1;
+                let (x, y) = (p % w, p / w);
+                let mut nb = Vec::new();
+                if x > 0 {
+                    nb.push(p - 1);
+                }
+                if x + 1 < w {
+                    nb.push(p + 1);
+                }
+                if y > 0 {
+                    nb.push(p - w);
+                }
+                if y + 1 < h {
+                    nb.push(p + w);
+                }
+                for q in nb {
+                    if !seen[q] && d[q] >= 0.0 && (d[q] - d[p]).abs() <= range {
+                        seen[q] = true;
+                        region.push(q);
+                    }
+                }
+            }
+            if region.len() < max {
+                for q in region {
+                    d[q] = I;
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn banded_speckle_equals_whole_image_flood_fill() {
+        let mut s = 12345u64;
+        let mut rnd = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            s
+        };
+        for case in 0..40 {
+            let (w, h) = (5 + (rnd() % 30) as usize, 1 + (rnd() % 25) as usize);
+            // Few disparity levels and holes, so regions snake across the middle row.
+            let d: Vec<f32> = (0..w * h)
+                .map(|_| match rnd() % 5 {
+                    0 => I,
+                    k => (k as f32) * 1.5,
+                })
+                .collect();
+            let max = 1 + (rnd() % 12) as usize;
+            let mut a = d.clone();
+            let mut b = d.clone();
+            PostProcessor::new(w, h).speckle(&mut a, max, 1.6);
+            speckle_serial(&mut b, w, h, max, 1.6);
+            assert_eq!(a, b, "case {case}: {w}x{h}, max {max}");
+        }
     }
 
     #[test]
