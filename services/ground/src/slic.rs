@@ -132,6 +132,8 @@ pub struct Slic {
     labels: Vec<u32>,
     /// Best distance so far per pixel (fast assignment).
     best: Vec<f32>,
+    /// `x as f32` per downsampled column.
+    xcoord: Vec<f32>,
     centers: Vec<Center>,
     chunk_acc: Vec<Vec<Acc>>,
 }
@@ -189,6 +191,7 @@ impl Slic {
             disp: vec![-1.0; w * h],
             labels: vec![0; w * h],
             best: vec![0.0; w * h],
+            xcoord: (0..w).map(|x| x as f32).collect(),
             centers: vec![Center::default(); n],
             chunk_acc: vec![vec![Acc::default(); n]; N_CHUNKS],
         })
@@ -263,40 +266,67 @@ impl Slic {
             .zip(self.planar.par_chunks_mut(w * 3))
             .enumerate()
             .for_each(|(y, ((rgb_row, disp_row), planar_row))| {
-                for x in 0..w {
-                    let mut s = [0u32; 3];
-                    let (mut dsum, mut dn) = (0.0f32, 0u32);
-                    for yy in y * ds..(y + 1) * ds {
-                        for xx in x * ds..(x + 1) * ds {
-                            let i = yy * fw + xx;
-                            if channels == 3 {
-                                s[0] += u32::from(image[i * 3]);
-                                s[1] += u32::from(image[i * 3 + 1]);
-                                s[2] += u32::from(image[i * 3 + 2]);
-                            } else {
-                                let g = u32::from(image[i]);
-                                s = [s[0] + g, s[1] + g, s[2] + g];
-                            }
-                            if let Some(d) = disparity {
-                                let v = d[i];
-                                if v > 0.0 && v.is_finite() {
-                                    dsum += v;
-                                    dn += 1;
+                // Colour: the common case (RGB, 2x2) with fixed offsets; any other case generically.
+                if channels == 3 && ds == 2 {
+                    let r0 = &image[2 * y * fw * 3..(2 * y + 1) * fw * 3];
+                    let r1 = &image[(2 * y + 1) * fw * 3..(2 * y + 2) * fw * 3];
+                    for x in 0..w {
+                        for k in 0..3 {
+                            let i = 6 * x + k;
+                            let s = u32::from(r0[i])
+                                + u32::from(r0[i + 3])
+                                + u32::from(r1[i])
+                                + u32::from(r1[i + 3]);
+                            let c = ((s + 2) / 4) as u8;
+                            rgb_row[x * 3 + k] = c;
+                            planar_row[k * w + x] = f32::from(c);
+                        }
+                    }
+                } else {
+                    for x in 0..w {
+                        let mut s = [0u32; 3];
+                        for yy in y * ds..(y + 1) * ds {
+                            for xx in x * ds..(x + 1) * ds {
+                                let i = yy * fw + xx;
+                                if channels == 3 {
+                                    s[0] += u32::from(image[i * 3]);
+                                    s[1] += u32::from(image[i * 3 + 1]);
+                                    s[2] += u32::from(image[i * 3 + 2]);
+                                } else {
+                                    let g = u32::from(image[i]);
+                                    s = [s[0] + g, s[1] + g, s[2] + g];
                                 }
                             }
                         }
+                        for k in 0..3 {
+                            let c = ((s[k] + area / 2) / area) as u8;
+                            rgb_row[x * 3 + k] = c;
+                            planar_row[k * w + x] = f32::from(c);
+                        }
                     }
-                    for k in 0..3 {
-                        let c = ((s[k] + area / 2) / area) as u8;
-                        rgb_row[x * 3 + k] = c;
-                        planar_row[k * w + x] = f32::from(c);
+                }
+                // Disparity: mean of the valid samples, quantised to the fixed point used by the update
+                // so both assignment paths see the same values.
+                match disparity {
+                    None => disp_row.iter_mut().for_each(|d| *d = -1.0),
+                    Some(d) => {
+                        for (x, out) in disp_row.iter_mut().enumerate() {
+                            let (mut dsum, mut dn) = (0.0f32, 0u32);
+                            for yy in y * ds..(y + 1) * ds {
+                                for &v in &d[yy * fw + x * ds..yy * fw + (x + 1) * ds] {
+                                    if v > 0.0 && v.is_finite() {
+                                        dsum += v;
+                                        dn += 1;
+                                    }
+                                }
+                            }
+                            *out = if dn > 0 {
+                                (dsum / dn as f32 * DISP_SCALE).round() / DISP_SCALE
+                            } else {
+                                -1.0
+                            };
+                        }
                     }
-                    // Quantise to the fixed point used by the update, so both paths see the same values.
-                    disp_row[x] = if dn > 0 {
-                        (dsum / dn as f32 * DISP_SCALE).round() / DISP_SCALE
-                    } else {
-                        -1.0
-                    };
                 }
             });
         Ok(())
@@ -335,6 +365,7 @@ impl Slic {
         let iterations = self.cfg.iterations.max(1);
         for it in 0..iterations {
             let ctx = Ctx::new(
+                &self.xcoord,
                 &self.cfg,
                 &self.rgb,
                 &self.disp,
@@ -372,6 +403,7 @@ impl Slic {
         let iterations = self.cfg.iterations.max(1);
         for it in 0..iterations {
             let ctx = Ctx::new(
+                &self.xcoord,
                 &self.cfg,
                 &self.rgb,
                 &self.disp,
@@ -462,6 +494,8 @@ fn candidates(pos: usize, g: usize, n: usize, step: usize) -> (usize, usize) {
 
 /// Read-only context for the assignment step.
 struct Ctx<'a> {
+    /// `x as f32` for every column (the fast path streams it like the image rows).
+    xcoord: &'a [f32],
     rgb: &'a [u8],
     disp: &'a [f32],
     w: usize,
@@ -474,6 +508,7 @@ struct Ctx<'a> {
 
 impl<'a> Ctx<'a> {
     fn new(
+        xcoord: &'a [f32],
         cfg: &SlicConfig,
         rgb: &'a [u8],
         disp: &'a [f32],
@@ -484,6 +519,7 @@ impl<'a> Ctx<'a> {
         let m = cfg.compactness;
         let step = cfg.step as usize;
         Self {
+            xcoord,
             rgb,
             disp,
             w,
@@ -538,7 +574,7 @@ impl<'a> Ctx<'a> {
                 let cvalid = if ctr.d > 0.0 { 1.0f32 } else { 0.0 };
                 let ku = k as u32;
                 for y in ya..yb {
-                    let dyy = (y as f32 - ctr.y).powi(2);
+                    let dyy = (y as f32 - ctr.y) * (y as f32 - ctr.y);
                     let pr = &planar[y * 3 * w..(y + 1) * 3 * w];
                     let (rs, gs, bs) = (
                         &pr[xa..xb],
@@ -549,27 +585,21 @@ impl<'a> Ctx<'a> {
                     let o = (y - y0) * w;
                     let be = &mut best[o + xa..o + xb];
                     let la = &mut labels[o + xa..o + xb];
-                    let n = xb - xa;
-                    let (rs, gs, bs, ds, be, la) = (
-                        &rs[..n],
-                        &gs[..n],
-                        &bs[..n],
-                        &ds[..n],
-                        &mut be[..n],
-                        &mut la[..n],
-                    );
-                    for i in 0..n {
-                        let xf = (xa + i) as f32;
-                        let dc = (rs[i] - ctr.c[0]).powi(2)
-                            + (gs[i] - ctr.c[1]).powi(2)
-                            + (bs[i] - ctr.c[2]).powi(2);
-                        let dsp = (xf - ctr.x).powi(2) + dyy;
-                        let m = if ds[i] > 0.0 { cvalid } else { 0.0 };
-                        let dd = m * (ds[i] - ctr.d).powi(2);
+                    let xs = &self.xcoord[xa..xb];
+                    let px = rs.iter().zip(gs).zip(bs).zip(ds).zip(xs);
+                    for (((((&r, &g), &b), &d), &xf), (be, la)) in
+                        px.zip(be.iter_mut().zip(la.iter_mut()))
+                    {
+                        let dc = (r - ctr.c[0]) * (r - ctr.c[0])
+                            + (g - ctr.c[1]) * (g - ctr.c[1])
+                            + (b - ctr.c[2]) * (b - ctr.c[2]);
+                        let dsp = (xf - ctr.x) * (xf - ctr.x) + dyy;
+                        let m = if d > 0.0 { cvalid } else { 0.0 };
+                        let dd = m * ((d - ctr.d) * (d - ctr.d));
                         let dist = dc + spatial * dsp + wd2 * dd;
-                        let better = dist < be[i];
-                        be[i] = if better { dist } else { be[i] };
-                        la[i] = if better { ku } else { la[i] };
+                        let better = dist < *be;
+                        *be = if better { dist } else { *be };
+                        *la = if better { ku } else { *la };
                     }
                 }
             }
@@ -598,12 +628,12 @@ impl<'a> Ctx<'a> {
                 for cx in gx0..=gx1 {
                     let k = cy * self.grid_w + cx;
                     let ctr = &centers[k];
-                    let dc = (c[0] - ctr.c[0]).powi(2)
-                        + (c[1] - ctr.c[1]).powi(2)
-                        + (c[2] - ctr.c[2]).powi(2);
-                    let ds = (xf - ctr.x).powi(2) + (yf - ctr.y).powi(2);
+                    let dc = (c[0] - ctr.c[0]) * (c[0] - ctr.c[0])
+                        + (c[1] - ctr.c[1]) * (c[1] - ctr.c[1])
+                        + (c[2] - ctr.c[2]) * (c[2] - ctr.c[2]);
+                    let ds = (xf - ctr.x) * (xf - ctr.x) + (yf - ctr.y) * (yf - ctr.y);
                     let dd = if d > 0.0 && ctr.d > 0.0 {
-                        (d - ctr.d).powi(2)
+                        (d - ctr.d) * (d - ctr.d)
                     } else {
                         0.0
                     };
