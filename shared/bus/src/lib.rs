@@ -301,6 +301,8 @@ impl Bus {
             counts: Counts::default(),
             last_seq: Cell::new([(0, u64::MAX); SEQ_SLOTS]),
             last_frame: Cell::new(None),
+            // Telemetry has one publisher per stage, each with its own ids: no frame-id ordering.
+            dedupe: topic.name != TELEMETRY.name,
         })
     }
 
@@ -478,6 +480,8 @@ pub struct Sub<M: Message> {
     last_seq: Cell<[(u64, u64); SEQ_SLOTS]>,
     /// Newest frame id handed out.
     last_frame: Cell<Option<u64>>,
+    /// Drop frame ids not newer than the last one handed out.
+    dedupe: bool,
 }
 
 /// A received, validated message, read in place from shared memory.
@@ -584,7 +588,8 @@ impl<M: Message> Sub<M> {
                 publisher_key(sample.header().publisher_id().value()),
                 frame.seq,
             );
-            if let Some(last) = self.last_frame.get()
+            if self.dedupe
+                && let Some(last) = self.last_frame.get()
                 && frame.frame_id <= last
             {
                 bump(&self.counts.duplicates, 1);

@@ -498,3 +498,32 @@ fn malformed_messages_are_rejected_and_counted() {
     assert!(sub.receive().expect("rx").is_none());
     assert_eq!(sub.counts().duplicates, 1);
 }
+
+#[test]
+fn telemetry_from_several_stages_is_not_mistaken_for_duplicates() {
+    let prefix = unique_prefix("telemetry");
+    let bus = Bus::with_prefix("test-telemetry", &prefix).expect("bus");
+    let sub = bus.subscriber(TELEMETRY).expect("s");
+    let mut ground = bus.publisher(TELEMETRY, StageId::Ground, 1).expect("p");
+    let mut depth = bus.publisher(TELEMETRY, StageId::Depth, 1).expect("p");
+    let stats = |stage: StageId| StageStats {
+        stage: stage as u32,
+        ..StageStats::default()
+    };
+    // Each stage stamps its own clock as the id; a message stamped earlier can arrive later.
+    let header = |id: u64| StatsHeader {
+        frame: FrameHeader::new(id, id),
+    };
+    ground
+        .publish_copy(header(200), now_ns(), &[stats(StageId::Ground)])
+        .expect("send");
+    depth
+        .publish_copy(header(100), now_ns(), &[stats(StageId::Depth)])
+        .expect("send");
+    let mut stages = Vec::new();
+    while let Some(r) = sub.receive().expect("rx") {
+        stages.push(r.payload()[0].stage);
+    }
+    assert_eq!(stages, vec![StageId::Ground as u32, StageId::Depth as u32]);
+    assert_eq!(sub.counts().duplicates, 0);
+}
