@@ -177,7 +177,9 @@ impl ProposalStage {
                 s1: slots.len(),
                 hist: vec![0; BINS],
                 offs: vec![0; BINS],
-                cand: Vec::with_capacity(cfg.k * cfg.select_factor * 2),
+                // Room for the first two bands (the second is twice the first), so that the normal
+                // path does not allocate; a third band (rare) may grow it.
+                cand: Vec::with_capacity(cfg.k * cfg.select_factor * 4),
                 nms: Nms::new(cfg.nms_delta, cfg.k, max_width, max_height),
             });
         }
