@@ -526,6 +526,23 @@ mod tests {
         assert!(pitch_deg(&b) > 0.0 && roll_deg(&b).abs() < 1e-6);
     }
 
+    proptest::proptest! {
+        /// Any near-level plane in the gate's range is recovered from noise-free points with 30 %
+        /// outliers, and the angle metric is symmetric and zero on itself.
+        #[test]
+        fn recovers_random_level_planes(
+            a in -0.1f64..0.1, c in -0.1f64..0.1, d in 1.4f64..1.9, seed in 0u64..1000,
+        ) {
+            let truth = normalise([a, -1.0, c, d]).expect("plane");
+            let pts = synthetic(truth, 1500, 0.3, 0.0, seed);
+            let fit = ransac_plane(&pts, &RansacConfig::default(), seed).expect("fit");
+            proptest::prop_assert!(normal_angle_deg(&fit.plane, &truth) < 0.05);
+            proptest::prop_assert!(height_error_at(&fit.plane, &truth, 20.0) < 0.01);
+            proptest::prop_assert!((normal_angle_deg(&fit.plane, &truth) - normal_angle_deg(&truth, &fit.plane)).abs() < 1e-4);
+            proptest::prop_assert!(normal_angle_deg(&truth, &truth) < 0.02);
+        }
+    }
+
     #[test]
     fn too_few_points_is_an_error_not_a_panic() {
         assert!(matches!(
