@@ -23,7 +23,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use prop3d_bus::{Bus, Sub, TELEMETRY};
 use prop3d_config::{ConfigFile, PipelineSection};
-use prop3d_frames::{StageId, StageStats, StatsMsg};
+use prop3d_frames::{StageStats, StatsMsg};
 
 use crate::cli::{RunArgs, STAGES};
 use crate::status::{StageStatus, Status, run_dir};
@@ -382,7 +382,6 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     let mut draining_since: Option<Instant> = None;
     let mut last_status = Instant::now() - Duration::from_secs(10);
     let drain_timeout = Duration::from_secs_f64(pipeline.drain_timeout_s.max(0.0));
-    let mut failed = false;
     let mut last_progress = (0u64, Instant::now());
     let exit = prop3d_bus::wait_loop(&[telemetry.listener()], Duration::from_millis(100), |_| {
         absorb(&telemetry, &mut latest);
@@ -486,7 +485,6 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                 return false;
             }
         }
-        failed = false;
         true
     })?;
     if exit == prop3d_bus::LoopExit::Signal {
@@ -505,10 +503,5 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     bus.cleanup_dead_nodes();
     tracing::info!("pipeline stopped");
     crate::status::remove(&dir);
-    let _ = StageId::Source;
-    Ok(if failed {
-        ExitCode::FAILURE
-    } else {
-        ExitCode::SUCCESS
-    })
+    Ok(ExitCode::SUCCESS)
 }
