@@ -23,6 +23,10 @@ pub enum Command {
     Run(RunArgs),
     /// List the stages of a running pipeline: pids, uptime, restarts, frames.
     Status(StatusArgs),
+    /// Replace a running stage by a new process (same or another config) without stopping the rest:
+    /// the new one starts on the same topics, and the old one stops after its in-flight frame once the
+    /// new one is ready. Downstream drops the duplicate frame ids meanwhile.
+    Swap(SwapArgs),
     /// Run one stage process (what `prop3d run` spawns; systemd units may use it too).
     #[command(hide = true)]
     Stage(StageCmd),
@@ -97,6 +101,21 @@ pub struct StatusArgs {
 }
 
 #[derive(Debug, Args)]
+pub struct SwapArgs {
+    /// The stage to replace (depth, ground, proposals, sink, source).
+    pub stage: String,
+    /// Config file the new process reads (default: the running pipeline's).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The bus prefix of the running pipeline.
+    #[arg(long)]
+    pub bus_prefix: Option<String>,
+    /// How long to wait for the swap (seconds).
+    #[arg(long, default_value_t = 60.0)]
+    pub timeout_s: f64,
+}
+
+#[derive(Debug, Args)]
 pub struct StageCmd {
     /// source, depth, ground, proposals, scoring or sink.
     pub name: String,
@@ -124,6 +143,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Run(a) if a.in_process => crate::inprocess::run(&a),
         Command::Run(a) => crate::supervise::run(&a),
         Command::Status(a) => crate::status::run(&a),
+        Command::Swap(a) => crate::supervise::request_swap(&a),
         Command::Stage(s) => run_stage(&s.name, &s.stage).map(|()| ExitCode::SUCCESS),
         Command::Eval(a) => prop3d_kitti::cli::run(&a).map(|()| ExitCode::SUCCESS),
         Command::Depth(a) => prop3d_depth::cli::run(&a).map(|()| ExitCode::SUCCESS),

@@ -303,6 +303,112 @@ fn write_status(
     }
 }
 
+/// A swap asked for by `prop3d swap`: `<stage>\n<config path or empty>`.
+#[derive(Debug)]
+struct SwapRequest {
+    stage: String,
+    config: Option<PathBuf>,
+}
+
+fn take_swap_request(dir: &Path) -> Option<SwapRequest> {
+    let path = dir.join("swap.request");
+    let text = std::fs::read_to_string(&path).ok()?;
+    let _ = std::fs::remove_file(&path);
+    let mut lines = text.lines();
+    let stage = lines.next()?.trim().to_string();
+    let config = lines
+        .next()
+        .map(str::trim)
+        .filter(|c| !c.is_empty())
+        .map(PathBuf::from);
+    Some(SwapRequest { stage, config })
+}
+
+/// Starts the replacement, waits until it is ready, then stops the old process (SIGTERM: it finishes
+/// its in-flight frame first). Both run on the same topics meanwhile; downstream drops the duplicate
+/// frame ids, so no frame is lost or delivered twice.
+fn swap(
+    req: &SwapRequest,
+    stages: &mut [Stage],
+    config_path: &Path,
+    prefix: &str,
+    telemetry: &Sub<StatsMsg>,
+    latest: &mut BTreeMap<u32, StageStats>,
+    ready_timeout: Duration,
+) -> anyhow::Result<String> {
+    let Some(k) = stages.iter().position(|s| s.name == req.stage) else {
+        bail!("no stage {:?} in this pipeline", req.stage);
+    };
+    let config = req.config.as_deref().unwrap_or(config_path);
+    if let Some(c) = &req.config {
+        // Check the new file before touching the running stage.
+        ConfigFile::read(c)?;
+    }
+    let mut new = Stage {
+        name: req.stage.clone(),
+        child: Some(spawn(&req.stage, config, prefix)?),
+        started: Instant::now(),
+        restarts: stages[k].restarts,
+        backoff: stages[k].backoff,
+        restart_at: None,
+        finished: false,
+        last_exit: None,
+        stats: None,
+    };
+    if let Err(e) = wait_ready(&mut new, telemetry, latest, ready_timeout) {
+        stop(&mut new, Duration::from_secs(2));
+        return Err(e.context("the replacement did not start; the old process keeps serving"));
+    }
+    let new_pid = new.child.as_ref().map_or(0, Child::id);
+    let mut old = std::mem::replace(&mut stages[k], new);
+    let old_pid = old.child.as_ref().map_or(0, Child::id);
+    stop(&mut old, Duration::from_secs(10));
+    tracing::info!(stage = %req.stage, old_pid, new_pid, "swapped");
+    Ok(format!("{} {old_pid} -> {new_pid}", req.stage))
+}
+
+/// `prop3d swap`: hands the request to the running supervisor through its run directory and waits.
+pub fn request_swap(a: &crate::cli::SwapArgs) -> anyhow::Result<ExitCode> {
+    let prefix = a
+        .bus_prefix
+        .clone()
+        .or_else(|| std::env::var(prop3d_bus::PREFIX_ENV).ok())
+        .unwrap_or_default();
+    let dir = run_dir(&prefix);
+    anyhow::ensure!(
+        dir.join("status.json").exists(),
+        "no pipeline running with bus prefix {prefix:?} ({} has no status.json)",
+        dir.display()
+    );
+    let config = match &a.config {
+        Some(c) => c
+            .canonicalize()
+            .with_context(|| format!("{}", c.display()))?
+            .to_string_lossy()
+            .into_owned(),
+        None => String::new(),
+    };
+    let _ = std::fs::remove_file(dir.join("swap.done"));
+    let tmp = dir.join("swap.request.tmp");
+    std::fs::write(&tmp, format!("{}\n{config}\n", a.stage))?;
+    std::fs::rename(&tmp, dir.join("swap.request"))?;
+    let end = Instant::now() + Duration::from_secs_f64(a.timeout_s.max(1.0));
+    while Instant::now() < end {
+        if let Ok(answer) = std::fs::read_to_string(dir.join("swap.done")) {
+            let _ = std::fs::remove_file(dir.join("swap.done"));
+            return match answer.strip_prefix("ok ") {
+                Some(msg) => {
+                    println!("swapped {msg}");
+                    Ok(ExitCode::SUCCESS)
+                }
+                None => bail!("{}", answer.trim_start_matches("error ")),
+            };
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    bail!("the supervisor did not answer within {} s", a.timeout_s)
+}
+
 pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     let (table, _base) = effective_config(a)?;
     let prefix = a
@@ -440,6 +546,24 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                         s.restart_at = Some(now + s.backoff);
                     }
                 }
+            }
+        }
+        if let Some(req) = take_swap_request(&dir) {
+            let result = swap(
+                &req,
+                &mut stages,
+                &config_path,
+                &prefix,
+                &telemetry,
+                &mut latest,
+                ready_timeout,
+            );
+            let text = match &result {
+                Ok(msg) => format!("ok {msg}"),
+                Err(e) => format!("error {e:#}"),
+            };
+            if let Err(e) = std::fs::write(dir.join("swap.done"), text) {
+                tracing::warn!("cannot answer the swap request: {e}");
             }
         }
         if now - last_status > Duration::from_secs(1) {

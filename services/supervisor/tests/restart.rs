@@ -1,4 +1,4 @@
-//! Restart and clean shutdown, in a test binary of its own: it compares /dev/shm before and after, so no
+//! Restart, runtime swap and clean shutdown, in a test binary of its own: it compares /dev/shm before and after, so no
 //! other test of this process may create segments meanwhile (cargo test runs test binaries one by one).
 
 use std::io::{BufRead, BufReader, Read};
@@ -8,6 +8,13 @@ use std::time::{Duration, Instant};
 
 fn prop3d() -> Command {
     Command::new(env!("CARGO_BIN_EXE_prop3d"))
+}
+
+/// The tests of this binary run one at a time: the shared-memory check must not see another test's segments.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 fn prefix(tag: &str) -> String {
@@ -75,6 +82,7 @@ fn wait_for(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
 
 #[test]
 fn a_stage_killed_with_sigkill_is_restarted_and_sigterm_leaves_no_shared_memory() {
+    let _serial = serial();
     let dir = tempfile::tempdir().expect("tmp");
     let p = prefix("restart");
     let before = shm_entries();
@@ -164,4 +172,103 @@ fn a_stage_killed_with_sigkill_is_restarted_and_sigterm_leaves_no_shared_memory(
     let leaked: Vec<_> = after.iter().filter(|e| !before.contains(e)).collect();
     assert!(leaked.is_empty(), "left in /dev/shm: {leaked:?}\n{stderr}");
     assert!(stdout.contains("latency summary"), "{stdout}");
+}
+
+#[test]
+fn a_runtime_swap_replaces_a_stage_while_frames_keep_flowing() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().expect("tmp");
+    let p = format!("{}-swap", prefix("swap"));
+    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/sample/kitti/object");
+    let cfg = dir.path().join("pipeline.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[pipeline]\nmode = \"lidar\"\nstages = [\"source\", \"depth\", \"sink\"]\n\
+             [source]\ndataset = {:?}\nlayout = \"object\"\nrate = \"20\"\nloop = true\n",
+            sample.to_string_lossy()
+        ),
+    )
+    .expect("config");
+    let child = prop3d()
+        .args([
+            "run",
+            "--config",
+            cfg.to_str().expect("utf8"),
+            "--bus-prefix",
+            &p,
+        ])
+        .env("PROP3D_RUN_DIR", dir.path())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn");
+    let mut sup = Guard(child);
+    let stdout = sup.0.stdout.take().expect("stdout");
+    let out_thread = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = BufReader::new(stdout).read_to_string(&mut s);
+        s
+    });
+    let mut old_pid = 0u64;
+    let mut before = 0u64;
+    wait_for("frames at the sink", Duration::from_secs(60), || {
+        status_json(dir.path(), &p).is_some_and(|s| {
+            old_pid = stage(&s, "depth")["pid"].as_u64().unwrap_or(0);
+            before = stage(&s, "sink")["frames_in"].as_u64().unwrap_or(0);
+            before >= 5
+        })
+    });
+    let out = prop3d()
+        .args(["swap", "depth", "--bus-prefix", &p])
+        .env("PROP3D_RUN_DIR", dir.path())
+        .output()
+        .expect("swap");
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{said}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(said.contains("swapped depth"), "{said}");
+    wait_for(
+        "frames through the new depth process",
+        Duration::from_secs(60),
+        || {
+            status_json(dir.path(), &p).is_some_and(|s| {
+                let d = stage(&s, "depth");
+                let k = stage(&s, "sink");
+                d["pid"].as_u64().is_some_and(|pid| pid != old_pid)
+                    && d["restarts"].as_u64() == Some(0)
+                    && k["frames_in"].as_u64().unwrap_or(0) >= before + 10
+            })
+        },
+    );
+    // A bad swap is refused and the running process keeps serving.
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "[depth]\nno_such_key = 1\n").expect("bad config");
+    let out = prop3d()
+        .args([
+            "swap",
+            "depth",
+            "--config",
+            bad.to_str().expect("utf8"),
+            "--bus-prefix",
+            &p,
+        ])
+        .env("PROP3D_RUN_DIR", dir.path())
+        .output()
+        .expect("swap");
+    assert!(!out.status.success());
+    sigterm(sup.0.id());
+    let status = sup.0.wait().expect("wait");
+    let stdout = out_thread.join().expect("stdout");
+    assert!(status.success());
+    // Nothing was lost at the sink across the swap.
+    let line = stdout
+        .lines()
+        .rev()
+        .find(|l| l.starts_with("frames: published"))
+        .expect("summary");
+    assert!(line.contains(" lost 0,"), "{line}");
 }
