@@ -23,6 +23,8 @@ pub enum Command {
     Run(RunArgs),
     /// List the stages of a running pipeline: pids, uptime, restarts, frames.
     Status(StatusArgs),
+    /// `status`, refreshed every second until Ctrl-C.
+    Top(StatusArgs),
     /// Replace a running stage by a new process (same or another config) without stopping the rest:
     /// the new one starts on the same topics, and the old one stops after its in-flight frame once the
     /// new one is ready. Downstream drops the duplicate frame ids meanwhile.
@@ -143,6 +145,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Run(a) if a.in_process => crate::inprocess::run(&a),
         Command::Run(a) => crate::supervise::run(&a),
         Command::Status(a) => crate::status::run(&a),
+        Command::Top(a) => crate::status::top(&a),
         Command::Swap(a) => crate::supervise::request_swap(&a),
         Command::Stage(s) => run_stage(&s.name, &s.stage).map(|()| ExitCode::SUCCESS),
         Command::Eval(a) => prop3d_kitti::cli::run(&a).map(|()| ExitCode::SUCCESS),

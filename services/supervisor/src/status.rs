@@ -193,3 +193,19 @@ pub fn run(a: &StatusArgs) -> anyhow::Result<ExitCode> {
     }
     Ok(ExitCode::SUCCESS)
 }
+
+/// `prop3d top`: the status table, refreshed every second, until SIGINT/SIGTERM or the pipeline stops.
+pub fn top(a: &StatusArgs) -> anyhow::Result<ExitCode> {
+    prop3d_bus::install_signal_handlers();
+    loop {
+        // Clear the screen and home the cursor, then draw.
+        print!("\x1b[2J\x1b[H");
+        let code = run(a)?;
+        if code != ExitCode::SUCCESS {
+            return Ok(code);
+        }
+        if !prop3d_bus::sleep_unless_shutdown(Duration::from_secs(1)) {
+            return Ok(ExitCode::SUCCESS);
+        }
+    }
+}
