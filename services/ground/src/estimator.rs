@@ -528,34 +528,10 @@ mod tests {
 
     #[test]
     fn stereo_mode_fits_a_synthetic_road_from_disparity() {
-        let p2 = [
-            721.5377,
-            0.0,
-            609.5593,
-            44.85728,
-            0.0,
-            721.5377,
-            172.854,
-            0.2163791,
-            0.0,
-            0.0,
-            1.0,
-            0.002745884,
-        ];
-        let p3 = [
-            721.5377,
-            0.0,
-            609.5593,
-            -339.5242,
-            0.0,
-            721.5377,
-            172.854,
-            2.199936,
-            0.0,
-            0.0,
-            1.0,
-            0.002729905,
-        ];
+        let (p2, p3) = (
+            prop3d_frames::KITTI_2011_09_26_P2,
+            prop3d_frames::KITTI_2011_09_26_P3,
+        );
         let cam = StereoCamera::from_projections(&p2, &p3).expect("cam");
         assert!((cam.baseline_m - 0.5327).abs() < 1e-3);
         let (w, h) = (1242usize, 375usize);

@@ -13,37 +13,7 @@ use prop3d_ground::daemon::{GroundSection, run_on};
 use prop3d_ground::plane::SplitMix64;
 
 fn calib() -> Calib {
-    Calib {
-        p2: [
-            721.5377,
-            0.0,
-            609.5593,
-            44.85728,
-            0.0,
-            721.5377,
-            172.854,
-            0.2163791,
-            0.0,
-            0.0,
-            1.0,
-            0.002745884,
-        ],
-        p3: [
-            721.5377,
-            0.0,
-            609.5593,
-            -339.5242,
-            0.0,
-            721.5377,
-            172.854,
-            2.199936,
-            0.0,
-            0.0,
-            1.0,
-            0.002729905,
-        ],
-        ..Calib::default()
-    }
+    Calib::kitti_2011_09_26()
 }
 
 /// Flattened LIDAR points: on the plane y = 1.7 + 0.01 z (with ground) or only a wall and a roof slab.

@@ -40,7 +40,48 @@ impl Default for Calib {
     }
 }
 
+/// P2 of the KITTI 2011_09_26 drives (object frame 000107 and the 73 stereo-2015 object frames share it).
+pub const KITTI_2011_09_26_P2: [f64; 12] = [
+    721.5377,
+    0.0,
+    609.5593,
+    44.85728,
+    0.0,
+    721.5377,
+    172.854,
+    0.2163791,
+    0.0,
+    0.0,
+    1.0,
+    0.002745884,
+];
+/// P3 of the KITTI 2011_09_26 drives.
+pub const KITTI_2011_09_26_P3: [f64; 12] = [
+    721.5377,
+    0.0,
+    609.5593,
+    -339.5242,
+    0.0,
+    721.5377,
+    172.854,
+    2.199936,
+    0.0,
+    0.0,
+    1.0,
+    0.002729905,
+];
+
 impl Calib {
+    /// The rectified stereo pair of the KITTI 2011_09_26 drives (identity R0_rect and Velodyne
+    /// transform): a real calibration for tests and examples that build frames by hand.
+    pub fn kitti_2011_09_26() -> Self {
+        Self {
+            p2: KITTI_2011_09_26_P2,
+            p3: KITTI_2011_09_26_P3,
+            ..Self::default()
+        }
+    }
+
     /// Focal length in pixels (P2[0,0]).
     pub fn focal_px(&self) -> f64 {
         self.p2[0]
