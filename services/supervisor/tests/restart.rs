@@ -1,7 +1,7 @@
 //! Restart, runtime swap and clean shutdown, in a test binary of its own: it compares /dev/shm before and after, so no
 //! other test of this process may create segments meanwhile (cargo test runs test binaries one by one).
 
-use std::io::{BufRead, BufReader, Read};
+use std::io::{BufReader, Read};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -40,6 +40,63 @@ fn sigkill(pid: u32) {
     // SAFETY: as above.
     unsafe {
         libc::kill(pid as libc::pid_t, libc::SIGKILL);
+    }
+}
+
+/// A supervised pipeline started by a test, its stdout and stderr drained by threads (so the sink never
+/// blocks on a full pipe) and handed back when it ends.
+struct Pipeline {
+    sup: Guard,
+    stdout: std::thread::JoinHandle<String>,
+    stderr: std::thread::JoinHandle<String>,
+}
+
+impl Pipeline {
+    /// `prop3d run` on a config holding `config` (with `{dataset}` replaced by the shipped sample
+    /// folder `sample`), with its own bus prefix and run directory.
+    fn start(dir: &Path, prefix: &str, sample: &str, config: &str) -> Self {
+        let dataset = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../deploy/sample/kitti")
+            .join(sample);
+        let cfg = dir.join("pipeline.toml");
+        let text = config.replace("{dataset}", &format!("{:?}", dataset.to_string_lossy()));
+        std::fs::write(&cfg, text).expect("config");
+        let mut child = prop3d()
+            .args([
+                "run",
+                "--config",
+                cfg.to_str().expect("utf8"),
+                "--bus-prefix",
+                prefix,
+            ])
+            .env("PROP3D_RUN_DIR", dir)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn");
+        let out = child.stdout.take().expect("stdout");
+        let err = child.stderr.take().expect("stderr");
+        let read_all = |mut r: Box<dyn Read + Send>| {
+            std::thread::spawn(move || {
+                let mut s = String::new();
+                let _ = r.read_to_string(&mut s);
+                s
+            })
+        };
+        Self {
+            sup: Guard(child),
+            stdout: read_all(Box::new(BufReader::new(out))),
+            stderr: read_all(Box::new(BufReader::new(err))),
+        }
+    }
+
+    /// SIGTERM to the supervisor; returns whether it exited 0, and its stdout and stderr.
+    fn stop(mut self) -> (bool, String, String) {
+        sigterm(self.sup.0.id());
+        let ok = self.sup.0.wait().expect("wait").success();
+        let out = self.stdout.join().expect("stdout");
+        let err = self.stderr.join().expect("stderr");
+        (ok, out, err)
     }
 }
 
@@ -86,46 +143,13 @@ fn a_stage_killed_with_sigkill_is_restarted_and_sigterm_leaves_no_shared_memory(
     let dir = tempfile::tempdir().expect("tmp");
     let p = prefix("restart");
     let before = shm_entries();
-    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/sample/kitti/odometry");
-    let cfg = dir.path().join("pipeline.toml");
-    std::fs::write(
-        &cfg,
-        format!(
-            "[pipeline]\nstages = [\"source\", \"sink\"]\nrestart_backoff_ms = 100\n\
-             [source]\ndataset = {:?}\nrate = \"20\"\nloop = true\n",
-            sample.to_string_lossy()
-        ),
-    )
-    .expect("config");
-    let child = prop3d()
-        .args([
-            "run",
-            "--config",
-            cfg.to_str().expect("utf8"),
-            "--bus-prefix",
-            &p,
-        ])
-        .env("PROP3D_RUN_DIR", dir.path())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn");
-    let mut sup = Guard(child);
-    // Drain stdout so the sink never blocks on a full pipe.
-    let stdout = sup.0.stdout.take().expect("stdout");
-    let out_thread = std::thread::spawn(move || {
-        let mut s = String::new();
-        let _ = BufReader::new(stdout).read_to_string(&mut s);
-        s
-    });
-    let stderr = sup.0.stderr.take().expect("stderr");
-    let err_thread = std::thread::spawn(move || {
-        BufReader::new(stderr)
-            .lines()
-            .map_while(Result::ok)
-            .collect::<Vec<_>>()
-            .join("\n")
-    });
+    let pipeline = Pipeline::start(
+        dir.path(),
+        &p,
+        "odometry",
+        "[pipeline]\nstages = [\"source\", \"sink\"]\nrestart_backoff_ms = 100\n\
+         [source]\ndataset = {dataset}\nrate = \"20\"\nloop = true\n",
+    );
 
     let mut sink_pid = 0u64;
     wait_for("frames at the sink", Duration::from_secs(60), || {
@@ -161,11 +185,8 @@ fn a_stage_killed_with_sigkill_is_restarted_and_sigterm_leaves_no_shared_memory(
         "{st_out}"
     );
 
-    sigterm(sup.0.id());
-    let status = sup.0.wait().expect("wait");
-    let stdout = out_thread.join().expect("stdout");
-    let stderr = err_thread.join().expect("stderr");
-    assert!(status.success(), "exit {status:?}\n{stderr}");
+    let (ok, stdout, stderr) = pipeline.stop();
+    assert!(ok, "the supervisor did not exit 0\n{stderr}");
     assert!(stderr.contains("stage died; restarting"), "{stderr}");
     // Every segment this run created is gone (the supervisor removed the dead sink's too).
     let after = shm_entries();
@@ -179,37 +200,13 @@ fn a_runtime_swap_replaces_a_stage_while_frames_keep_flowing() {
     let _serial = serial();
     let dir = tempfile::tempdir().expect("tmp");
     let p = format!("{}-swap", prefix("swap"));
-    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/sample/kitti/object");
-    let cfg = dir.path().join("pipeline.toml");
-    std::fs::write(
-        &cfg,
-        format!(
-            "[pipeline]\nmode = \"lidar\"\nstages = [\"source\", \"depth\", \"sink\"]\n\
-             [source]\ndataset = {:?}\nlayout = \"object\"\nrate = \"20\"\nloop = true\n",
-            sample.to_string_lossy()
-        ),
-    )
-    .expect("config");
-    let child = prop3d()
-        .args([
-            "run",
-            "--config",
-            cfg.to_str().expect("utf8"),
-            "--bus-prefix",
-            &p,
-        ])
-        .env("PROP3D_RUN_DIR", dir.path())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("spawn");
-    let mut sup = Guard(child);
-    let stdout = sup.0.stdout.take().expect("stdout");
-    let out_thread = std::thread::spawn(move || {
-        let mut s = String::new();
-        let _ = BufReader::new(stdout).read_to_string(&mut s);
-        s
-    });
+    let pipeline = Pipeline::start(
+        dir.path(),
+        &p,
+        "object",
+        "[pipeline]\nmode = \"lidar\"\nstages = [\"source\", \"depth\", \"sink\"]\n\
+         [source]\ndataset = {dataset}\nlayout = \"object\"\nrate = \"20\"\nloop = true\n",
+    );
     let mut old_pid = 0u64;
     let mut before = 0u64;
     wait_for("frames at the sink", Duration::from_secs(60), || {
@@ -260,10 +257,8 @@ fn a_runtime_swap_replaces_a_stage_while_frames_keep_flowing() {
         .output()
         .expect("swap");
     assert!(!out.status.success());
-    sigterm(sup.0.id());
-    let status = sup.0.wait().expect("wait");
-    let stdout = out_thread.join().expect("stdout");
-    assert!(status.success());
+    let (ok, stdout, stderr) = pipeline.stop();
+    assert!(ok, "the supervisor did not exit 0\n{stderr}");
     // Nothing was lost at the sink across the swap.
     let line = stdout
         .lines()
