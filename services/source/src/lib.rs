@@ -274,23 +274,11 @@ impl Source {
         &self.frames
     }
 
-    fn calib(&mut self, f: &FrameFiles) -> Result<Calib, KittiError> {
-        if self.cfg.layout == Layout::Odometry
-            && let Some((p, c)) = &self.calib_cache
-            && *p == f.calib
-        {
-            return Ok(*c);
-        }
-        let c = read_calib(self.cfg.layout, &f.calib)?;
-        self.calib_cache = Some((f.calib.clone(), c));
-        Ok(c)
-    }
-
     /// Publishes one frame. On error nothing of it is published on the failing topic.
     pub fn publish_frame(&mut self, index: usize) -> Result<(), FrameError> {
-        let f = self.frames[index].clone();
+        let f = &self.frames[index];
         let captured = now_ns();
-        let calib = self.calib(&f)?;
+        let calib = cached_calib(&mut self.calib_cache, self.cfg.layout, f)?;
         let mut frame = FrameHeader::new(self.next_frame_id, captured);
         frame.sample_id = f.id.parse().unwrap_or(FrameHeader::LIVE);
         // Read and check every file before publishing anything, so a bad frame is skipped whole.
@@ -445,6 +433,26 @@ impl Source {
         tracing::info!(published, rejected = s.rejected, "source finished");
         Ok(published)
     }
+}
+
+/// The calibration of a frame. The odometry layout has one file for the whole sequence: it is read once
+/// and cached (no per-frame I/O or allocation); object frames each have their own file.
+fn cached_calib(
+    cache: &mut Option<(PathBuf, Calib)>,
+    layout: Layout,
+    f: &FrameFiles,
+) -> Result<Calib, KittiError> {
+    if layout == Layout::Odometry {
+        if let Some((p, c)) = cache
+            && *p == f.calib
+        {
+            return Ok(*c);
+        }
+        let c = read_calib(layout, &f.calib)?;
+        *cache = Some((f.calib.clone(), c));
+        return Ok(c);
+    }
+    read_calib(layout, &f.calib)
 }
 
 fn publish_err(e: PublishError<FrameError>) -> FrameError {
