@@ -74,7 +74,7 @@ impl ProposalsSection {
 
 /// Why a frame was dropped.
 #[derive(Debug, thiserror::Error)]
-enum Drop {
+pub enum Drop {
     #[error("depth frame: {0}")]
     Depth(#[from] prop3d_frames::WireError),
     #[error("ground plane message has no plane")]
@@ -113,13 +113,18 @@ impl Processor {
         })
     }
 
+    /// The proposals of the last `process` call (the first `n` it returned are valid).
+    pub fn output(&self) -> &[Proposal] {
+        &self.out
+    }
+
     /// Most boxes one frame publishes.
     pub fn max_output(&self) -> usize {
         self.out.len()
     }
 
     /// Runs the stage on one validated frame pair; returns the number of proposals in `self.out`.
-    fn process(
+    pub fn process(
         &mut self,
         depth: &DepthHeader,
         payload: &[f32],

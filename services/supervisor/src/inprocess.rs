@@ -1,8 +1,10 @@
 //! `prop3d run --in-process`: the same stage libraries one after another in this process, without the
 //! bus. It is the baseline against which the cost of the process split is measured.
 //!
-//! Wired so far: source (decode into a reusable buffer) and depth (`DepthProcessor`, the code the depth
-//! daemon runs). Other stages in `[pipeline] stages` are reported as not run in-process.
+//! Each stage runs the per-frame processor its daemon runs: source (decode into a reusable buffer), depth
+//! (`DepthProcessor`), ground (`prop3d_ground::daemon::Processor`) and proposals
+//! (`prop3d_proposals::daemon::Processor`); the depth frame is built once into a reusable buffer, as
+//! the depth daemon builds it in shared memory.
 
 use std::process::ExitCode;
 use std::time::Instant;
@@ -41,12 +43,37 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     } else {
         None
     };
-    for s in &pipeline.stages {
-        if !matches!(s.as_str(), "source" | "depth" | "sink") {
-            tracing::warn!(stage = %s, "not run in-process yet");
-        }
-    }
+    let has = |name: &str| pipeline.stages.iter().any(|s| s == name);
+    let mut ground = if has("ground") {
+        let section: prop3d_ground::daemon::GroundSection = file.section("ground")?;
+        let gmode = match mode {
+            InputMode::Stereo => prop3d_ground::Mode::Stereo,
+            InputMode::Lidar => prop3d_ground::Mode::Lidar,
+            InputMode::Hybrid => prop3d_ground::Mode::Hybrid,
+        };
+        Some(prop3d_ground::daemon::Processor::new(&section, gmode).context("[ground]")?)
+    } else {
+        None
+    };
+    let mut proposals = if has("proposals") {
+        let section: prop3d_proposals::daemon::ProposalsSection = file.section("proposals")?;
+        Some(prop3d_proposals::daemon::Processor::new(&section, mode).context("[proposals]")?)
+    } else {
+        None
+    };
+    anyhow::ensure!(
+        depth.is_some() || (ground.is_none() && proposals.is_none()),
+        "ground and proposals need the depth stage in [pipeline] stages"
+    );
+    anyhow::ensure!(
+        proposals.is_none() || ground.is_some(),
+        "proposals need the ground stage in [pipeline] stages"
+    );
     let mut depth_t = LatencyRecorder::new(n.max(1));
+    let mut ground_t = LatencyRecorder::new(n.max(1));
+    let mut proposals_t = LatencyRecorder::new(n.max(1));
+    // The depth frame's payload, as the depth daemon writes it into shared memory.
+    let mut depth_payload: Vec<std::mem::MaybeUninit<f32>> = Vec::new();
     let mut lidar_pts: Vec<prop3d_frames::LidarPoint> = Vec::new();
     let mut source = LatencyRecorder::new(n.max(1));
     let mut e2e = LatencyRecorder::new(n.max(1));
@@ -58,6 +85,8 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     for f in frames.iter().cycle().take(n) {
         let t0 = Instant::now();
         let mut t_depth = 0u64;
+        let mut t_ground = 0u64;
+        let mut t_proposals = 0u64;
         let res = (|| -> anyhow::Result<()> {
             let calib = prop3d_source::read_calib(cfg.layout, &f.calib)?;
             let mut frame = prop3d_frames::FrameHeader::new(ok, 0);
@@ -103,7 +132,33 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                     d.process_lidar(h, &lidar_pts)
                         .map_err(|e| anyhow::anyhow!("depth: {e}"))?;
                 }
+                let header = d.header(frame, calib);
+                let len = prop3d_depth::stage::DepthProcessor::payload_len(&header);
+                depth_payload.resize(len, std::mem::MaybeUninit::new(0.0));
+                d.fill(&header, &mut depth_payload);
                 t_depth = t.elapsed().as_nanos() as u64;
+                // SAFETY: `fill` initialised every element (its contract, as for the loaned sample).
+                let payload: &[f32] = unsafe {
+                    std::slice::from_raw_parts(depth_payload.as_ptr().cast::<f32>(), len)
+                };
+                if let Some(g) = ground.as_mut() {
+                    let t = Instant::now();
+                    let out = match &stereo {
+                        Some(sh) if mode != InputMode::Lidar => {
+                            g.process_pair(sh, &pair, &header, payload)
+                        }
+                        _ => g.process_lidar(&header, payload),
+                    }
+                    .map_err(|e| anyhow::anyhow!("ground: {e}"))?;
+                    let plane = prop3d_ground::daemon::to_wire(&out);
+                    t_ground = t.elapsed().as_nanos() as u64;
+                    if let Some(p) = proposals.as_mut() {
+                        let t = Instant::now();
+                        p.process(&header, payload, &[plane])
+                            .map_err(|e| anyhow::anyhow!("proposals: {e}"))?;
+                        t_proposals = t.elapsed().as_nanos() as u64;
+                    }
+                }
             }
             Ok(())
         })();
@@ -111,7 +166,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         match res {
             Ok(()) => {
                 ok += 1;
-                let t_source = dt - t_depth;
+                let t_source = dt - t_depth - t_ground - t_proposals;
                 source.record(t_source);
                 e2e.record(dt);
                 let mut line = format!(
@@ -120,9 +175,20 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                     dt as f64 / 1e6,
                     t_source as f64 / 1e6
                 );
-                if depth.is_some() {
-                    depth_t.record(t_depth);
-                    line.push_str(&format!(" depth {:.3}", t_depth as f64 / 1e6));
+                for (on, rec, name, t) in [
+                    (depth.is_some(), &mut depth_t, "depth", t_depth),
+                    (ground.is_some(), &mut ground_t, "ground", t_ground),
+                    (
+                        proposals.is_some(),
+                        &mut proposals_t,
+                        "proposals",
+                        t_proposals,
+                    ),
+                ] {
+                    if on {
+                        rec.record(t);
+                        line.push_str(&format!(" {name} {:.3}", t as f64 / 1e6));
+                    }
                 }
                 println!("{line}");
             }
@@ -140,6 +206,12 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     let mut rows = vec![("end-to-end", &e2e), ("stage source", &source)];
     if depth.is_some() {
         rows.push(("stage depth", &depth_t));
+    }
+    if ground.is_some() {
+        rows.push(("stage ground", &ground_t));
+    }
+    if proposals.is_some() {
+        rows.push(("stage proposals", &proposals_t));
     }
     for (name, r) in rows {
         let s = r.summary();

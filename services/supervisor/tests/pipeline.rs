@@ -88,7 +88,7 @@ fn the_default_pipeline_runs_the_embedded_sample_as_separate_processes() {
 fn the_in_process_baseline_runs_the_same_sample() {
     let dir = tempfile::tempdir().expect("tmp");
     let out = run_to_end(&["run", "--in-process"], dir.path());
-    // (in-process runs the source stage's library only so far; see inprocess.rs)
+    // (the same per-frame processors as the daemons: source, depth, ground, proposals)
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}");
     let (published, received, _, _) = summary_counts(&stdout);
