@@ -33,8 +33,8 @@ use iceoryx2::sample::Sample;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use iceoryx2::waitset::WaitSetRunResult;
 use prop3d_frames::{
-    DepthFrame, DetectionSet, FrameHeader, GroundPlaneMsg, LidarScan, Message, ProposalSet,
-    StageId, StageStats, StatsMsg, StereoFrame, now_ns,
+    ControlMsg, DepthFrame, DetectionSet, FrameHeader, GroundPlaneMsg, LidarScan, Message,
+    ProposalSet, StageId, StageStats, StatsMsg, StereoFrame, now_ns,
 };
 
 mod join;
@@ -78,6 +78,10 @@ pub const GROUND: Topic<GroundPlaneMsg> = Topic::new("prop3d/v1/ground/plane");
 pub const PROPOSALS: Topic<ProposalSet> = Topic::new("prop3d/v1/proposals/boxes");
 /// Scored detections from the scoring stage.
 pub const DETECTIONS: Topic<DetectionSet> = Topic::new("prop3d/v1/scoring/detections");
+/// Requests to the scoring stage (`prop3d swap scoring --model`).
+pub const SCORING_CONTROL: Topic<ControlMsg> = Topic::new("prop3d/v1/scoring/control");
+/// The scoring stage's answers to [`SCORING_CONTROL`] requests.
+pub const SCORING_CONTROL_REPLY: Topic<ControlMsg> = Topic::new("prop3d/v1/scoring/control-reply");
 /// Per-stage counters, about once a second from every stage.
 pub const TELEMETRY: Topic<StatsMsg> = Topic::new("prop3d/v1/telemetry/stats");
 
@@ -701,17 +705,31 @@ pub fn wait_loop(
 }
 
 static SHUTDOWN: core::sync::atomic::AtomicBool = core::sync::atomic::AtomicBool::new(false);
+static RELOAD: core::sync::atomic::AtomicBool = core::sync::atomic::AtomicBool::new(false);
 static HANDLERS: std::sync::Once = std::sync::Once::new();
+
+extern "C" fn on_hangup(_signal: libc::c_int) {
+    RELOAD.store(true, core::sync::atomic::Ordering::SeqCst);
+}
 
 extern "C" fn on_terminate(_signal: libc::c_int) {
     // Only an atomic store: async-signal-safe.
     SHUTDOWN.store(true, core::sync::atomic::Ordering::SeqCst);
 }
 
-/// Installs the SIGTERM/SIGINT handlers that set the shutdown flag (idempotent). Blocking waits are
-/// interrupted (no `SA_RESTART`), so a stage reacts within one tick at worst.
+/// Installs the SIGTERM/SIGINT handlers that set the shutdown flag, and the SIGHUP handler that asks
+/// for a configuration reload (idempotent). Blocking waits are interrupted (no `SA_RESTART`), so a stage
+/// reacts within one tick at worst. A stage that does not reload ignores SIGHUP instead of dying of it.
 pub fn install_signal_handlers() {
     HANDLERS.call_once(|| {
+        // SAFETY: as below; the SIGHUP handler only stores to an atomic.
+        unsafe {
+            let mut action: libc::sigaction = core::mem::zeroed();
+            action.sa_sigaction = on_hangup as *const () as usize;
+            libc::sigemptyset(&mut action.sa_mask);
+            action.sa_flags = 0;
+            libc::sigaction(libc::SIGHUP, &action, core::ptr::null_mut());
+        }
         for sig in [libc::SIGTERM, libc::SIGINT] {
             // SAFETY: a zeroed sigaction with a valid handler and an empty mask is a valid argument;
             // the handler only stores to an atomic.
@@ -729,6 +747,11 @@ pub fn install_signal_handlers() {
 /// Whether SIGTERM or SIGINT has been received (or [`request_shutdown`] called). Does not consume it.
 pub fn shutdown_requested() -> bool {
     SHUTDOWN.load(core::sync::atomic::Ordering::SeqCst)
+}
+
+/// Whether SIGHUP arrived since the last call (consumes it): the stage should re-read its config.
+pub fn take_reload_request() -> bool {
+    RELOAD.swap(false, core::sync::atomic::Ordering::SeqCst)
 }
 
 /// Asks every loop of this process to stop, as SIGTERM would.

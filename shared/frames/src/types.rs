@@ -810,3 +810,83 @@ impl Message for StatsMsg {
         Ok(())
     }
 }
+
+/// Longest argument a control message carries (bytes).
+pub const MAX_CONTROL_ARG: u32 = 4096;
+
+/// Header of a control message to a running stage, or of its reply. Payload: `[u8]`, `len` bytes of
+/// UTF-8 (the argument of a request, e.g. a model path; the explanation of a reply). The frame id is the
+/// request id; a reply carries the id of its request.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("prop3d.ControlHeader.v1")]
+#[repr(C)]
+pub struct ControlHeader {
+    pub frame: FrameHeader,
+    /// [`ControlMsg::LOAD_MODEL`] or [`ControlMsg::REPLY`].
+    pub command: u32,
+    /// In a reply: [`ControlMsg::OK`] or [`ControlMsg::REFUSED`].
+    pub status: u32,
+    pub len: u32,
+    pub _reserved: u32,
+}
+
+/// Marker for the control topics.
+#[derive(Debug)]
+pub struct ControlMsg;
+
+impl ControlMsg {
+    /// Load the model at the path in the payload beside the serving one, and switch to it.
+    pub const LOAD_MODEL: u32 = 1;
+    /// The answer to a request.
+    pub const REPLY: u32 = 2;
+    pub const OK: u32 = 0;
+    pub const REFUSED: u32 = 1;
+
+    /// The payload as text (validated messages are UTF-8).
+    pub fn text(payload: &[u8]) -> &str {
+        core::str::from_utf8(payload).unwrap_or("")
+    }
+}
+
+impl Message for ControlMsg {
+    type Header = ControlHeader;
+    type Elem = u8;
+    const NAME: &'static str = "Control";
+
+    fn frame(h: &ControlHeader) -> &FrameHeader {
+        &h.frame
+    }
+    fn frame_mut(h: &mut ControlHeader) -> &mut FrameHeader {
+        &mut h.frame
+    }
+    fn expected_len(h: &ControlHeader) -> Result<usize, WireError> {
+        check_range(
+            Self::NAME,
+            "command",
+            h.command,
+            1,
+            2,
+            "1 (load model) or 2 (reply)",
+        )?;
+        check_range(
+            Self::NAME,
+            "status",
+            h.status,
+            0,
+            1,
+            "0 (ok) or 1 (refused)",
+        )?;
+        check_range(Self::NAME, "len", h.len, 0, MAX_CONTROL_ARG, "<= 4096")?;
+        Ok(h.len as usize)
+    }
+    fn validate_elements(_h: &ControlHeader, payload: &[u8]) -> Result<(), WireError> {
+        match core::str::from_utf8(payload) {
+            Ok(_) => Ok(()),
+            Err(e) => Err(WireError::BadElement {
+                message: Self::NAME,
+                index: e.valid_up_to(),
+                reason: "not UTF-8",
+            }),
+        }
+    }
+}

@@ -1,0 +1,558 @@
+//! The `prop3d-scoring` daemon: subscribes to `StereoFrame` (the left image), `ProposalSet` and, for
+//! RGB-HHA models, `DepthFrame` and `GroundPlane`; publishes a `DetectionSet` per proposal set.
+//!
+//! The left image arrives long before the proposals of its frame (depth, ground and proposals run in
+//! between), so it is copied into a small ring of preallocated slots keyed by frame id and the sample
+//! goes back at once (a subscriber may hold only a few samples). Disparity and planes are kept the same
+//! way when the model needs them.
+//!
+//! Model swaps: a `LOAD_MODEL` request on [`prop3d_bus::SCORING_CONTROL`] (`prop3d swap scoring --model
+//! F`) or SIGHUP (re-read the config file) loads the new session on a background thread while the old one
+//! keeps serving; the stage switches between two frames. A model that fails to load or breaks the contract
+//! is refused (the reply and the log say why) and the old one stays.
+
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{Receiver, TryRecvError, channel};
+use std::time::Duration;
+
+use anyhow::Context;
+use prop3d_bus::{
+    Bus, DEPTH, DETECTIONS, GROUND, PROPOSALS, PublishError, SCORING_CONTROL,
+    SCORING_CONTROL_REPLY, STEREO, StatsReporter, Wake, wait_loop,
+};
+use prop3d_config::StageArgs;
+use prop3d_frames::{
+    Calib, ControlHeader, ControlMsg, DepthFrame, Detection, DetectionHeader, FrameHeader,
+    PixelFormat, StageId, now_ns,
+};
+use serde::Deserialize;
+
+use crate::contract::Channels;
+use crate::scorer::{FrameInput, Scorer, ScoringError, ScoringParams};
+
+/// At most one warning per this many dropped frames.
+const WARN_EVERY: u64 = 100;
+/// The shipped model file, under deploy/models.
+pub const DEFAULT_MODEL: &str = "scoring-rgb-v1.onnx";
+
+/// `[scoring]` of a pipeline TOML.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ScoringSection {
+    /// The ONNX model (default: deploy/models/scoring-rgb-v1.onnx of the installation).
+    pub model: Option<PathBuf>,
+    /// The ONNX Runtime library (default: ORT_DYLIB_PATH, then the install locations).
+    pub ort_library: Option<PathBuf>,
+    /// Frames of left images (and depth) kept while their proposals are computed.
+    pub ring: usize,
+    pub upscale: f32,
+    pub top_n: usize,
+    pub score_threshold: f32,
+    pub nms_iou: f32,
+    pub max_detections: usize,
+    pub threads: usize,
+    pub cuda: bool,
+}
+
+impl Default for ScoringSection {
+    fn default() -> Self {
+        let p = ScoringParams::default();
+        Self {
+            model: None,
+            ort_library: None,
+            ring: 8,
+            upscale: p.upscale,
+            top_n: p.top_n,
+            score_threshold: p.score_threshold,
+            nms_iou: p.nms_iou,
+            max_detections: p.max_detections,
+            threads: p.threads,
+            cuda: p.cuda,
+        }
+    }
+}
+
+impl ScoringSection {
+    pub fn params(&self) -> ScoringParams {
+        ScoringParams {
+            upscale: self.upscale,
+            top_n: self.top_n,
+            score_threshold: self.score_threshold,
+            nms_iou: self.nms_iou,
+            max_detections: self.max_detections,
+            threads: self.threads,
+            cuda: self.cuda,
+        }
+    }
+
+    /// The model file: `model`, else the shipped one.
+    pub fn model_path(&self) -> PathBuf {
+        self.model
+            .clone()
+            .unwrap_or_else(|| default_model_dir().join(DEFAULT_MODEL))
+    }
+}
+
+/// deploy/models of the source tree this binary was built from (or ./deploy/models).
+pub fn default_model_dir() -> PathBuf {
+    let here = Path::new(env!("CARGO_MANIFEST_DIR"));
+    for dir in here.ancestors() {
+        let d = dir.join("deploy/models");
+        if d.is_dir() {
+            return d;
+        }
+    }
+    PathBuf::from("deploy/models")
+}
+
+/// One frame's left image, copied out of shared memory.
+#[derive(Debug, Default)]
+struct ImageSlot {
+    frame_id: Option<u64>,
+    width: u32,
+    height: u32,
+    channels: usize,
+    calib: Calib,
+    pixels: Vec<u8>,
+}
+
+/// One frame's disparity and plane (RGB-HHA models).
+#[derive(Debug, Default)]
+struct DepthSlot {
+    frame_id: Option<u64>,
+    width: u32,
+    height: u32,
+    disparity: Vec<f32>,
+}
+
+/// A ring of slots keyed by frame id: `put` overwrites the oldest, `find` looks a frame up.
+#[derive(Debug)]
+struct Ring<T> {
+    slots: Vec<T>,
+    next: usize,
+}
+
+impl<T: Default> Ring<T> {
+    fn new(n: usize, init: impl Fn() -> T) -> Self {
+        Self {
+            slots: (0..n.max(1)).map(|_| init()).collect(),
+            next: 0,
+        }
+    }
+
+    fn put(&mut self) -> &mut T {
+        let i = self.next;
+        self.next = (self.next + 1) % self.slots.len();
+        &mut self.slots[i]
+    }
+}
+
+/// A background model load and where its answer goes.
+struct PendingLoad {
+    rx: Receiver<Result<Scorer, ScoringError>>,
+    /// The control request to answer (None for a SIGHUP reload).
+    request: Option<u64>,
+    path: PathBuf,
+}
+
+fn start_load(
+    path: PathBuf,
+    params: ScoringParams,
+    ort_library: Option<PathBuf>,
+    request: Option<u64>,
+) -> PendingLoad {
+    let (tx, rx) = channel();
+    let p = path.clone();
+    std::thread::Builder::new()
+        .name("scoring-load".into())
+        .spawn(move || {
+            let _ = tx.send(Scorer::load(&p, &params, ort_library.as_deref()));
+        })
+        .map_or_else(
+            |e| tracing::error!("cannot start the model loader: {e}"),
+            |_| (),
+        );
+    PendingLoad { rx, request, path }
+}
+
+/// Runs the stage until SIGTERM/SIGINT.
+pub fn run(args: &StageArgs) -> anyhow::Result<()> {
+    let file = args.config_file()?;
+    let section: ScoringSection = file.section("scoring")?;
+    let bus = Bus::with_prefix("prop3d-scoring", &args.prefix())?;
+    let config_path = args.config.clone();
+    run_on(
+        &bus,
+        &section,
+        args.instance.as_deref().unwrap_or("scoring"),
+        config_path.as_deref(),
+        || false,
+    )
+}
+
+/// The loop on an existing bus; `stop()` is polled after every wake-up (tests use it). `config` is the
+/// file SIGHUP re-reads (None: SIGHUP only reloads the current model file).
+pub fn run_on(
+    bus: &Bus,
+    section: &ScoringSection,
+    instance: &str,
+    config: Option<&Path>,
+    stop: impl Fn() -> bool,
+) -> anyhow::Result<()> {
+    prop3d_bus::install_signal_handlers();
+    let model = section.model_path();
+    let mut scorer = Scorer::load(&model, &section.params(), section.ort_library.as_deref())
+        .with_context(|| format!("loading the scoring model {}", model.display()))?;
+    let mut section = section.clone();
+    let stereo_sub = bus.subscriber(STEREO)?;
+    let proposals_sub = bus.subscriber(PROPOSALS)?;
+    let depth_sub = bus.subscriber(DEPTH)?;
+    let ground_sub = bus.subscriber(GROUND)?;
+    let control_sub = bus.subscriber(SCORING_CONTROL)?;
+    let mut reply_pub = bus.publisher(SCORING_CONTROL_REPLY, StageId::Scoring, 1024)?;
+    let max_out = section.max_detections.max(1);
+    let mut publisher = bus.publisher(DETECTIONS, StageId::Scoring, max_out)?;
+    let mut stats = StatsReporter::new(bus, StageId::Scoring, instance)?;
+    let ring = section.ring.max(2);
+    let mut images = Ring::new(ring, || ImageSlot {
+        pixels: Vec::with_capacity(1242 * 376 * 3),
+        ..Default::default()
+    });
+    let mut depths = Ring::new(ring, || DepthSlot {
+        disparity: Vec::with_capacity(1242 * 376),
+        ..Default::default()
+    });
+    let mut planes: Ring<(Option<u64>, [f32; 4])> = Ring::new(ring, Default::default);
+    let mut dets: Vec<Detection> = Vec::with_capacity(16384);
+    let mut pending: Option<PendingLoad> = None;
+    let mut rejected = 0u64;
+    let mut swaps = 0u64;
+    tracing::info!(
+        model = %scorer.path().display(),
+        channels = scorer.info().channels.as_str(),
+        version = %scorer.info().version,
+        cuda = scorer.uses_cuda(),
+        upscale = section.upscale,
+        top_n = section.top_n,
+        "scoring ready"
+    );
+    let listeners = [
+        stereo_sub.listener(),
+        proposals_sub.listener(),
+        depth_sub.listener(),
+        ground_sub.listener(),
+        control_sub.listener(),
+    ];
+    let exit = wait_loop(&listeners, Duration::from_millis(100), |wake| {
+        // A finished background load: switch between frames, answer the request.
+        if let Some(p) = &pending {
+            let done = match p.rx.try_recv() {
+                Ok(r) => Some(r),
+                Err(TryRecvError::Empty) => None,
+                Err(TryRecvError::Disconnected) => Some(Err(ScoringError::Inference(
+                    "the model loader stopped without an answer".into(),
+                ))),
+            };
+            if let Some(result) = done {
+                let (status, text) = match result {
+                    Ok(new) => {
+                        let msg = format!(
+                            "scoring now serves {} ({}, {})",
+                            new.path().display(),
+                            new.info().channels.as_str(),
+                            new.info().version
+                        );
+                        tracing::info!(old = %scorer.path().display(), "{msg}");
+                        section.upscale = new.params().upscale;
+                        section.top_n = new.params().top_n;
+                        scorer = new;
+                        swaps += 1;
+                        (ControlMsg::OK, msg)
+                    }
+                    Err(e) => {
+                        let msg = format!(
+                            "refused {}: {e}; still serving {}",
+                            p.path.display(),
+                            scorer.path().display()
+                        );
+                        tracing::error!("{msg}");
+                        (ControlMsg::REFUSED, msg)
+                    }
+                };
+                if let Some(id) = p.request {
+                    reply(&mut reply_pub, id, status, &text);
+                }
+                pending = None;
+            }
+        }
+        if prop3d_bus::take_reload_request() {
+            match reload_section(config) {
+                Ok(new) if pending.is_none() => {
+                    let path = new.model_path();
+                    tracing::info!(model = %path.display(), "SIGHUP: reloading");
+                    pending = Some(start_load(
+                        path,
+                        new.params(),
+                        new.ort_library.clone(),
+                        None,
+                    ));
+                }
+                Ok(_) => tracing::warn!("SIGHUP ignored: a model load is in progress"),
+                Err(e) => tracing::error!("SIGHUP: config not reloaded: {e:#}"),
+            }
+        }
+        if wake == Wake::Data {
+            while let Ok(Some(r)) = control_sub.receive() {
+                let h = *r.header();
+                let id = h.frame.frame_id;
+                if h.command != ControlMsg::LOAD_MODEL {
+                    continue;
+                }
+                if pending.is_some() {
+                    reply(
+                        &mut reply_pub,
+                        id,
+                        ControlMsg::REFUSED,
+                        "refused: another model load is in progress",
+                    );
+                    continue;
+                }
+                let path = PathBuf::from(ControlMsg::text(r.payload()));
+                tracing::info!(model = %path.display(), "swap requested");
+                let mut params = section.params();
+                params.upscale = scorer.params().upscale;
+                pending = Some(start_load(
+                    path,
+                    params,
+                    section.ort_library.clone(),
+                    Some(id),
+                ));
+            }
+            // Left images: copy into the ring, release the sample.
+            while let Ok(Some(r)) = stereo_sub.receive() {
+                let h = r.header();
+                let channels = PixelFormat::from_u32(h.format).map_or(0, PixelFormat::channels);
+                let n = h.image_bytes();
+                let slot = images.put();
+                slot.frame_id = Some(r.frame().frame_id);
+                slot.width = h.width;
+                slot.height = h.height;
+                slot.channels = channels;
+                slot.calib = h.calib;
+                slot.pixels.clear();
+                slot.pixels
+                    .extend_from_slice(&r.payload()[..n.min(r.payload().len())]);
+            }
+            let hha = scorer.info().channels == Channels::RgbHha;
+            while let Ok(Some(r)) = depth_sub.receive() {
+                if !hha {
+                    continue;
+                }
+                match DepthFrame::view(r.header(), r.payload()) {
+                    Ok(v) if v.disparity.len() > 0 => {
+                        let slot = depths.put();
+                        slot.frame_id = Some(r.frame().frame_id);
+                        slot.width = v.header.width;
+                        slot.height = v.header.height;
+                        slot.disparity.clear();
+                        slot.disparity.extend_from_slice(v.disparity);
+                    }
+                    _ => {}
+                }
+            }
+            while let Ok(Some(r)) = ground_sub.receive() {
+                if let Some(g) = r.payload().first() {
+                    *planes.put() = (
+                        Some(r.frame().frame_id),
+                        [g.normal[0], g.normal[1], g.normal[2], g.offset],
+                    );
+                }
+            }
+            loop {
+                let r = match proposals_sub.receive_newest() {
+                    Ok(Some(r)) => r,
+                    Ok(None) => break,
+                    Err(e) => {
+                        tracing::error!("receive: {e}");
+                        break;
+                    }
+                };
+                let t0 = now_ns();
+                let frame = *r.frame();
+                let id = frame.frame_id;
+                let Some(img) = images.slots.iter().find(|s| s.frame_id == Some(id)) else {
+                    rejected += 1;
+                    if rejected % WARN_EVERY == 1 {
+                        tracing::warn!(
+                            rejected,
+                            frame = id,
+                            "dropped: no left image for this frame"
+                        );
+                    }
+                    continue;
+                };
+                let depth = depths.slots.iter().find(|s| s.frame_id == Some(id));
+                let disparity = depth
+                    .filter(|d| d.width == img.width && d.height == img.height)
+                    .map(|d| &d.disparity[..]);
+                let plane = planes.slots.iter().find(|p| p.0 == Some(id)).map(|p| p.1);
+                let input = FrameInput {
+                    pixels: &img.pixels,
+                    width: img.width,
+                    height: img.height,
+                    channels: img.channels,
+                    calib: &img.calib,
+                    disparity,
+                    plane,
+                };
+                match scorer.score(&input, r.payload(), &mut dets) {
+                    Ok(s) => {
+                        tracing::debug!(
+                            frame = id,
+                            scored = s.scored,
+                            kept = s.kept,
+                            prep_ms = s.prep_ms,
+                            infer_ms = s.infer_ms,
+                            decode_ms = s.decode_ms,
+                            "scored"
+                        );
+                        publish(&mut publisher, frame, r.received_ns, &dets);
+                        stats.record_busy(now_ns().saturating_sub(t0));
+                    }
+                    Err(e) => {
+                        rejected += 1;
+                        if rejected % WARN_EVERY == 1 {
+                            tracing::warn!(rejected, frame = id, "dropped: {e}");
+                        }
+                    }
+                }
+            }
+        }
+        stats.absorb(&[
+            stereo_sub.counts(),
+            proposals_sub.counts(),
+            depth_sub.counts(),
+            ground_sub.counts(),
+        ]);
+        let s = stats.stats_mut();
+        s.rejected = s.rejected.max(rejected);
+        s.frames_out = publisher.sent();
+        stats.maybe_publish(false);
+        !stop()
+    })?;
+    stats.maybe_publish(true);
+    tracing::info!(
+        ?exit,
+        frames = publisher.sent(),
+        rejected,
+        swaps,
+        "scoring stopped"
+    );
+    Ok(())
+}
+
+fn reload_section(config: Option<&Path>) -> anyhow::Result<ScoringSection> {
+    let Some(path) = config else {
+        anyhow::bail!("the stage was started without --config");
+    };
+    let file = prop3d_config::ConfigFile::read(path)?;
+    Ok(file.section("scoring")?)
+}
+
+fn publish(
+    publisher: &mut prop3d_bus::Pub<prop3d_frames::DetectionSet>,
+    frame: FrameHeader,
+    received_ns: u64,
+    dets: &[Detection],
+) {
+    let header = DetectionHeader {
+        frame,
+        count: dets.len() as u32,
+        _reserved: 0,
+    };
+    let res = publisher.publish(dets.len(), header, received_ns, |_, dst| {
+        for (d, s) in dst.iter_mut().zip(dets) {
+            d.write(*s);
+        }
+        Ok::<(), std::convert::Infallible>(())
+    });
+    if let Err(e) = res {
+        match e {
+            PublishError::Bus(b) => {
+                tracing::error!(frame = frame.frame_id, "publish failed: {b}")
+            }
+            PublishError::Fill(never) => match never {},
+        }
+    }
+}
+
+fn reply(publisher: &mut prop3d_bus::Pub<ControlMsg>, id: u64, status: u32, text: &str) {
+    let mut n = text.len().min(prop3d_frames::MAX_CONTROL_ARG as usize);
+    while !text.is_char_boundary(n) {
+        n -= 1;
+    }
+    let header = ControlHeader {
+        frame: FrameHeader {
+            frame_id: id,
+            sensor_ts_ns: now_ns(),
+            ..Default::default()
+        },
+        command: ControlMsg::REPLY,
+        status,
+        len: n as u32,
+        _reserved: 0,
+    };
+    if let Err(e) = publisher.publish_copy(header, now_ns(), &text.as_bytes()[..n]) {
+        tracing::error!("cannot answer control request {id}: {e}");
+    }
+}
+
+/// `prop3d swap scoring --model F`: asks the running scoring stage to load `model` and waits for its
+/// answer. Returns the stage's message, or an error with its reason (the old model keeps serving).
+pub fn request_model_swap(bus: &Bus, model: &Path, timeout: Duration) -> anyhow::Result<String> {
+    let model = model
+        .canonicalize()
+        .with_context(|| format!("model {}", model.display()))?;
+    let text = model.to_string_lossy().into_owned();
+    anyhow::ensure!(
+        text.len() <= prop3d_frames::MAX_CONTROL_ARG as usize,
+        "model path is longer than 4096 bytes"
+    );
+    let replies = bus.subscriber(SCORING_CONTROL_REPLY)?;
+    let mut requests = bus.publisher(SCORING_CONTROL, StageId::Sink, 4096)?;
+    let id = now_ns();
+    let header = ControlHeader {
+        frame: FrameHeader {
+            frame_id: id,
+            sensor_ts_ns: id,
+            ..Default::default()
+        },
+        command: ControlMsg::LOAD_MODEL,
+        status: ControlMsg::OK,
+        len: text.len() as u32,
+        _reserved: 0,
+    };
+    let reached = requests.publish_copy(header, id, text.as_bytes())?;
+    anyhow::ensure!(reached > 0, "no scoring stage is running on this bus");
+    let end = std::time::Instant::now() + timeout;
+    while std::time::Instant::now() < end {
+        while let Some(r) = replies.receive()? {
+            if r.frame().frame_id != id {
+                continue;
+            }
+            let msg = ControlMsg::text(r.payload()).to_string();
+            return if r.header().status == ControlMsg::OK {
+                Ok(msg)
+            } else {
+                Err(anyhow::anyhow!("{msg}"))
+            };
+        }
+        if !prop3d_bus::sleep_unless_shutdown(Duration::from_millis(20)) {
+            anyhow::bail!("interrupted");
+        }
+    }
+    anyhow::bail!(
+        "the scoring stage did not answer within {:.0} s",
+        timeout.as_secs_f64()
+    )
+}

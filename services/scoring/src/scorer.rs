@@ -1,0 +1,395 @@
+//! The scorer: one ONNX Runtime session and the buffers of one frame.
+//!
+//! Per frame: pick the top N proposals, convert their projected 2D boxes (and 1.5x context boxes) to the
+//! upscaled image, upscale the left image (and, for RGB-HHA models, the disparity), run the network,
+//! decode the class deltas into 3D boxes and the orientation into alpha and rotation_y, and apply
+//! per-class NMS. Buffers are sized in [`Scorer::load`] and reused; ONNX Runtime allocates its own
+//! output tensors inside `run`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use ort::session::Session;
+use ort::value::TensorRef;
+use prop3d_frames::{Calib, Detection, ObjectClass, Proposal};
+use prop3d_geometry::{Box3d, Calibration};
+use serde::Deserialize;
+
+use crate::boxes::{
+    KittiBox, alpha_from_rotation_y, context_box, decode, nms_per_class, rotation_y_from_alpha,
+    select_top,
+};
+use crate::contract::{self, Channels, ContractError, ModelInfo, N_CLASSES, N_DELTAS};
+use crate::image::Resampler;
+use crate::runtime::{self, RuntimeError, SessionOptions};
+
+/// The context box is the proposal box grown by this factor (segDeepM, paper Sec. 4.1).
+pub const CONTEXT_FACTOR: f32 = 1.5;
+
+/// Scoring settings (`[scoring]` of a pipeline TOML, less the model path).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ScoringParams {
+    /// Bilinear upscale factor of the left image (the paper: 3.5; speed grows with its square).
+    pub upscale: f32,
+    /// Proposals the network scores per frame (shared equally between the class groups).
+    pub top_n: usize,
+    /// Detections scoring below this are dropped before NMS.
+    pub score_threshold: f32,
+    /// Per-class NMS threshold on the 2D boxes.
+    pub nms_iou: f32,
+    /// Most detections published per frame.
+    pub max_detections: usize,
+    /// ONNX Runtime intra-op threads.
+    pub threads: usize,
+    /// Use the CUDA execution provider when the library offers it.
+    pub cuda: bool,
+}
+
+impl Default for ScoringParams {
+    fn default() -> Self {
+        Self {
+            upscale: 1.5,
+            top_n: 300,
+            score_threshold: 0.05,
+            nms_iou: 0.5,
+            max_detections: 100,
+            threads: 2,
+            cuda: true,
+        }
+    }
+}
+
+impl ScoringParams {
+    /// Checks the values, naming the key at fault.
+    pub fn validate(&self) -> Result<(), ScoringError> {
+        let bad = |key: &'static str, reason: &'static str| ScoringError::Config { key, reason };
+        if !(self.upscale.is_finite() && (0.25..=4.0).contains(&self.upscale)) {
+            return Err(bad("upscale", "must be in 0.25..=4.0"));
+        }
+        if self.top_n == 0 || self.top_n > 16384 {
+            return Err(bad("top_n", "must be in 1..=16384"));
+        }
+        if !(0.0..=1.0).contains(&self.score_threshold) {
+            return Err(bad("score_threshold", "must be in 0..=1"));
+        }
+        if !(0.0..=1.0).contains(&self.nms_iou) {
+            return Err(bad("nms_iou", "must be in 0..=1"));
+        }
+        if self.max_detections == 0 || self.max_detections > 16384 {
+            return Err(bad("max_detections", "must be in 1..=16384"));
+        }
+        Ok(())
+    }
+}
+
+/// Errors of the scorer.
+#[derive(Debug, thiserror::Error)]
+pub enum ScoringError {
+    #[error(transparent)]
+    Runtime(#[from] RuntimeError),
+    #[error("model {path}: {source}")]
+    Contract {
+        path: PathBuf,
+        #[source]
+        source: ContractError,
+    },
+    #[error("[scoring] {key}: {reason}")]
+    Config {
+        key: &'static str,
+        reason: &'static str,
+    },
+    #[error("frame: {field}: {reason}")]
+    BadFrame { field: &'static str, reason: String },
+    #[error("inference: {0}")]
+    Inference(String),
+}
+
+/// What one frame provides besides its proposals.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameInput<'a> {
+    /// The left image, interleaved 8-bit, `channels` (1 or 3) per pixel.
+    pub pixels: &'a [u8],
+    pub width: u32,
+    pub height: u32,
+    pub channels: usize,
+    pub calib: &'a Calib,
+    /// Disparity (source pixels, 0 = none), `width * height`, for RGB-HHA models.
+    pub disparity: Option<&'a [f32]>,
+    /// The road plane a, b, c, d (normal up), for RGB-HHA models.
+    pub plane: Option<[f32; 4]>,
+}
+
+/// Timings of one frame (ms).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ScoreStats {
+    pub scored: usize,
+    pub kept: usize,
+    pub prep_ms: f64,
+    pub infer_ms: f64,
+    pub decode_ms: f64,
+}
+
+/// One loaded model and its per-frame buffers.
+#[derive(Debug)]
+pub struct Scorer {
+    session: Session,
+    info: ModelInfo,
+    path: PathBuf,
+    cuda: bool,
+    params: ScoringParams,
+    resampler: Resampler,
+    selected: Vec<usize>,
+    rois: Vec<f32>,
+    context: Vec<f32>,
+    candidates: Vec<Detection>,
+}
+
+impl Scorer {
+    /// Loads ONNX Runtime if needed (`ort_library`, else the default locations), builds the session and
+    /// checks the model contract. Nothing of a model that fails here is kept.
+    pub fn load(
+        model: &Path,
+        params: &ScoringParams,
+        ort_library: Option<&Path>,
+    ) -> Result<Self, ScoringError> {
+        params.validate()?;
+        let env = runtime::environment(ort_library)?;
+        let opts = SessionOptions {
+            threads: params.threads,
+            cuda: params.cuda,
+        };
+        let (session, cuda) = runtime::build_session(env, model, opts)?;
+        let info = contract::check(&session).map_err(|source| ScoringError::Contract {
+            path: model.to_path_buf(),
+            source,
+        })?;
+        let n = params.top_n;
+        Ok(Self {
+            session,
+            info,
+            path: model.to_path_buf(),
+            cuda,
+            params: params.clone(),
+            resampler: Resampler::default(),
+            selected: Vec::with_capacity(n + 16),
+            rois: Vec::with_capacity(4 * n),
+            context: Vec::with_capacity(4 * n),
+            candidates: Vec::with_capacity(N_CLASSES * n),
+        })
+    }
+
+    pub fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn params(&self) -> &ScoringParams {
+        &self.params
+    }
+
+    /// Whether the CUDA execution provider is registered.
+    pub fn uses_cuda(&self) -> bool {
+        self.cuda
+    }
+
+    /// Scores one frame's proposals; writes the detections (best first after NMS) into `out`, cleared
+    /// first, and returns the timings.
+    pub fn score(
+        &mut self,
+        frame: &FrameInput<'_>,
+        proposals: &[Proposal],
+        out: &mut Vec<Detection>,
+    ) -> Result<ScoreStats, ScoringError> {
+        out.clear();
+        let t0 = Instant::now();
+        let (w, h) = (frame.width, frame.height);
+        if w == 0 || h == 0 || !(frame.channels == 1 || frame.channels == 3) {
+            return Err(ScoringError::BadFrame {
+                field: "image",
+                reason: format!("{w}x{h} with {} channels", frame.channels),
+            });
+        }
+        if frame.pixels.len() != w as usize * h as usize * frame.channels {
+            return Err(ScoringError::BadFrame {
+                field: "image",
+                reason: format!(
+                    "{} bytes for {w}x{h}x{}",
+                    frame.pixels.len(),
+                    frame.channels
+                ),
+            });
+        }
+        let calib = Calibration::from_arrays(
+            &frame.calib.p2,
+            &frame.calib.p3,
+            &frame.calib.r0_rect,
+            &frame.calib.tr_velo_to_cam,
+        )
+        .map_err(|e| ScoringError::BadFrame {
+            field: "calib",
+            reason: e.to_string(),
+        })?;
+        select_top(proposals, self.params.top_n, &mut self.selected);
+        let mut stats = ScoreStats {
+            scored: self.selected.len(),
+            ..Default::default()
+        };
+        if self.selected.is_empty() {
+            return Ok(stats);
+        }
+        let s = self.params.upscale;
+        self.resampler
+            .upscale(frame.pixels, w, h, frame.channels, s);
+        let (ow, oh) = (self.resampler.out_w, self.resampler.out_h);
+        self.rois.clear();
+        self.context.clear();
+        for &i in &self.selected {
+            let b = proposals[i].bbox2d;
+            let c = context_box(b, CONTEXT_FACTOR, w as f32, h as f32);
+            self.rois.extend(b.iter().map(|v| v * s));
+            self.context.extend(c.iter().map(|v| v * s));
+        }
+        let n = self.selected.len();
+        let hha = self.info.channels == Channels::RgbHha;
+        let (fx, fy) = (frame.calib.p2[0] as f32, frame.calib.p2[5] as f32);
+        let (cx, cy) = (frame.calib.p2[2] as f32, frame.calib.p2[6] as f32);
+        let baseline = calib.baseline() as f32;
+        // Pixel centres map as in the resampler: u' = (u + 0.5) s - 0.5.
+        let camera = [
+            fx * s,
+            fy * s,
+            (cx + 0.5) * s - 0.5,
+            (cy + 0.5) * s - 0.5,
+            baseline,
+        ];
+        let plane = frame.plane.unwrap_or([0.0, -1.0, 0.0, 1.65]);
+        if hha {
+            match frame.disparity {
+                Some(d) if d.len() == w as usize * h as usize => {
+                    self.resampler.resize_disparity(d, w, h, s)
+                }
+                Some(d) => {
+                    return Err(ScoringError::BadFrame {
+                        field: "disparity",
+                        reason: format!("{} values for a {w}x{h} image", d.len()),
+                    });
+                }
+                None => self.resampler.clear_disparity(),
+            }
+        }
+        stats.prep_ms = t0.elapsed().as_secs_f64() * 1e3;
+
+        let t1 = Instant::now();
+        let inf = |e: ort::Error| ScoringError::Inference(e.to_string());
+        let image = TensorRef::from_array_view(([1usize, 3, oh, ow], &self.resampler.image[..]))
+            .map_err(inf)?;
+        let rois = TensorRef::from_array_view(([n, 4usize], &self.rois[..])).map_err(inf)?;
+        let ctx = TensorRef::from_array_view(([n, 4usize], &self.context[..])).map_err(inf)?;
+        let outputs = if hha {
+            let disp =
+                TensorRef::from_array_view(([1usize, 1, oh, ow], &self.resampler.disparity[..]))
+                    .map_err(inf)?;
+            let cam = TensorRef::from_array_view(([5usize], &camera[..])).map_err(inf)?;
+            let pl = TensorRef::from_array_view(([4usize], &plane[..])).map_err(inf)?;
+            self.session.run(ort::inputs![
+                "image" => image,
+                "rois" => rois,
+                "context_rois" => ctx,
+                "disparity" => disp,
+                "camera" => cam,
+                "plane" => pl,
+            ])
+        } else {
+            self.session.run(ort::inputs![
+                "image" => image,
+                "rois" => rois,
+                "context_rois" => ctx,
+            ])
+        }
+        .map_err(inf)?;
+        stats.infer_ms = t1.elapsed().as_secs_f64() * 1e3;
+
+        let t2 = Instant::now();
+        let get = |name: &'static str, per: usize| -> Result<&[f32], ScoringError> {
+            let (shape, data) = outputs[name]
+                .try_extract_tensor::<f32>()
+                .map_err(|e| ScoringError::Inference(format!("output `{name}`: {e}")))?;
+            if data.len() != n * per {
+                return Err(ScoringError::Inference(format!(
+                    "output `{name}` has shape {shape:?}, expected [{n}, ...] with {per} values each"
+                )));
+            }
+            Ok(data)
+        };
+        let probs = get("cls_prob", N_CLASSES)?;
+        let deltas = get("box_deltas", N_CLASSES * N_DELTAS)?;
+        let orient = get("orientation", N_CLASSES * 2)?;
+        self.candidates.clear();
+        for (r, &pi) in self.selected.iter().enumerate() {
+            let p = KittiBox::from_proposal(&proposals[pi]);
+            for (k, class) in ObjectClass::ALL.iter().enumerate() {
+                let c = k + 1;
+                let score = probs[r * N_CLASSES + c];
+                if !(score.is_finite() && score >= self.params.score_threshold) {
+                    continue;
+                }
+                let d: &[f32; N_DELTAS] = deltas[(r * N_CLASSES + c) * N_DELTAS..][..N_DELTAS]
+                    .try_into()
+                    .map_err(|_| ScoringError::Inference("box_deltas slice".into()))?;
+                let b = decode(&p, d);
+                let (co, si) = (
+                    orient[(r * N_CLASSES + c) * 2],
+                    orient[(r * N_CLASSES + c) * 2 + 1],
+                );
+                let alpha = if co.is_finite() && si.is_finite() && (co != 0.0 || si != 0.0) {
+                    si.atan2(co)
+                } else {
+                    alpha_from_rotation_y(p.rotation_y, b.location)
+                };
+                let rotation_y = rotation_y_from_alpha(alpha, b.location);
+                let b3 = Box3d::new(
+                    [
+                        b.location[0] as f64,
+                        b.location[1] as f64,
+                        b.location[2] as f64,
+                    ],
+                    b.size[0] as f64,
+                    b.size[1] as f64,
+                    b.size[2] as f64,
+                    rotation_y as f64,
+                );
+                let Some(bb) = b3.project_to_image(&calib, w, h) else {
+                    continue;
+                };
+                self.candidates.push(Detection {
+                    class: *class as u32,
+                    score,
+                    alpha: alpha_from_rotation_y(rotation_y, b.location),
+                    location: b.location,
+                    size: b.size,
+                    rotation_y,
+                    bbox2d: bb.to_f32(),
+                });
+            }
+        }
+        drop(outputs);
+        let kept = nms_per_class(
+            &mut self.candidates,
+            self.params.nms_iou,
+            self.params.max_detections,
+        );
+        out.extend_from_slice(&self.candidates[..kept]);
+        out.sort_unstable_by(|a, b| {
+            b.score
+                .partial_cmp(&a.score)
+                .unwrap_or(std::cmp::Ordering::Equal)
+        });
+        stats.kept = kept;
+        stats.decode_ms = t2.elapsed().as_secs_f64() * 1e3;
+        Ok(stats)
+    }
+}
