@@ -400,7 +400,7 @@ pub mod daemon {
             ];
             stats.absorb(&counts);
             let s = stats.stats_mut();
-            s.rejected = s.rejected.max(rejected);
+            s.rejected += rejected;
             s.frames_out = publisher.sent();
             stats.maybe_publish(false);
             !stop()

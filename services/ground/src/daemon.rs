@@ -314,7 +314,7 @@ pub fn run_on(
             None => stats.absorb(&[depth_sub.counts()]),
         }
         let s = stats.stats_mut();
-        s.rejected = s.rejected.max(rejected);
+        s.rejected += rejected;
         stats.maybe_publish(false);
         !stop()
     })?;

@@ -250,7 +250,7 @@ pub fn run_on(
         }
         stats.absorb(&[depth_sub.counts(), ground_sub.counts()]);
         let s = stats.stats_mut();
-        s.rejected = s.rejected.max(rejected);
+        s.rejected += rejected;
         s.frames_out = publisher.sent();
         stats.maybe_publish(false);
         !stop()

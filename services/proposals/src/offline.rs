@@ -31,6 +31,8 @@ pub struct LoadedFrame {
     pub plane: [f32; 4],
     /// Ground-stage flags (1 valid, 2 fallback); 1 for planes from files.
     pub plane_flags: u32,
+    /// The SGM disparity (stereo and hybrid modes), `width * height`, 0 = none.
+    pub disparity: Option<Vec<f32>>,
 }
 
 impl LoadedFrame {
@@ -141,6 +143,7 @@ impl FrameLoader {
             points,
             plane,
             plane_flags,
+            disparity,
         })
     }
 

@@ -435,7 +435,7 @@ pub fn run_on(
             ground_sub.counts(),
         ]);
         let s = stats.stats_mut();
-        s.rejected = s.rejected.max(rejected);
+        s.rejected += rejected;
         s.frames_out = publisher.sent();
         stats.maybe_publish(false);
         !stop()

@@ -316,6 +316,16 @@ impl ResultRows for DetectionSet {
     }
 }
 
+/// KITTI result lines for detections, exactly as the sink writes them (`prop3d detect` uses it too).
+pub fn detection_rows(payload: &[Detection], out: &mut String) {
+    DetectionSet::write_rows(payload, out);
+}
+
+/// KITTI result lines for proposals (score = -energy), exactly as the sink writes them.
+pub fn proposal_rows(payload: &[Proposal], out: &mut String) {
+    ProposalSet::write_rows(payload, out);
+}
+
 fn handle<M: Message>(
     r: &Received<M>,
     cfg: &SinkConfig,

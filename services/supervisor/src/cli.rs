@@ -27,7 +27,8 @@ pub enum Command {
     Top(StatusArgs),
     /// Replace a running stage by a new process (same or another config) without stopping the rest:
     /// the new one starts on the same topics, and the old one stops after its in-flight frame once the
-    /// new one is ready. Downstream drops the duplicate frame ids meanwhile.
+    /// new one is ready. Downstream drops the duplicate frame ids meanwhile. `swap scoring --model F`
+    /// instead loads a new ONNX model inside the running scoring stage, beside the serving one.
     Swap(SwapArgs),
     /// Run one stage process (what `prop3d run` spawns; systemd units may use it too).
     #[command(hide = true)]
@@ -44,6 +45,9 @@ pub enum Command {
     GroundEval(prop3d_ground::cli::EvalArgs),
     /// 3D object proposals of a frame (or a list of frames) as KITTI result files.
     Proposals(prop3d_proposals::cli::Args),
+    /// Detections of a frame (or a split): depth, ground, proposals and CNN scoring in one process,
+    /// written as KITTI result files.
+    Detect(crate::detect::DetectArgs),
     /// Learn a model file under deploy/models/.
     #[command(subcommand)]
     Train(TrainCmd),
@@ -104,11 +108,15 @@ pub struct StatusArgs {
 
 #[derive(Debug, Args)]
 pub struct SwapArgs {
-    /// The stage to replace (depth, ground, proposals, sink, source).
+    /// The stage to replace (source, depth, ground, proposals, scoring, sink).
     pub stage: String,
     /// Config file the new process reads (default: the running pipeline's).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "model")]
     pub config: Option<PathBuf>,
+    /// Scoring only: the ONNX model the running stage loads and switches to (the process stays; a
+    /// model that fails to load or breaks the contract is refused and the old one keeps serving).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
     /// The bus prefix of the running pipeline.
     #[arg(long)]
     pub bus_prefix: Option<String>,
@@ -126,7 +134,7 @@ pub struct StageCmd {
 }
 
 /// The stages `prop3d stage` can run, in pipeline order.
-pub const STAGES: &[&str] = &["source", "depth", "ground", "proposals", "sink"];
+pub const STAGES: &[&str] = &["source", "depth", "ground", "proposals", "scoring", "sink"];
 
 /// Runs one stage in this process.
 pub fn run_stage(name: &str, args: &StageArgs) -> anyhow::Result<()> {
@@ -135,6 +143,7 @@ pub fn run_stage(name: &str, args: &StageArgs) -> anyhow::Result<()> {
         "depth" => prop3d_depth::stage::daemon::run(args, None),
         "ground" => prop3d_ground::daemon::run(args),
         "proposals" => prop3d_proposals::daemon::run(args),
+        "scoring" => prop3d_scoring::daemon::run(args),
         "sink" => prop3d_sink::main(args, &prop3d_sink::Overrides::default()),
         other => anyhow::bail!("unknown stage {other:?} (known: {})", STAGES.join(", ")),
     }
@@ -158,6 +167,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Proposals(a) => prop3d_proposals::cli::run(&a).map(|()| ExitCode::SUCCESS),
+        Command::Detect(a) => crate::detect::run(&a).map(|()| ExitCode::SUCCESS),
         Command::Train(t) => {
             match t {
                 TrainCmd::Ground(a) => {

@@ -5,6 +5,7 @@ use std::process::ExitCode;
 use clap::Parser;
 
 mod cli;
+mod detect;
 mod inprocess;
 mod status;
 mod supervise;

@@ -80,6 +80,7 @@ pub fn effective_config(a: &RunArgs) -> anyhow::Result<(toml::Table, PathBuf)> {
     let mut source = section(&mut table, "source")?;
     let mut sink = section(&mut table, "sink")?;
     let mut pipeline = section(&mut table, "pipeline")?;
+    let mut scoring = section(&mut table, "scoring")?;
     let abs = |v: &mut toml::Table, key: &str| {
         if let Some(toml::Value::String(s)) = v.get(key) {
             let p = Path::new(s);
@@ -92,6 +93,8 @@ pub fn effective_config(a: &RunArgs) -> anyhow::Result<(toml::Table, PathBuf)> {
     abs(&mut source, "dataset");
     abs(&mut source, "ids");
     abs(&mut sink, "output");
+    abs(&mut scoring, "model");
+    abs(&mut scoring, "ort_library");
     let path_value = |p: &Path| {
         let p = if p.is_relative() {
             std::env::current_dir().unwrap_or_default().join(p)
@@ -126,6 +129,9 @@ pub fn effective_config(a: &RunArgs) -> anyhow::Result<(toml::Table, PathBuf)> {
     table.insert("pipeline".into(), toml::Value::Table(pipeline));
     table.insert("source".into(), toml::Value::Table(source));
     table.insert("sink".into(), toml::Value::Table(sink));
+    if !scoring.is_empty() {
+        table.insert("scoring".into(), toml::Value::Table(scoring));
+    }
     Ok((table, base))
 }
 
@@ -156,6 +162,17 @@ fn validate(file: &ConfigFile) -> anyhow::Result<PipelineSection> {
     }
     prop3d_source::resolve_config(file, &prop3d_source::Overrides::default())?;
     prop3d_sink::resolve_config(file, &prop3d_sink::Overrides::default())?;
+    if pipeline.stages.iter().any(|s| s == "scoring") {
+        let scoring: prop3d_scoring::daemon::ScoringSection = file.section("scoring")?;
+        scoring.params().validate()?;
+        let model = scoring.model_path();
+        anyhow::ensure!(
+            model.is_file(),
+            "{}: [scoring] model: {} does not exist",
+            file.path().display(),
+            model.display()
+        );
+    }
     Ok(pipeline)
 }
 
@@ -374,6 +391,19 @@ pub fn request_swap(a: &crate::cli::SwapArgs) -> anyhow::Result<ExitCode> {
         .clone()
         .or_else(|| std::env::var(prop3d_bus::PREFIX_ENV).ok())
         .unwrap_or_default();
+    if let Some(model) = &a.model {
+        if a.stage != "scoring" {
+            bail!(
+                "--model swaps the scoring stage's model; {:?} has none",
+                a.stage
+            );
+        }
+        let bus = prop3d_bus::Bus::with_prefix("prop3d-swap", &prefix)?;
+        let timeout = Duration::from_secs_f64(a.timeout_s.max(1.0));
+        let msg = prop3d_scoring::daemon::request_model_swap(&bus, model, timeout)?;
+        println!("{msg}");
+        return Ok(ExitCode::SUCCESS);
+    }
     let dir = run_dir(&prefix);
     anyhow::ensure!(
         dir.join("status.json").exists(),

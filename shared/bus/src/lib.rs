@@ -822,6 +822,9 @@ impl StatsReporter {
     /// A processing stage takes the newest frame when it falls behind, so samples overwritten in its
     /// input buffer meanwhile are skipped by design and reported as skipped. Only the sink, which never
     /// skips, reports overwritten samples as lost.
+    ///
+    /// `rejected` becomes the subscribers' malformed-message count; a stage adds the frames it dropped
+    /// itself (`stats_mut().rejected += own`) after each call.
     pub fn absorb(&mut self, counts: &[SubCounts]) {
         let sink = self.stats.stage == StageId::Sink as u32;
         let s = &mut self.stats;
@@ -832,7 +835,7 @@ impl StatsReporter {
         s.lost = if sink { overflowed } else { 0 };
         s.duplicates = counts.iter().map(|c| c.duplicates).sum();
         let rejected: u64 = counts.iter().map(|c| c.rejected).sum();
-        s.rejected = s.rejected.max(rejected);
+        s.rejected = rejected;
     }
 
     /// Publishes if a period has passed (or `force`).

@@ -1,0 +1,229 @@
+//! `prop3d detect`: depth -> ground -> proposals -> scoring on KITTI frames in one process, written as
+//! KITTI result files for `prop3d eval`.
+//!
+//! It runs the same libraries the stage processes run: the proposal stage's offline loader (SGM depth
+//! or the LIDAR cloud, and the ground stage's plane), `ProposalStage`, and the scoring stage's `Scorer`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use prop3d_frames::{Calib, Detection, Proposal};
+use prop3d_ground::estimator::Mode;
+use prop3d_proposals::grid::Camera;
+use prop3d_proposals::model::{ProposalModel, default_model_dir};
+use prop3d_proposals::offline::{FrameLoader, PlaneSource};
+use prop3d_proposals::stage::{ProposalStage, StageConfig};
+use prop3d_scoring::{FrameInput, Scorer, ScoringParams};
+use prop3d_telemetry::LatencyRecorder;
+
+#[derive(clap::Args, Debug)]
+pub struct DetectArgs {
+    /// One KITTI object frame `DIR/ID` (e.g. ../shared/data/kitti/object/training/000001).
+    #[arg(long, conflicts_with_all = ["split", "data"])]
+    pub frame: Option<PathBuf>,
+    /// A list of frame ids (e.g. ImageSets_3DOP/val.txt); needs `--data`.
+    #[arg(long, requires = "data")]
+    pub split: Option<PathBuf>,
+    /// The KITTI object folder the `--split` ids are in (e.g. .../object/training).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Skip the listed frames that lack the files the mode needs (instead of failing).
+    #[arg(long)]
+    pub skip_missing: bool,
+    /// Input mode: which cloud drives the proposals, as in the pipeline.
+    #[arg(long, value_enum, default_value = "stereo")]
+    pub mode: Mode,
+    /// Output folder for `<id>.txt` (KITTI result files).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also write the proposals (score = -energy) here, for the proposals-only baseline.
+    #[arg(long)]
+    pub proposals_out: Option<PathBuf>,
+    /// The ONNX scoring model (default: deploy/models/scoring-rgb-v1.onnx).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Proposals per class from the proposal stage.
+    #[arg(long, default_value_t = 2000)]
+    pub k: usize,
+    /// Proposals the network scores per frame (shared between the classes).
+    #[arg(long)]
+    pub top_n: Option<usize>,
+    /// Upscale factor of the left image.
+    #[arg(long)]
+    pub upscale: Option<f32>,
+    /// Detections below this score are dropped.
+    #[arg(long)]
+    pub score_threshold: Option<f32>,
+    /// Road plane: the ground stage's estimate, or planes/ID.txt (development only).
+    #[arg(long, value_enum, default_value = "estimate")]
+    pub plane: PlaneSource,
+    /// ONNX Runtime intra-op threads.
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+fn frames(a: &DetectArgs) -> Result<(PathBuf, Vec<String>)> {
+    match (&a.frame, &a.split, &a.data) {
+        (Some(f), None, None) => {
+            let (dir, id) = prop3d_ground::data::split_frame_arg(f)?;
+            Ok((dir, vec![id]))
+        }
+        (None, Some(split), Some(data)) => Ok((
+            data.clone(),
+            prop3d_kitti::read_id_list(split)
+                .with_context(|| format!("reading the split {}", split.display()))?,
+        )),
+        _ => bail!("give --frame DIR/ID, or --split LIST --data DIR"),
+    }
+}
+
+/// Whether the frame has the files the mode needs.
+fn has_inputs(dir: &Path, id: &str, mode: Mode) -> bool {
+    let l = prop3d_kitti::ObjectLayout::new(dir);
+    let img = l.image_2(id).is_file() && l.calib(id).is_file();
+    match mode {
+        Mode::Stereo => img && l.image_3(id).is_file(),
+        Mode::Lidar => img && l.velodyne(id).is_file(),
+        Mode::Hybrid => img && l.image_3(id).is_file() && l.velodyne(id).is_file(),
+    }
+}
+
+pub fn run(a: &DetectArgs) -> Result<()> {
+    let (dir, all_ids) = frames(a)?;
+    let ids: Vec<String> = if a.skip_missing {
+        all_ids
+            .into_iter()
+            .filter(|id| has_inputs(&dir, id, a.mode))
+            .collect()
+    } else {
+        all_ids
+    };
+    if ids.is_empty() {
+        bail!("no frames to process in {}", dir.display());
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    if let Some(p) = &a.proposals_out {
+        std::fs::create_dir_all(p).with_context(|| format!("creating {}", p.display()))?;
+    }
+    let mut params = ScoringParams::default();
+    if let Some(n) = a.top_n {
+        params.top_n = n;
+    }
+    if let Some(s) = a.upscale {
+        params.upscale = s;
+    }
+    if let Some(t) = a.score_threshold {
+        params.score_threshold = t;
+    }
+    if let Some(t) = a.threads {
+        params.threads = t;
+    }
+    let model_path = a.model.clone().unwrap_or_else(|| {
+        prop3d_scoring::daemon::default_model_dir().join(prop3d_scoring::daemon::DEFAULT_MODEL)
+    });
+    let mut scorer = Scorer::load(&model_path, &params, None)?;
+    println!(
+        "model {} ({}, {}), upscale {}, top {} proposals",
+        model_path.display(),
+        scorer.info().channels.as_str(),
+        scorer.info().version,
+        params.upscale,
+        params.top_n
+    );
+    let cfg = StageConfig {
+        k: a.k,
+        ..StageConfig::default()
+    };
+    let cloud = prop3d_proposals::cli::cloud_kind(a.mode);
+    let model_dir = default_model_dir();
+    let pmodel = ProposalModel::load(&model_dir, cfg.variant, cloud)
+        .with_context(|| format!("loading the proposal model from {}", model_dir.display()))?;
+    let mut loader = FrameLoader::new(a.mode, a.plane, None);
+    let mut stage: Option<ProposalStage> = None;
+    let mut props: Vec<Proposal> = Vec::new();
+    let mut dets: Vec<Detection> = Vec::new();
+    let mut t_prop = LatencyRecorder::new(ids.len());
+    let mut t_score = LatencyRecorder::new(ids.len());
+    let mut t_infer = LatencyRecorder::new(ids.len());
+    let mut text = String::new();
+    for id in &ids {
+        let f = loader.load(&dir, id)?;
+        if stage.is_none() {
+            let s = ProposalStage::new(cfg.clone(), &pmodel, f.width.max(1242), f.height.max(376))
+                .context("creating the proposal stage")?;
+            props = vec![Proposal::default(); s.max_output()];
+            stage = Some(s);
+        }
+        let Some(st) = stage.as_mut() else {
+            bail!("stage not created")
+        };
+        let cam = Camera::new(&f.p2(), f.width, f.height)
+            .with_context(|| format!("frame {id}: camera"))?;
+        let t0 = Instant::now();
+        let (n, _) = st
+            .process(&f.points, f.plane, cam, &mut props)
+            .with_context(|| format!("frame {id}: proposals"))?;
+        t_prop.record(t0.elapsed().as_nanos() as u64);
+        let layout = prop3d_kitti::ObjectLayout::new(&dir);
+        let img = prop3d_kitti::read_png(&layout.image_2(id))
+            .with_context(|| format!("frame {id}: left image"))?;
+        let (p2, p3, r0_rect, tr_velo_to_cam) = f.calib.to_arrays();
+        let calib = Calib {
+            p2,
+            p3,
+            r0_rect,
+            tr_velo_to_cam,
+        };
+        let input = FrameInput {
+            pixels: &img.data,
+            width: img.width,
+            height: img.height,
+            channels: img.channels as usize,
+            calib: &calib,
+            disparity: f.disparity.as_deref(),
+            plane: Some(f.plane),
+        };
+        let t1 = Instant::now();
+        let s = scorer
+            .score(&input, &props[..n], &mut dets)
+            .with_context(|| format!("frame {id}: scoring"))?;
+        t_score.record(t1.elapsed().as_nanos() as u64);
+        t_infer.record((s.infer_ms * 1e6) as u64);
+        text.clear();
+        prop3d_sink::detection_rows(&dets, &mut text);
+        let path = a.out.join(format!("{id}.txt"));
+        std::fs::write(&path, &text).with_context(|| format!("writing {}", path.display()))?;
+        if let Some(pdir) = &a.proposals_out {
+            text.clear();
+            prop3d_sink::proposal_rows(&props[..n], &mut text);
+            let p = pdir.join(format!("{id}.txt"));
+            std::fs::write(&p, &text).with_context(|| format!("writing {}", p.display()))?;
+        }
+        println!(
+            "{id}: {n} proposals, {} scored, {} detections; scoring {:.1} ms (prep {:.1}, network {:.1}, decode+nms {:.1})",
+            s.scored,
+            dets.len(),
+            s.prep_ms + s.infer_ms + s.decode_ms,
+            s.prep_ms,
+            s.infer_ms,
+            s.decode_ms
+        );
+    }
+    println!(
+        "{} frames (ms)            p50        p99        max",
+        ids.len()
+    );
+    for (name, r) in [
+        ("proposals", &t_prop),
+        ("scoring", &t_score),
+        ("  network", &t_infer),
+    ] {
+        let s = r.summary();
+        println!(
+            "  {name:<20} {:>10.1} {:>10.1} {:>10.1}",
+            s.p50_ms, s.p99_ms, s.max_ms
+        );
+    }
+    Ok(())
+}
