@@ -15,4 +15,4 @@ pub mod image;
 pub mod runtime;
 pub mod scorer;
 
-pub use scorer::{FrameInput, ScoreStats, Scorer, ScoringError, ScoringParams};
+pub use scorer::{FrameInput, RawOutputs, ScoreStats, Scorer, ScoringError, ScoringParams};

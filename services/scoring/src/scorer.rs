@@ -143,6 +143,20 @@ pub struct Scorer {
     rois: Vec<f32>,
     context: Vec<f32>,
     candidates: Vec<Detection>,
+    /// The network outputs of the last frame: [N, 4], [N, 4, 6], [N, 4, 2].
+    probs: Vec<f32>,
+    deltas: Vec<f32>,
+    orient: Vec<f32>,
+}
+
+/// The raw network outputs of the last scored frame, row r for the r-th selected proposal.
+#[derive(Debug, Clone, Copy)]
+pub struct RawOutputs<'a> {
+    /// Indices into the frame's proposals, in row order.
+    pub selected: &'a [usize],
+    pub cls_prob: &'a [f32],
+    pub box_deltas: &'a [f32],
+    pub orientation: &'a [f32],
 }
 
 impl Scorer {
@@ -176,7 +190,20 @@ impl Scorer {
             rois: Vec::with_capacity(4 * n),
             context: Vec::with_capacity(4 * n),
             candidates: Vec::with_capacity(N_CLASSES * n),
+            probs: Vec::with_capacity(N_CLASSES * n),
+            deltas: Vec::with_capacity(N_CLASSES * N_DELTAS * n),
+            orient: Vec::with_capacity(N_CLASSES * 2 * n),
         })
+    }
+
+    /// The network outputs of the last [`Self::score`] call (for tests and tools).
+    pub fn last_outputs(&self) -> RawOutputs<'_> {
+        RawOutputs {
+            selected: &self.selected,
+            cls_prob: &self.probs,
+            box_deltas: &self.deltas,
+            orientation: &self.orient,
+        }
     }
 
     pub fn info(&self) -> &ModelInfo {
@@ -314,7 +341,11 @@ impl Scorer {
         stats.infer_ms = t1.elapsed().as_secs_f64() * 1e3;
 
         let t2 = Instant::now();
-        let get = |name: &'static str, per: usize| -> Result<&[f32], ScoringError> {
+        for (name, per, dst) in [
+            ("cls_prob", N_CLASSES, &mut self.probs),
+            ("box_deltas", N_CLASSES * N_DELTAS, &mut self.deltas),
+            ("orientation", N_CLASSES * 2, &mut self.orient),
+        ] {
             let (shape, data) = outputs[name]
                 .try_extract_tensor::<f32>()
                 .map_err(|e| ScoringError::Inference(format!("output `{name}`: {e}")))?;
@@ -323,11 +354,11 @@ impl Scorer {
                     "output `{name}` has shape {shape:?}, expected [{n}, ...] with {per} values each"
                 )));
             }
-            Ok(data)
-        };
-        let probs = get("cls_prob", N_CLASSES)?;
-        let deltas = get("box_deltas", N_CLASSES * N_DELTAS)?;
-        let orient = get("orientation", N_CLASSES * 2)?;
+            dst.clear();
+            dst.extend_from_slice(data);
+        }
+        drop(outputs);
+        let (probs, deltas, orient) = (&self.probs, &self.deltas, &self.orient);
         self.candidates.clear();
         for (r, &pi) in self.selected.iter().enumerate() {
             let p = KittiBox::from_proposal(&proposals[pi]);
@@ -376,7 +407,6 @@ impl Scorer {
                 });
             }
         }
-        drop(outputs);
         let kept = nms_per_class(
             &mut self.candidates,
             self.params.nms_iou,

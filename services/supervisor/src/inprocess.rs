@@ -61,6 +61,22 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     } else {
         None
     };
+    let mut scoring = if has("scoring") {
+        let section: prop3d_scoring::daemon::ScoringSection = file.section("scoring")?;
+        let model = section.model_path();
+        let s =
+            prop3d_scoring::Scorer::load(&model, &section.params(), section.ort_library.as_deref())
+                .with_context(|| format!("[scoring] model {}", model.display()))?;
+        Some(s)
+    } else {
+        None
+    };
+    anyhow::ensure!(
+        scoring.is_none() || (proposals.is_some() && mode != InputMode::Lidar),
+        "scoring needs the proposal stage and the left image (stereo or hybrid mode)"
+    );
+    let mut scoring_t = LatencyRecorder::new(n.max(1));
+    let mut detections: Vec<prop3d_frames::Detection> = Vec::with_capacity(16384);
     anyhow::ensure!(
         depth.is_some() || (ground.is_none() && proposals.is_none()),
         "ground and proposals need the depth stage in [pipeline] stages"
@@ -87,6 +103,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         let mut t_depth = 0u64;
         let mut t_ground = 0u64;
         let mut t_proposals = 0u64;
+        let mut t_scoring = 0u64;
         let res = (|| -> anyhow::Result<()> {
             let calib = prop3d_source::read_calib(cfg.layout, &f.calib)?;
             let mut frame = prop3d_frames::FrameHeader::new(ok, 0);
@@ -154,9 +171,33 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                     t_ground = t.elapsed().as_nanos() as u64;
                     if let Some(p) = proposals.as_mut() {
                         let t = Instant::now();
-                        p.process(&header, payload, &[plane])
+                        let n_props = p
+                            .process(&header, payload, &[plane])
                             .map_err(|e| anyhow::anyhow!("proposals: {e}"))?;
                         t_proposals = t.elapsed().as_nanos() as u64;
+                        if let (Some(sc), Some(sh)) = (scoring.as_mut(), &stereo) {
+                            let t = Instant::now();
+                            let view = prop3d_frames::DepthFrame::view(&header, payload)?;
+                            let c = if sh.format == 3 { 3 } else { 1 };
+                            let bytes = sh.width as usize * sh.height as usize * c;
+                            let input = prop3d_scoring::FrameInput {
+                                pixels: &pair[..bytes],
+                                width: sh.width,
+                                height: sh.height,
+                                channels: c,
+                                calib: &sh.calib,
+                                disparity: (!view.disparity.is_empty()).then_some(view.disparity),
+                                plane: Some([
+                                    plane.normal[0],
+                                    plane.normal[1],
+                                    plane.normal[2],
+                                    plane.offset,
+                                ]),
+                            };
+                            sc.score(&input, &p.output()[..n_props], &mut detections)
+                                .map_err(|e| anyhow::anyhow!("scoring: {e}"))?;
+                            t_scoring = t.elapsed().as_nanos() as u64;
+                        }
                     }
                 }
             }
@@ -166,7 +207,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         match res {
             Ok(()) => {
                 ok += 1;
-                let t_source = dt - t_depth - t_ground - t_proposals;
+                let t_source = dt - t_depth - t_ground - t_proposals - t_scoring;
                 source.record(t_source);
                 e2e.record(dt);
                 let mut line = format!(
@@ -184,6 +225,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                         "proposals",
                         t_proposals,
                     ),
+                    (scoring.is_some(), &mut scoring_t, "scoring", t_scoring),
                 ] {
                     if on {
                         rec.record(t);
@@ -212,6 +254,9 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     }
     if proposals.is_some() {
         rows.push(("stage proposals", &proposals_t));
+    }
+    if scoring.is_some() {
+        rows.push(("stage scoring", &scoring_t));
     }
     for (name, r) in rows {
         let s = r.summary();
