@@ -6,8 +6,12 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 config=${1:-deploy/config/default.toml}
+scripts/setup-ort
 cargo build --release --locked --bin prop3d
 install -Dm755 target/release/prop3d /usr/local/bin/prop3d
+# ONNX Runtime for the scoring stage: /usr/local/bin/prop3d finds it in ../lib/prop3d/.
+install -Dm644 -t /usr/local/lib/prop3d target/onnxruntime/libonnxruntime.so.1.31.1 \
+  target/onnxruntime/libonnxruntime_providers_shared.so
 install -Dm644 "$config" /etc/prop3d/pipeline.toml
 mkdir -p /usr/local/share/prop3d
 cp -r deploy/models /usr/local/share/prop3d/

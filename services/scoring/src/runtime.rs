@@ -3,8 +3,8 @@
 //! The library is loaded from a file at start-up (`ort`'s `load-dynamic`), so a machine without it gets
 //! a clear error naming where it looked, not a crash. Where it looks, in order: the `ort_library` config
 //! key, `ORT_DYLIB_PATH` (set by `.cargo/config.toml` for `cargo run`/`cargo test`, and by the systemd
-//! units), then `libonnxruntime.so.1.31.1` beside the executable and in `target/onnxruntime/` above it
-//! (where `scripts/setup-ort` puts it).
+//! units), then `libonnxruntime.so.1.31.1` beside the executable, in `target/onnxruntime/` above it
+//! (where `scripts/setup-ort` puts it) and in `lib/prop3d/` above it (where `deploy/install.sh` puts it).
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -54,6 +54,7 @@ pub fn resolve_library(explicit: Option<&Path>) -> Result<PathBuf, RuntimeError>
             for up in dir.ancestors().take(4) {
                 candidates.push(up.join("onnxruntime").join(ORT_LIBRARY_NAME));
                 candidates.push(up.join("target/onnxruntime").join(ORT_LIBRARY_NAME));
+                candidates.push(up.join("lib/prop3d").join(ORT_LIBRARY_NAME));
             }
         }
     }

@@ -39,13 +39,25 @@ fn daemon_scores_frames_and_swaps_models_at_runtime() {
         upscale: 1.0,
         ..ScoringSection::default()
     };
+    // The config file SIGHUP re-reads.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = dir.path().join("pipeline.toml");
+    let write_config = |model: &str| {
+        let text = format!(
+            "[scoring]\nmodel = {:?}\nthreads = 1\nscore_threshold = 0.0\nupscale = 1.0\n",
+            common::model(model).display().to_string()
+        );
+        std::fs::write(&config, text).expect("write config");
+    };
+    write_config("tiny-rgb.onnx");
     let daemon = {
         let (prefix, stop, section) = (prefix.clone(), stop.clone(), section.clone());
+        let config = config.clone();
         std::thread::Builder::new()
             .name("scoring-daemon".into())
             .spawn(move || {
                 let bus = Bus::with_prefix("scoring-under-test", &prefix).expect("bus");
-                run_on(&bus, &section, "scoring-test", None, || {
+                run_on(&bus, &section, "scoring-test", Some(&config), || {
                     stop.load(Ordering::Relaxed)
                 })
             })
@@ -168,6 +180,27 @@ fn daemon_scores_frames_and_swaps_models_at_runtime() {
     let swapped = wait_detections(&detections, id).expect("new model serving");
     assert!(!swapped.is_empty());
     assert_ne!(swapped, first, "a different network gives different scores");
+
+    // SIGHUP re-reads the config file: back to the RGB model, the first frame's detections again.
+    write_config("tiny-rgb.onnx");
+    // SAFETY: raising a signal whose handler (installed by the daemon) only stores to an atomic.
+    unsafe {
+        libc::raise(libc::SIGHUP);
+    }
+    let end = Instant::now() + Duration::from_secs(60);
+    loop {
+        id += 1;
+        send(&mut stereo, &mut proposals, id, true);
+        let d = wait_detections(&detections, id).expect("detections after SIGHUP");
+        if d == first {
+            break;
+        }
+        assert!(
+            Instant::now() < end,
+            "SIGHUP did not bring the RGB model back"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
 
     // Telemetry counts the dropped frames.
     let end = Instant::now() + Duration::from_secs(10);
