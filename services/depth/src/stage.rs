@@ -128,6 +128,17 @@ impl DepthProcessor {
         let frame_id = h.frame.frame_id;
         let view = StereoFrame::view(h, payload)
             .map_err(|source| FrameError::Wire { frame_id, source })?;
+        if !h.has_right() {
+            return Err(FrameError::Wire {
+                frame_id,
+                source: prop3d_frames::WireError::OutOfRange {
+                    message: "StereoFrame",
+                    field: "views",
+                    value: h.views.into(),
+                    expected: "2: stereo matching needs the right image",
+                },
+            });
+        }
         if (h.width as usize, h.height as usize) != (self.w, self.h) {
             return Err(FrameError::WrongSize {
                 frame_id,
@@ -446,7 +457,7 @@ mod tests {
             width: 48,
             height: 32,
             format: PixelFormat::Gray8 as u32,
-            _reserved: 0,
+            views: 2,
             calib: calib(),
         };
         let err = p
@@ -466,6 +477,12 @@ mod tests {
         let h = StereoHeader { width: 64, ..h };
         let err = p.process_stereo(&h, &[0u8; 10]).expect_err("short payload");
         assert!(matches!(err, FrameError::Wire { frame_id: 7, .. }), "{err}");
+        // A left-only frame (LIDAR mode's image for scoring) cannot be matched.
+        let left_only = StereoHeader { views: 1, ..h };
+        let err = p
+            .process_stereo(&left_only, &vec![0u8; 64 * 32])
+            .expect_err("left only");
+        assert!(err.to_string().contains("views"), "{err}");
         // A LIDAR header whose point count disagrees with the payload.
         let lh = LidarHeader {
             frame: FrameHeader::new(8, 0),
@@ -509,7 +526,7 @@ mod tests {
             width: 64,
             height: 32,
             format: PixelFormat::Gray8 as u32,
-            _reserved: 0,
+            views: 2,
             calib: calib(),
         };
         let img: Vec<u8> = (0..2 * 64 * 32).map(|i| ((i * 7919) % 251) as u8).collect();

@@ -86,7 +86,7 @@ fn daemon_rejects_wrong_size_and_publishes_depth_frames() {
             width: w,
             height: h,
             format: PixelFormat::Gray8 as u32,
-            _reserved: 0,
+            views: 2,
             calib: calib(),
         };
         p.publish_copy(header, prop3d_frames::now_ns(), data)

@@ -170,7 +170,7 @@ fn stereo_mode_pairs_image_and_depth_of_a_real_frame() {
             width: w,
             height: h,
             format: PixelFormat::Rgb8 as u32,
-            _reserved: 0,
+            views: 2,
             calib,
         };
         stereo

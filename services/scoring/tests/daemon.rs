@@ -86,7 +86,7 @@ fn daemon_scores_frames_and_swaps_models_at_runtime() {
                 width: f.width,
                 height: f.height,
                 format: PixelFormat::Rgb8 as u32,
-                _reserved: 0,
+                views: 2,
                 calib: f.calib,
             };
             stereo

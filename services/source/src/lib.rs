@@ -224,6 +224,8 @@ pub struct Source {
     mode: InputMode,
     frames: Vec<FrameFiles>,
     stereo: Option<Pub<StereoFrame>>,
+    /// Images per stereo message: 2, or 1 (the left image only, LIDAR mode with a scoring stage).
+    views: u32,
     lidar: Option<Pub<LidarScan>>,
     stats: StatsReporter,
     scratch: Vec<u8>,
@@ -261,12 +263,26 @@ impl Source {
             mode,
             frames,
             stereo,
+            views: 2,
             lidar,
             stats,
             scratch: Vec::with_capacity(130_000 * 16),
             next_frame_id: now_ns() / 1000,
             calib_cache: None,
         })
+    }
+
+    /// LIDAR mode: also publish each frame's left image (a one-view `StereoFrame`), which the scoring
+    /// stage needs. No effect in the other modes, which publish the pair anyway.
+    pub fn with_left_image(mut self, bus: &Bus) -> anyhow::Result<Self> {
+        if self.stereo.is_none() {
+            self.stereo = Some(
+                bus.publisher(prop3d_bus::STEREO, StageId::Source, 1242 * 375 * 3)
+                    .context("creating the left-image publisher")?,
+            );
+            self.views = 1;
+        }
+        Ok(self)
     }
 
     /// The frames it will replay.
@@ -287,6 +303,7 @@ impl Source {
             None => None,
         };
         let image = match self.stereo {
+            Some(_) if self.views == 1 => Some(prop3d_kitti::png_info(&f.left)?),
             Some(_) => {
                 let a = prop3d_kitti::png_info(&f.left)?;
                 let b = prop3d_kitti::png_info(&f.right)?;
@@ -348,21 +365,29 @@ impl Source {
                 width: w,
                 height: h,
                 format: format as u32,
-                _reserved: 0,
+                views: self.views,
                 calib,
             };
             let n = w as usize * h as usize * c as usize;
             let (left, right) = (&f.left, &f.right);
-            p.publish(2 * n, header, captured, |_, dst: &mut [MaybeUninit<u8>]| {
-                dst.fill(MaybeUninit::new(0));
-                // SAFETY: every element was just initialised; MaybeUninit<u8> and u8 share a layout.
-                let bytes: &mut [u8] =
-                    unsafe { &mut *(dst as *mut [MaybeUninit<u8>] as *mut [u8]) };
-                let (l, r) = bytes.split_at_mut(n);
-                prop3d_kitti::decode_png_into(left, l)?;
-                prop3d_kitti::decode_png_into(right, r)?;
-                Ok::<(), FrameError>(())
-            })
+            let views = self.views as usize;
+            p.publish(
+                views * n,
+                header,
+                captured,
+                |_, dst: &mut [MaybeUninit<u8>]| {
+                    dst.fill(MaybeUninit::new(0));
+                    // SAFETY: every element was just initialised; MaybeUninit<u8> and u8 share a layout.
+                    let bytes: &mut [u8] =
+                        unsafe { &mut *(dst as *mut [MaybeUninit<u8>] as *mut [u8]) };
+                    let (l, r) = bytes.split_at_mut(n);
+                    prop3d_kitti::decode_png_into(left, l)?;
+                    if views == 2 {
+                        prop3d_kitti::decode_png_into(right, r)?;
+                    }
+                    Ok::<(), FrameError>(())
+                },
+            )
             .map_err(publish_err)?;
         }
         self.next_frame_id += 1;
@@ -523,7 +548,11 @@ pub fn main(args: &StageArgs, o: &Overrides) -> anyhow::Result<()> {
     let (cfg, mode) = resolve_config(&file, o)?;
     let instance = args.instance.clone().unwrap_or_else(|| "source".into());
     let bus = Bus::with_prefix(&instance, &args.prefix())?;
+    let pipeline: PipelineSection = file.section("pipeline")?;
     let mut source = Source::new(&bus, cfg, mode, &instance)?;
+    if pipeline.stages.iter().any(|s| s == "scoring") {
+        source = source.with_left_image(&bus)?;
+    }
     source.run()?;
     Ok(())
 }

@@ -72,8 +72,8 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         None
     };
     anyhow::ensure!(
-        scoring.is_none() || (proposals.is_some() && mode != InputMode::Lidar),
-        "scoring needs the proposal stage and the left image (stereo or hybrid mode)"
+        scoring.is_none() || proposals.is_some(),
+        "scoring needs the proposal stage in [pipeline] stages"
     );
     let mut scoring_t = LatencyRecorder::new(n.max(1));
     let mut detections: Vec<prop3d_frames::Detection> = Vec::with_capacity(16384);
@@ -118,7 +118,20 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                     width: w,
                     height: h,
                     format: if c == 3 { 3 } else { 1 },
-                    _reserved: 0,
+                    views: 2,
+                    calib,
+                });
+            } else if scoring.is_some() {
+                // LIDAR mode: the left image alone, for the scoring stage (as the source publishes it).
+                let (w, h, c) = prop3d_kitti::png_info(&f.left)?;
+                pair.resize((w * h * c) as usize, 0);
+                prop3d_kitti::decode_png_into(&f.left, &mut pair)?;
+                stereo = Some(prop3d_frames::StereoHeader {
+                    frame,
+                    width: w,
+                    height: h,
+                    format: if c == 3 { 3 } else { 1 },
+                    views: 1,
                     calib,
                 });
             }

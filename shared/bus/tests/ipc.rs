@@ -104,7 +104,7 @@ fn stereo_msg(i: u64) -> (StereoHeader, Vec<u8>) {
         width: W,
         height: H,
         format: PixelFormat::Rgb8 as u32,
-        _reserved: 0,
+        views: 2,
         calib: calib(),
     };
     let n = 2 * (W * H * 3) as usize;

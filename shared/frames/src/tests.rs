@@ -10,7 +10,7 @@ fn stereo(w: u32, h: u32) -> StereoHeader {
         width: w,
         height: h,
         format: PixelFormat::Rgb8 as u32,
-        _reserved: 0,
+        views: 2,
         calib: calib(),
     }
 }
@@ -210,4 +210,65 @@ fn type_names_carry_versions() {
     for n in names {
         assert!(n.starts_with("prop3d.") && n.ends_with(".v1"), "{n}");
     }
+}
+
+#[test]
+fn left_only_stereo_frames_carry_one_image() {
+    let h = StereoHeader {
+        views: 1,
+        ..stereo(4, 2)
+    };
+    let one = vec![1u8; 4 * 2 * 3];
+    let v = StereoFrame::view(&h, &one).expect("one view");
+    assert_eq!((v.left.len(), v.right.len()), (24, 0));
+    assert!(!h.has_right());
+    // Two images under a one-view header, and an unknown view count, are rejected by name.
+    let two = vec![1u8; 2 * 4 * 2 * 3];
+    assert!(matches!(
+        StereoFrame::validate(&h, &two),
+        Err(WireError::LengthMismatch { .. })
+    ));
+    let bad = StereoHeader {
+        views: 3,
+        ..stereo(4, 2)
+    };
+    assert!(matches!(
+        StereoFrame::validate(&bad, &two),
+        Err(WireError::OutOfRange { field: "views", .. })
+    ));
+    // 0 (older publishers) reads as a pair.
+    let old = StereoHeader {
+        views: 0,
+        ..stereo(4, 2)
+    };
+    assert!(StereoFrame::validate(&old, &two).is_ok());
+}
+
+#[test]
+fn control_messages_validate_their_fields() {
+    let h = ControlHeader {
+        frame: FrameHeader::new(5, 5),
+        command: ControlMsg::LOAD_MODEL,
+        status: ControlMsg::OK,
+        len: 4,
+        _reserved: 0,
+    };
+    assert!(ControlMsg::validate(&h, b"a.on").is_ok());
+    assert!(matches!(
+        ControlMsg::validate(&h, &[0xff, 0xfe, 0x00, 0x01]),
+        Err(WireError::BadElement {
+            reason: "not UTF-8",
+            ..
+        })
+    ));
+    let bad = ControlHeader { command: 9, ..h };
+    assert!(matches!(
+        ControlMsg::validate(&bad, b"a.on"),
+        Err(WireError::OutOfRange {
+            field: "command",
+            ..
+        })
+    ));
+    let long = ControlHeader { len: 5000, ..h };
+    assert!(ControlMsg::validate(&long, &[b'a'; 5000]).is_err());
 }

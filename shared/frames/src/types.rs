@@ -157,11 +157,18 @@ pub struct StereoHeader {
     pub height: u32,
     /// A [`PixelFormat`] value.
     pub format: u32,
-    pub _reserved: u32,
+    /// Images in the payload: 2 (left, then right) or 1 (left only: LIDAR mode, where the image is only
+    /// for the scoring stage). 0 reads as 2 (messages from before the field existed).
+    pub views: u32,
     pub calib: Calib,
 }
 
 impl StereoHeader {
+    /// Whether the payload holds the right image too.
+    pub fn has_right(&self) -> bool {
+        self.views != 1
+    }
+
     /// Bytes of one image.
     pub fn image_bytes(&self) -> usize {
         let c = PixelFormat::from_u32(self.format).map_or(0, PixelFormat::channels);
@@ -185,7 +192,7 @@ impl StereoFrame {
     /// Validates and splits a received message.
     pub fn view<'a>(h: &'a StereoHeader, payload: &'a [u8]) -> Result<StereoView<'a>, WireError> {
         Self::validate(h, payload)?;
-        let (left, right) = payload.split_at(h.image_bytes());
+        let (left, right) = payload.split_at(h.image_bytes().min(payload.len()));
         Ok(StereoView {
             header: h,
             left,
@@ -224,7 +231,15 @@ impl Message for StereoFrame {
             });
         }
         h.calib.validate(Self::NAME, true)?;
-        Ok(2 * h.image_bytes())
+        check_range(
+            Self::NAME,
+            "views",
+            h.views,
+            0,
+            2,
+            "1 (left) or 2 (left and right)",
+        )?;
+        Ok(if h.has_right() { 2 } else { 1 } * h.image_bytes())
     }
 }
 
