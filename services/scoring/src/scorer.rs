@@ -218,6 +218,21 @@ impl Scorer {
         &self.params
     }
 
+    /// Changes how many proposals the network scores per frame (offline sweeps; grows the buffers).
+    pub fn set_top_n(&mut self, n: usize) -> Result<(), ScoringError> {
+        let p = ScoringParams {
+            top_n: n,
+            ..self.params.clone()
+        };
+        p.validate()?;
+        self.params = p;
+        self.selected.reserve(n + 16);
+        self.rois.reserve(4 * n);
+        self.context.reserve(4 * n);
+        self.candidates.reserve(N_CLASSES * n);
+        Ok(())
+    }
+
     /// Whether the CUDA execution provider is registered.
     pub fn uses_cuda(&self) -> bool {
         self.cuda

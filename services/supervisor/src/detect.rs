@@ -47,8 +47,12 @@ pub struct DetectArgs {
     #[arg(long, default_value_t = 2000)]
     pub k: usize,
     /// Proposals the network scores per frame (shared between the classes).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "top_n_sweep")]
     pub top_n: Option<usize>,
+    /// Score each frame once per N in this list (e.g. 100,300,1000,2000), writing `OUT/n<N>/<id>.txt`,
+    /// and print the scoring time for each N: AP and time against N in one pass over the frames.
+    #[arg(long, value_delimiter = ',')]
+    pub top_n_sweep: Vec<usize>,
     /// Upscale factor of the left image.
     #[arg(long)]
     pub upscale: Option<f32>,
@@ -143,9 +147,24 @@ pub fn run(a: &DetectArgs) -> Result<()> {
     let mut stage: Option<ProposalStage> = None;
     let mut props: Vec<Proposal> = Vec::new();
     let mut dets: Vec<Detection> = Vec::new();
+    let sweep: Vec<Option<usize>> = if a.top_n_sweep.is_empty() {
+        vec![None]
+    } else {
+        a.top_n_sweep.iter().map(|&n| Some(n)).collect()
+    };
+    for n in sweep.iter().flatten() {
+        let d = a.out.join(format!("n{n}"));
+        std::fs::create_dir_all(&d).with_context(|| format!("creating {}", d.display()))?;
+    }
     let mut t_prop = LatencyRecorder::new(ids.len());
-    let mut t_score = LatencyRecorder::new(ids.len());
-    let mut t_infer = LatencyRecorder::new(ids.len());
+    let mut t_score: Vec<LatencyRecorder> = sweep
+        .iter()
+        .map(|_| LatencyRecorder::new(ids.len()))
+        .collect();
+    let mut t_infer: Vec<LatencyRecorder> = sweep
+        .iter()
+        .map(|_| LatencyRecorder::new(ids.len()))
+        .collect();
     let mut text = String::new();
     for id in &ids {
         let f = loader.load(&dir, id)?;
@@ -184,41 +203,52 @@ pub fn run(a: &DetectArgs) -> Result<()> {
             disparity: f.disparity.as_deref(),
             plane: Some(f.plane),
         };
-        let t1 = Instant::now();
-        let s = scorer
-            .score(&input, &props[..n], &mut dets)
-            .with_context(|| format!("frame {id}: scoring"))?;
-        t_score.record(t1.elapsed().as_nanos() as u64);
-        t_infer.record((s.infer_ms * 1e6) as u64);
-        text.clear();
-        prop3d_sink::detection_rows(&dets, &mut text);
-        let path = a.out.join(format!("{id}.txt"));
-        std::fs::write(&path, &text).with_context(|| format!("writing {}", path.display()))?;
+        for (k, top) in sweep.iter().enumerate() {
+            if let Some(topn) = top {
+                scorer.set_top_n(*topn)?;
+            }
+            let t1 = Instant::now();
+            let s = scorer
+                .score(&input, &props[..n], &mut dets)
+                .with_context(|| format!("frame {id}: scoring"))?;
+            t_score[k].record(t1.elapsed().as_nanos() as u64);
+            t_infer[k].record((s.infer_ms * 1e6) as u64);
+            text.clear();
+            prop3d_sink::detection_rows(&dets, &mut text);
+            let dir = match top {
+                Some(topn) => a.out.join(format!("n{topn}")),
+                None => a.out.clone(),
+            };
+            let path = dir.join(format!("{id}.txt"));
+            std::fs::write(&path, &text).with_context(|| format!("writing {}", path.display()))?;
+            println!(
+                "{id}: {n} proposals, {} scored, {} detections; scoring {:.1} ms (prep {:.1}, network {:.1}, decode+nms {:.1})",
+                s.scored,
+                dets.len(),
+                s.prep_ms + s.infer_ms + s.decode_ms,
+                s.prep_ms,
+                s.infer_ms,
+                s.decode_ms
+            );
+        }
         if let Some(pdir) = &a.proposals_out {
             text.clear();
             prop3d_sink::proposal_rows(&props[..n], &mut text);
             let p = pdir.join(format!("{id}.txt"));
             std::fs::write(&p, &text).with_context(|| format!("writing {}", p.display()))?;
         }
-        println!(
-            "{id}: {n} proposals, {} scored, {} detections; scoring {:.1} ms (prep {:.1}, network {:.1}, decode+nms {:.1})",
-            s.scored,
-            dets.len(),
-            s.prep_ms + s.infer_ms + s.decode_ms,
-            s.prep_ms,
-            s.infer_ms,
-            s.decode_ms
-        );
     }
     println!(
         "{} frames (ms)            p50        p99        max",
         ids.len()
     );
-    for (name, r) in [
-        ("proposals", &t_prop),
-        ("scoring", &t_score),
-        ("  network", &t_infer),
-    ] {
+    let mut rows = vec![("proposals".to_string(), &t_prop)];
+    for (k, top) in sweep.iter().enumerate() {
+        let label = top.map_or(String::new(), |topn| format!(" N={topn}"));
+        rows.push((format!("scoring{label}"), &t_score[k]));
+        rows.push((format!("  network{label}"), &t_infer[k]));
+    }
+    for (name, r) in rows {
         let s = r.summary();
         println!(
             "  {name:<20} {:>10.1} {:>10.1} {:>10.1}",
