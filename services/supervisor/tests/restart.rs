@@ -267,3 +267,80 @@ fn a_runtime_swap_replaces_a_stage_while_frames_keep_flowing() {
         .expect("summary");
     assert!(line.contains(" lost 0,"), "{line}");
 }
+
+#[test]
+fn the_scoring_model_is_swapped_inside_the_running_stage() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().expect("tmp");
+    let p = format!("{}-model", prefix("model"));
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scoring/tests/data");
+    let model = |name: &str| format!("{:?}", models.join(name).to_string_lossy());
+    // LIDAR mode (cheap depth) through every stage, ending in detections at the sink.
+    let pipeline = Pipeline::start(
+        dir.path(),
+        &p,
+        "object",
+        &format!(
+            "[pipeline]\nmode = \"lidar\"\n\
+             stages = [\"source\", \"depth\", \"ground\", \"proposals\", \"scoring\", \"sink\"]\n\
+             [source]\ndataset = {{dataset}}\nlayout = \"object\"\nrate = \"4\"\nloop = true\n\
+             [scoring]\nmodel = {}\nthreads = 1\ntop_n = 100\n",
+            model("tiny-rgb.onnx")
+        ),
+    );
+    let mut pid = 0u64;
+    let mut before = 0u64;
+    wait_for("detections at the sink", Duration::from_secs(120), || {
+        status_json(dir.path(), &p).is_some_and(|s| {
+            pid = stage(&s, "scoring")["pid"].as_u64().unwrap_or(0);
+            before = stage(&s, "sink")["frames_in"].as_u64().unwrap_or(0);
+            before >= 2
+        })
+    });
+    let swap = |name: &str| {
+        prop3d()
+            .args(["swap", "scoring", "--model"])
+            .arg(models.join(name))
+            .args(["--bus-prefix", &p])
+            .env("PROP3D_RUN_DIR", dir.path())
+            .output()
+            .expect("swap")
+    };
+    // A model that breaks the contract is refused, naming the output; the stage keeps serving.
+    let out = swap("bad-contract.onnx");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains("cls_prob") && err.contains("still serving"),
+        "{err}"
+    );
+    // A good one: same process, new model, frames keep coming.
+    let out = swap("tiny-rgbhha.onnx");
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{said}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(said.contains("tiny-rgbhha"), "{said}");
+    wait_for(
+        "detections after the swap",
+        Duration::from_secs(120),
+        || {
+            status_json(dir.path(), &p).is_some_and(|s| {
+                let sc = stage(&s, "scoring");
+                sc["pid"].as_u64() == Some(pid)
+                    && stage(&s, "sink")["frames_in"].as_u64().unwrap_or(0) >= before + 2
+            })
+        },
+    );
+    let (ok, stdout, stderr) = pipeline.stop();
+    assert!(ok, "the supervisor did not exit 0\n{stderr}");
+    assert!(stderr.contains("scoring now serves"), "{stderr}");
+    let line = stdout
+        .lines()
+        .rev()
+        .find(|l| l.starts_with("frames: published"))
+        .expect("summary");
+    assert!(line.contains(" lost 0,"), "{line}");
+}

@@ -11,8 +11,9 @@ use std::io::IsTerminal;
 
 /// Installs the process-wide subscriber. Safe to call more than once (later calls do nothing).
 pub fn init(process: &str) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,iceoryx2_bb_loggers=error"));
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new("info,iceoryx2_bb_loggers=error,ort=warn")
+    });
     let ansi = std::io::stderr().is_terminal();
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
