@@ -163,15 +163,15 @@ fn start_load(
 ) -> PendingLoad {
     let (tx, rx) = channel();
     let p = path.clone();
-    std::thread::Builder::new()
+    let spawned = std::thread::Builder::new()
         .name("scoring-load".into())
         .spawn(move || {
             let _ = tx.send(Scorer::load(&p, &params, ort_library.as_deref()));
-        })
-        .map_or_else(
-            |e| tracing::error!("cannot start the model loader: {e}"),
-            |_| (),
-        );
+        });
+    // Without the thread the sender is gone: the next poll answers "the loader stopped".
+    if let Err(e) = spawned {
+        tracing::error!("cannot start the model loader: {e}");
+    }
     PendingLoad { rx, request, path }
 }
 
@@ -349,7 +349,7 @@ pub fn run_on(
                     continue;
                 }
                 match DepthFrame::view(r.header(), r.payload()) {
-                    Ok(v) if v.disparity.len() > 0 => {
+                    Ok(v) if !v.disparity.is_empty() => {
                         let slot = depths.put();
                         slot.frame_id = Some(r.frame().frame_id);
                         slot.width = v.header.width;
