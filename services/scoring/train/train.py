@@ -4,7 +4,8 @@
 
 One image per iteration, 128 RoIs (25 % foreground), random horizontal flip, random upscale out of
 --scales (1.0 .. 2.0); loss = cross-entropy + smooth L1 (box deltas) + smooth L1 (orientation), the
-regression terms on the foreground RoIs' own class only; Adam with a fixed step schedule. Writes
+regression terms on the foreground RoIs' own class only; Adam with a fixed step schedule (by
+iterations, or by a --max-minutes time budget). Writes
 OUT/model.pt (state dict + config) and OUT/log.txt.
 """
 import argparse
@@ -59,6 +60,9 @@ def main():
     ap.add_argument("--scales", type=float, nargs="+", default=[1.0, 1.25, 1.5, 1.75, 2.0],
                     help="discrete upscale factors: the frozen stem's features are cached per frame, scale and flip")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--max-minutes", type=float, default=None,
+                    help="time budget of the training loop: lr x0.1 after --step of it (or of --iters, whichever "
+                         "comes first), stop when it is spent (or after --iters)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
@@ -90,7 +94,7 @@ def main():
     params = [p for p in net.parameters() if p.requires_grad]
     say(f"trainable params {sum(p.numel() for p in params)} / {sum(p.numel() for p in net.parameters())}")
     opt = torch.optim.Adam(params, lr=a.lr, weight_decay=1e-5)
-    sched = torch.optim.lr_scheduler.MultiStepLR(opt, [int(a.iters * a.step)], 0.1)
+    stepped = False
 
     # The frozen stem (normalisation, HHA, features[:freeze]) does not change during training: compute it
     # once per (frame, scale, flip) and keep it in memory (fp16), so that an iteration only runs the
@@ -115,7 +119,19 @@ def main():
     freeze_bn(net)
     t0 = time.time()
     run = np.zeros(4)
-    for it in range(1, a.iters + 1):
+    it = 0
+    while it < a.iters:
+        it += 1
+        el = (time.time() - t0) / 60
+        if a.max_minutes is not None and el > a.max_minutes:
+            it -= 1
+            say(f"time budget of {a.max_minutes} min spent after {it} iterations")
+            break
+        if not stepped and (it > a.iters * a.step or (a.max_minutes is not None and el > a.max_minutes * a.step)):
+            for g in opt.param_groups:
+                g["lr"] = a.lr * 0.1
+            stepped = True
+            say(f"lr -> {a.lr * 0.1:.1e} at iteration {it}")
         fi = int(rng.integers(len(frames)))
         f = frames[fi]
         boxes, labels, deltas, ori = sample_rois(f, rng, a.rois)
@@ -131,14 +147,13 @@ def main():
         opt.zero_grad()
         loss.backward()
         opt.step()
-        sched.step()
         acc = (logits.argmax(1) == lab).float().mean().item()
         run = 0.95 * run + 0.05 * np.array([ce.item(), lb.item(), lo.item(), acc]) if it > 1 else np.array([ce.item(), lb.item(), lo.item(), acc])
         if it % 50 == 0 or it == 1:
             el = time.time() - t0
             say(f"it {it}/{a.iters} ce {run[0]:.3f} box {run[1]:.3f} ori {run[2]:.3f} acc {run[3]:.3f} "
-                f"lr {sched.get_last_lr()[0]:.1e} {el / it:.2f}s/it elapsed {el / 60:.1f} min")
-    cfg = {"channels": a.channels, "iters": a.iters, "lr": a.lr, "step": a.step, 
+                f"lr {opt.param_groups[0]['lr']:.1e} {el / it:.2f}s/it elapsed {el / 60:.1f} min")
+    cfg = {"channels": a.channels, "iters": it, "max_iters": a.iters, "max_minutes": a.max_minutes, "lr": a.lr, "step": a.step, 
            "scales": a.scales, "rois": a.rois, "flip": a.flip, "freeze": a.freeze, "seed": a.seed, "train_frames": len(frames),
            "objects": counts, "minutes": (time.time() - t0) / 60}
     torch.save({"state_dict": net.state_dict(), "config": cfg}, os.path.join(a.out, "model.pt"))
