@@ -28,7 +28,7 @@ use prop3d_frames::{
 use serde::Deserialize;
 
 use crate::contract::Channels;
-use crate::scorer::{FrameInput, Scorer, ScoringError, ScoringParams};
+use crate::scorer::{Box2dSource, FrameInput, Scorer, ScoringError, ScoringParams};
 
 /// At most one warning per this many dropped frames.
 const WARN_EVERY: u64 = 100;
@@ -52,6 +52,8 @@ pub struct ScoringSection {
     pub max_detections: usize,
     pub threads: usize,
     pub cuda: bool,
+    /// `proposal` (the scored RoI) or `regressed` (the projected 3D box).
+    pub box2d: Box2dSource,
 }
 
 impl Default for ScoringSection {
@@ -68,6 +70,7 @@ impl Default for ScoringSection {
             max_detections: p.max_detections,
             threads: p.threads,
             cuda: p.cuda,
+            box2d: p.box2d,
         }
     }
 }
@@ -82,6 +85,7 @@ impl ScoringSection {
             max_detections: self.max_detections,
             threads: self.threads,
             cuda: self.cuda,
+            box2d: self.box2d,
         }
     }
 

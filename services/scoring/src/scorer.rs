@@ -26,6 +26,16 @@ use crate::runtime::{self, RuntimeError, SessionOptions};
 /// The context box is the proposal box grown by this factor (segDeepM, paper Sec. 4.1).
 pub const CONTEXT_FACTOR: f32 = 1.5;
 
+/// Which 2D box a detection reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Box2dSource {
+    /// The scored proposal's own projected box (the RoI): the network has no 2D regression head.
+    Proposal,
+    /// The projection of the regressed 3D box: depth errors of the 3D regression scale the 2D box.
+    Regressed,
+}
+
 /// Scoring settings (`[scoring]` of a pipeline TOML, less the model path).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -44,18 +54,21 @@ pub struct ScoringParams {
     pub threads: usize,
     /// Use the CUDA execution provider when the library offers it.
     pub cuda: bool,
+    /// The 2D box of a detection (used by per-class NMS and the KITTI 2D metrics).
+    pub box2d: Box2dSource,
 }
 
 impl Default for ScoringParams {
     fn default() -> Self {
         Self {
-            upscale: 1.5,
+            upscale: 1.0,
             top_n: 300,
             score_threshold: 0.05,
             nms_iou: 0.5,
             max_detections: 100,
             threads: 2,
             cuda: true,
+            box2d: Box2dSource::Proposal,
         }
     }
 }
@@ -300,14 +313,8 @@ impl Scorer {
         let (fx, fy) = (frame.calib.p2[0] as f32, frame.calib.p2[5] as f32);
         let (cx, cy) = (frame.calib.p2[2] as f32, frame.calib.p2[6] as f32);
         let baseline = calib.baseline() as f32;
-        // Pixel centres map as in the resampler: u' = (u + 0.5) s - 0.5.
-        let camera = [
-            fx * s,
-            fy * s,
-            (cx + 0.5) * s - 0.5,
-            (cy + 0.5) * s - 0.5,
-            baseline,
-        ];
+        // As in training (train/dataset.py): the intrinsics scaled by s.
+        let camera = [fx * s, fy * s, cx * s, cy * s, baseline];
         let plane = frame.plane.unwrap_or([0.0, -1.0, 0.0, 1.65]);
         if hha {
             match frame.disparity {
@@ -408,8 +415,12 @@ impl Scorer {
                     b.size[2] as f64,
                     rotation_y as f64,
                 );
-                let Some(bb) = b3.project_to_image(&calib, w, h) else {
+                let Some(projected) = b3.project_to_image(&calib, w, h) else {
                     continue;
+                };
+                let bbox2d = match self.params.box2d {
+                    Box2dSource::Proposal => proposals[pi].bbox2d,
+                    Box2dSource::Regressed => projected.to_f32(),
                 };
                 self.candidates.push(Detection {
                     class: *class as u32,
@@ -418,7 +429,7 @@ impl Scorer {
                     location: b.location,
                     size: b.size,
                     rotation_y,
-                    bbox2d: bb.to_f32(),
+                    bbox2d,
                 });
             }
         }

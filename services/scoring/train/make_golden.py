@@ -64,8 +64,7 @@ def main():
             p3 = [float(v) for v in line.split()[1:13]]
             p3_tx = p3[3]
     baseline = (p2[3] - p3_tx) / p2[0]
-    cam = np.array([p2[0] * SCALE, p2[5] * SCALE, (p2[2] + 0.5) * SCALE - 0.5, (p2[6] + 0.5) * SCALE - 0.5,
-                    baseline], np.float32)
+    cam = np.array([p2[0] * SCALE, p2[5] * SCALE, p2[2] * SCALE, p2[6] * SCALE, baseline], np.float32)
     out = {"scale": SCALE, "boxes": BOXES, "models": {}}
     for name in ("tiny-rgb.onnx", "tiny-rgbhha.onnx"):
         s = ort.InferenceSession(os.path.join(HERE, "..", "tests", "data", name))

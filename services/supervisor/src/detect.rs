@@ -62,6 +62,9 @@ pub struct DetectArgs {
     /// Road plane: the ground stage's estimate, or planes/ID.txt (development only).
     #[arg(long, value_enum, default_value = "estimate")]
     pub plane: PlaneSource,
+    /// The detections' 2D boxes: the scored proposal's (default) or the regressed 3D box's projection.
+    #[arg(long, value_parser = ["proposal", "regressed"])]
+    pub box2d: Option<String>,
     /// ONNX Runtime intra-op threads.
     #[arg(long)]
     pub threads: Option<usize>,
@@ -122,6 +125,13 @@ pub fn run(a: &DetectArgs) -> Result<()> {
     }
     if let Some(t) = a.threads {
         params.threads = t;
+    }
+    if let Some(b) = &a.box2d {
+        params.box2d = if b == "regressed" {
+            prop3d_scoring::scorer::Box2dSource::Regressed
+        } else {
+            prop3d_scoring::scorer::Box2dSource::Proposal
+        };
     }
     let model_path = a.model.clone().unwrap_or_else(|| {
         prop3d_scoring::daemon::default_model_dir().join(prop3d_scoring::daemon::DEFAULT_MODEL)
