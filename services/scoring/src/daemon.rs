@@ -52,6 +52,8 @@ pub struct ScoringSection {
     pub max_detections: usize,
     pub threads: usize,
     pub cuda: bool,
+    /// Let ONNX Runtime's idle workers spin (see `ScoringParams::spin`).
+    pub spin: bool,
     /// `proposal` (the scored RoI) or `regressed` (the projected 3D box).
     pub box2d: Box2dSource,
 }
@@ -70,6 +72,7 @@ impl Default for ScoringSection {
             max_detections: p.max_detections,
             threads: p.threads,
             cuda: p.cuda,
+            spin: p.spin,
             box2d: p.box2d,
         }
     }
@@ -85,6 +88,7 @@ impl ScoringSection {
             max_detections: self.max_detections,
             threads: self.threads,
             cuda: self.cuda,
+            spin: self.spin,
             box2d: self.box2d,
         }
     }

@@ -114,6 +114,8 @@ pub struct SessionOptions {
     pub threads: usize,
     /// Register the CUDA execution provider when the library offers it (silently CPU otherwise).
     pub cuda: bool,
+    /// Let idle intra-op workers spin (lower latency, but they burn the cores other stages need).
+    pub spin: bool,
 }
 
 impl Default for SessionOptions {
@@ -121,6 +123,7 @@ impl Default for SessionOptions {
         Self {
             threads: 2,
             cuda: true,
+            spin: true,
         }
     }
 }
@@ -148,6 +151,15 @@ pub fn build_session(
             .with_intra_threads(opts.threads)
             .map_err(|e| err(e.to_string()))?;
     }
+    // In the pipeline the stage shares the cores with the depth and proposal processes. Spinning idle
+    // workers could take CPU from them, sleeping ones add wake-up latency to each operator: measured on
+    // the 2-core VM, spinning was no slower in the running pipeline and 30 ms faster alone
+    // (docs/benchmarks.md), so it is the default; `spin = false` turns it off.
+    builder = builder
+        .with_intra_op_spinning(opts.spin)
+        .map_err(|e| err(e.to_string()))?
+        .with_inter_op_spinning(opts.spin)
+        .map_err(|e| err(e.to_string()))?;
     let mut cuda = false;
     if opts.cuda {
         use ort::ep::ExecutionProvider;

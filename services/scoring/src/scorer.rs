@@ -54,6 +54,8 @@ pub struct ScoringParams {
     pub threads: usize,
     /// Use the CUDA execution provider when the library offers it.
     pub cuda: bool,
+    /// Let ONNX Runtime's idle workers spin between operators (faster alone, slower beside other stages).
+    pub spin: bool,
     /// The 2D box of a detection (used by per-class NMS and the KITTI 2D metrics).
     pub box2d: Box2dSource,
 }
@@ -68,6 +70,7 @@ impl Default for ScoringParams {
             max_detections: 100,
             threads: 2,
             cuda: true,
+            spin: true,
             box2d: Box2dSource::Proposal,
         }
     }
@@ -185,6 +188,7 @@ impl Scorer {
         let opts = SessionOptions {
             threads: params.threads,
             cuda: params.cuda,
+            spin: params.spin,
         };
         let (session, cuda) = runtime::build_session(env, model, opts)?;
         let info = contract::check(&session).map_err(|source| ScoringError::Contract {
@@ -192,7 +196,7 @@ impl Scorer {
             source,
         })?;
         let n = params.top_n;
-        Ok(Self {
+        let mut scorer = Self {
             session,
             info,
             path: model.to_path_buf(),
@@ -206,7 +210,49 @@ impl Scorer {
             probs: Vec::with_capacity(N_CLASSES * n),
             deltas: Vec::with_capacity(N_CLASSES * N_DELTAS * n),
             orient: Vec::with_capacity(N_CLASSES * 2 * n),
-        })
+        };
+        scorer.warm_up()?;
+        Ok(scorer)
+    }
+
+    /// One run on a blank KITTI-sized frame with `top_n` boxes, so that ONNX Runtime sizes its arenas
+    /// and kernels before the first real frame (and, on a swap, before the switch). A model that cannot
+    /// run the contract's inputs is refused here.
+    fn warm_up(&mut self) -> Result<(), ScoringError> {
+        let (w, h) = (1242u32, 375u32);
+        let pixels = vec![128u8; (w * h * 3) as usize];
+        let calib = Calib {
+            p2: prop3d_frames::KITTI_2011_09_26_P2,
+            p3: prop3d_frames::KITTI_2011_09_26_P3,
+            r0_rect: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            tr_velo_to_cam: [0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0],
+        };
+        let disparity = vec![0.0f32; (w * h) as usize];
+        let n = self.params.top_n.min(16384);
+        let proposals: Vec<Proposal> = (0..n)
+            .map(|i| {
+                let x = (i % 40) as f32 * 30.0;
+                Proposal {
+                    location: [0.0, 1.65, 20.0],
+                    size: [1.5, 1.6, 3.9],
+                    bbox2d: [x, 150.0, x + 60.0, 220.0],
+                    ..Default::default()
+                }
+            })
+            .collect();
+        let frame = FrameInput {
+            pixels: &pixels,
+            width: w,
+            height: h,
+            channels: 3,
+            calib: &calib,
+            disparity: Some(&disparity),
+            plane: None,
+        };
+        let mut out = Vec::with_capacity(self.params.max_detections);
+        self.score(&frame, &proposals, &mut out)
+            .map_err(|e| ScoringError::Inference(format!("warm-up run on a blank frame: {e}")))?;
+        Ok(())
     }
 
     /// The network outputs of the last [`Self::score`] call (for tests and tools).

@@ -65,6 +65,10 @@ pub struct DetectArgs {
     /// The detections' 2D boxes: the scored proposal's (default) or the regressed 3D box's projection.
     #[arg(long, value_parser = ["proposal", "regressed"])]
     pub box2d: Option<String>,
+    /// Let ONNX Runtime's idle workers spin (this command runs the stages one after another, so
+    /// spinning takes nothing from them).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub spin: bool,
     /// ONNX Runtime intra-op threads.
     #[arg(long)]
     pub threads: Option<usize>,
@@ -126,6 +130,7 @@ pub fn run(a: &DetectArgs) -> Result<()> {
     if let Some(t) = a.threads {
         params.threads = t;
     }
+    params.spin = a.spin;
     if let Some(b) = &a.box2d {
         params.box2d = if b == "regressed" {
             prop3d_scoring::scorer::Box2dSource::Regressed
