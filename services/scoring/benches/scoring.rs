@@ -35,7 +35,7 @@ fn frame(n: usize) -> Frame {
         let class = (proposals.len() * 3 / n) as u32;
         let z = 5.0 + (i % 56) as f64;
         let x = ((i / 56) % 21) as f64 - 10.0;
-        let yaw = if i % 2 == 0 {
+        let yaw = if i.is_multiple_of(2) {
             0.0
         } else {
             std::f64::consts::FRAC_PI_2

@@ -50,7 +50,7 @@ pub fn frame() -> Frame {
         };
         for dx in [0.0, 1.0] {
             let b = &o.box3d;
-            let mut shifted = b.clone();
+            let mut shifted = *b;
             shifted.location[0] += dx;
             shifted.rotation_y = 0.0;
             let Some(bb) = shifted.project_to_image(&cal, img.width, img.height) else {
