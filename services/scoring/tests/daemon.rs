@@ -16,7 +16,15 @@ use prop3d_frames::{
 use prop3d_scoring::daemon::{ScoringSection, request_model_swap, run_on};
 
 fn wait_detections(sub: &Sub<DetectionSet>, id: u64) -> Option<Vec<prop3d_frames::Detection>> {
-    let end = Instant::now() + Duration::from_secs(60);
+    wait_detections_for(sub, id, Duration::from_secs(60))
+}
+
+fn wait_detections_for(
+    sub: &Sub<DetectionSet>,
+    id: u64,
+    timeout: Duration,
+) -> Option<Vec<prop3d_frames::Detection>> {
+    let end = Instant::now() + timeout;
     while Instant::now() < end {
         while let Some(r) = sub.receive().expect("receive") {
             if r.frame().frame_id == id {
@@ -113,7 +121,7 @@ fn daemon_scores_frames_and_swaps_models_at_runtime() {
     let mut id = 1;
     let first = loop {
         send(&mut stereo, &mut proposals, id, true);
-        if let Some(d) = wait_detections_quick(&detections, id) {
+        if let Some(d) = wait_detections_for(&detections, id, Duration::from_millis(1500)) {
             break d;
         }
         assert!(Instant::now() < end, "no detections from the daemon");
@@ -225,20 +233,4 @@ fn daemon_scores_frames_and_swaps_models_at_runtime() {
     stop.store(true, Ordering::Relaxed);
     daemon.join().expect("join").expect("daemon ok");
     let _ = std::any::type_name::<StatsMsg>();
-}
-
-fn wait_detections_quick(
-    sub: &Sub<DetectionSet>,
-    id: u64,
-) -> Option<Vec<prop3d_frames::Detection>> {
-    let end = Instant::now() + Duration::from_millis(1500);
-    while Instant::now() < end {
-        while let Some(r) = sub.receive().expect("receive") {
-            if r.frame().frame_id == id {
-                return Some(r.payload().to_vec());
-            }
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    None
 }
