@@ -179,3 +179,71 @@ fn an_unknown_config_key_is_an_error_that_names_it() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("sorce"));
 }
+
+#[test]
+fn detect_writes_kitti_results_for_a_frame_and_names_what_is_missing() {
+    let d = tempfile::tempdir().expect("tmp");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let frame = root.join("deploy/sample/kitti/object/training/000107");
+    let model = root.join("services/scoring/tests/data/tiny-rgb.onnx");
+    let out_dir = d.path().join("det");
+    let props_dir = d.path().join("props");
+    let out = prop3d()
+        .arg("detect")
+        .arg("--frame")
+        .arg(&frame)
+        .args(["--mode", "lidar", "--k", "200", "--score-threshold", "0"])
+        .arg("--model")
+        .arg(&model)
+        .arg("--out")
+        .arg(&out_dir)
+        .arg("--proposals-out")
+        .arg(&props_dir)
+        .output()
+        .expect("detect");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // KITTI result lines: 16 fields, a known class, a score.
+    for dir in [&out_dir, &props_dir] {
+        let text = std::fs::read_to_string(dir.join("000107.txt")).expect("result file");
+        assert!(!text.is_empty(), "{}", dir.display());
+        for line in text.lines() {
+            let f: Vec<&str> = line.split_whitespace().collect();
+            assert_eq!(f.len(), 16, "{line}");
+            assert!(["Car", "Pedestrian", "Cyclist"].contains(&f[0]), "{line}");
+            assert!(f[15].parse::<f64>().is_ok(), "{line}");
+        }
+    }
+    // The evaluation reads them back.
+    let labels = root.join("deploy/sample/kitti/object/training/label_2_partial");
+    let ev = prop3d()
+        .arg("eval")
+        .arg("--labels")
+        .arg(&labels)
+        .arg("--results")
+        .arg(&out_dir)
+        .output()
+        .expect("eval");
+    assert!(
+        ev.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ev.stderr)
+    );
+    // A model file that does not exist is named.
+    let out = prop3d()
+        .arg("detect")
+        .arg("--frame")
+        .arg(&frame)
+        .arg("--model")
+        .arg(d.path().join("nope.onnx"))
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .expect("detect");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nope.onnx"));
+}
