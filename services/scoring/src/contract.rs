@@ -182,6 +182,35 @@ pub fn check(session: &Session) -> Result<ModelInfo, ContractError> {
     })
 }
 
+/// Where each contract input sits in the session's input list (after [`check`] passed): the index of
+/// image, rois, context_rois, then disparity, camera, plane (0 for the last three of an `rgb` model).
+pub fn input_order(session: &Session, channels: Channels) -> Result<[usize; 6], ContractError> {
+    let n = match channels {
+        Channels::Rgb => 3,
+        Channels::RgbHha => 6,
+    };
+    let mut order = [0usize; 6];
+    for (k, (name, _)) in INPUTS.iter().enumerate().take(n) {
+        order[k] = session
+            .inputs()
+            .iter()
+            .position(|i| i.name() == *name)
+            .ok_or(ContractError::MissingInput {
+                name,
+                channels: channels.as_str(),
+                needed: "the contract's inputs",
+            })?;
+    }
+    if session.inputs().len() != n {
+        return Err(ContractError::BadTensor {
+            kind: "model",
+            name: "inputs".into(),
+            reason: format!("has {} inputs, expected {n}", session.inputs().len()),
+        });
+    }
+    Ok(order)
+}
+
 fn check_tensor(
     kind: &'static str,
     name: &str,

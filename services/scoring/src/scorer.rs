@@ -9,7 +9,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use ort::session::Session;
+use ort::session::{Session, SessionInputValue};
 use ort::value::TensorRef;
 use prop3d_frames::{Calib, Detection, ObjectClass, Proposal};
 use prop3d_geometry::{Box3d, Calibration};
@@ -151,6 +151,9 @@ pub struct ScoreStats {
 pub struct Scorer {
     session: Session,
     info: ModelInfo,
+    /// Position in the session's inputs of image, rois, context_rois (and disparity, camera, plane):
+    /// the inputs go in positionally, without a per-frame list of names.
+    order: [usize; 6],
     path: PathBuf,
     cuda: bool,
     params: ScoringParams,
@@ -195,10 +198,17 @@ impl Scorer {
             path: model.to_path_buf(),
             source,
         })?;
+        let order = contract::input_order(&session, info.channels).map_err(|source| {
+            ScoringError::Contract {
+                path: model.to_path_buf(),
+                source,
+            }
+        })?;
         let n = params.top_n;
         let mut scorer = Self {
             session,
             info,
+            order,
             path: model.to_path_buf(),
             cuda,
             params: params.clone(),
@@ -390,20 +400,36 @@ impl Scorer {
                     .map_err(inf)?;
             let cam = TensorRef::from_array_view(([5usize], &camera[..])).map_err(inf)?;
             let pl = TensorRef::from_array_view(([4usize], &plane[..])).map_err(inf)?;
-            self.session.run(ort::inputs![
-                "image" => image,
-                "rois" => rois,
-                "context_rois" => ctx,
-                "disparity" => disp,
-                "camera" => cam,
-                "plane" => pl,
-            ])
+            let mut slots: [Option<SessionInputValue<'_>>; 6] = Default::default();
+            for (k, v) in [
+                image.into(),
+                rois.into(),
+                ctx.into(),
+                disp.into(),
+                cam.into(),
+                pl.into(),
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                slots[self.order[k]] = Some(v);
+            }
+            let [Some(a), Some(b), Some(c), Some(d), Some(e), Some(f)] = slots else {
+                return Err(ScoringError::Inference("input order".into()));
+            };
+            self.session.run([a, b, c, d, e, f])
         } else {
-            self.session.run(ort::inputs![
-                "image" => image,
-                "rois" => rois,
-                "context_rois" => ctx,
-            ])
+            let mut slots: [Option<SessionInputValue<'_>>; 3] = Default::default();
+            for (k, v) in [image.into(), rois.into(), ctx.into()]
+                .into_iter()
+                .enumerate()
+            {
+                slots[self.order[k]] = Some(v);
+            }
+            let [Some(a), Some(b), Some(c)] = slots else {
+                return Err(ScoringError::Inference("input order".into()));
+            };
+            self.session.run([a, b, c])
         }
         .map_err(inf)?;
         stats.infer_ms = t1.elapsed().as_secs_f64() * 1e3;
