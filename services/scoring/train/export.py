@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from dataset import Frame, available_ids, make_inputs
-from model import build_full
+from model import build_full, build_two_stream
 from onnx_io import check_against_torch, export
 
 
@@ -29,7 +29,10 @@ def main():
     ck = torch.load(a.ckpt, map_location="cpu", weights_only=False)
     cfg = ck["config"]
     ch = cfg["channels"]
-    net = build_full(ch, None, freeze_upto=0)
+    if cfg.get("two_stream"):
+        net = build_two_stream(None, freeze_upto=0, fc=cfg.get("fc", 128))
+    else:
+        net = build_full(ch, None, freeze_upto=0, fc=cfg.get("fc", 256))
     net.load_state_dict(ck["state_dict"])
     net.eval()
     scales = cfg.get("scales", [1.0, 2.0])

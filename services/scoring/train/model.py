@@ -204,12 +204,12 @@ class ExportWrapper(nn.Module):
         return torch.softmax(logits, dim=1), box, ori
 
 
-def build_full(channels="rgb", weights=None, freeze_upto=4):
+def build_full(channels="rgb", weights=None, freeze_upto=4, fc=256):
     in_ch = 6 if channels == "rgb-hha" else 3
     feats = mobilenet_backbone(in_ch)
     if weights:
         load_deepsort_weights(feats, weights, in_ch)
-    net = ScoringNet(feats, 96, reduce_ch=64, fc=256, channels=channels)
+    net = ScoringNet(feats, 96, reduce_ch=64, fc=fc, channels=channels)
     for i in range(freeze_upto):
         if channels == "rgb-hha" and i == 0:
             continue  # the 6-channel first conv is fine-tuned (one-stream model: all layers from conv1)
@@ -221,3 +221,84 @@ def build_full(channels="rgb", weights=None, freeze_upto=4):
 def build_tiny(channels="rgb"):
     in_ch = 6 if channels == "rgb-hha" else 3
     return ScoringNet(TinyBackbone(in_ch, 8), 8, reduce_ch=8, fc=16, channels=channels)
+
+
+class TwoStreamNet(nn.Module):
+    """Two-stream RGB-HHA (TPAMI Sec. 4.3, Fig. 3): one MobileNetV2 stream on RGB, one on the HHA channels
+    (computed in the graph exactly as the one-stream model does), each with its own 1x1 reduction, RoIAlign of
+    `rois` and `context_rois` and fc branches; the four branch outputs are concatenated before the heads.
+    Same ONNX signature as the one-stream model (channels "rgb-hha")."""
+
+    def __init__(self, backbone_rgb, backbone_hha, feat_ch, reduce_ch=64, fc=128, pool=7):
+        super().__init__()
+        self.channels = "rgb-hha"
+        self.two_stream = True
+        self.norm = Normalize(3)  # the same ImageNet mean/std for RGB and for the HHA channels
+        self.backbone = backbone_rgb
+        self.backbone_hha = backbone_hha
+        self.reduce = nn.Sequential(nn.Conv2d(feat_ch, reduce_ch, 1), nn.ReLU(inplace=True))
+        self.reduce_hha = nn.Sequential(nn.Conv2d(feat_ch, reduce_ch, 1), nn.ReLU(inplace=True))
+        self.pool = pool
+        d = reduce_ch * pool * pool
+
+        def branch():
+            return nn.Sequential(nn.Flatten(), nn.Linear(d, fc), nn.ReLU(inplace=True), nn.Linear(fc, fc),
+                                 nn.ReLU(inplace=True))
+
+        self.roi_branch = branch()
+        self.ctx_branch = branch()
+        self.roi_branch_hha = branch()
+        self.ctx_branch_hha = branch()
+        self.cls = nn.Linear(4 * fc, NUM_CLASSES)
+        self.box = nn.Linear(4 * fc, NUM_CLASSES * 6)
+        self.ori = nn.Linear(4 * fc, NUM_CLASSES * 2)
+        for lin, std in ((self.cls, 0.01), (self.box, 0.001), (self.ori, 0.01)):
+            nn.init.normal_(lin.weight, std=std)
+            nn.init.zeros_(lin.bias)
+
+    def stem_inputs(self, image, disparity, camera, plane):
+        """The two normalised 3-channel inputs (RGB, HHA)."""
+        return self.norm(image), self.norm(hha_encode(disparity, camera, plane))
+
+    def trunks(self, x_rgb, x_hha, start=0):
+        """backbone[start:] + reduction of each stream (start > 0: x_* are the cached stem outputs)."""
+        return self.reduce(self.backbone[start:](x_rgb)), self.reduce_hha(self.backbone_hha[start:](x_hha))
+
+    def features(self, image, disparity=None, camera=None, plane=None):
+        return self.trunks(*self.stem_inputs(image, disparity, camera, plane))
+
+    def heads(self, fmaps, rois, context_rois):
+        fm_rgb, fm_hha = fmaps
+        n = rois.shape[0]
+        zeros = torch.zeros((n, 1), dtype=rois.dtype, device=rois.device)
+        r = torch.cat([zeros, rois], dim=1)
+        c = torch.cat([zeros, context_rois], dim=1)
+
+        def pool(fm, b):
+            return roi_align(fm, b, (self.pool, self.pool), spatial_scale=1.0 / 16.0, sampling_ratio=2, aligned=True)
+
+        h = torch.cat([self.roi_branch(pool(fm_rgb, r)), self.ctx_branch(pool(fm_rgb, c)),
+                       self.roi_branch_hha(pool(fm_hha, r)), self.ctx_branch_hha(pool(fm_hha, c))], dim=1)
+        logits = self.cls(h)
+        box = self.box(h).view(-1, NUM_CLASSES, 6)
+        ori = self.ori(h).view(-1, NUM_CLASSES, 2)
+        return logits, box, ori
+
+    def forward_train(self, image, rois, context_rois, disparity=None, camera=None, plane=None):
+        return self.heads(self.features(image, disparity, camera, plane), rois, context_rois)
+
+
+def build_two_stream(weights=None, freeze_upto=4, fc=128):
+    """Both streams 3-channel MobileNetV2 features[:14]; the HHA stream is initialised from the same ImageNet RGB
+    weights (paper Sec. 4.3). features[:freeze_upto] of both streams frozen."""
+    feats_rgb = mobilenet_backbone(3)
+    feats_hha = mobilenet_backbone(3)
+    if weights:
+        load_deepsort_weights(feats_rgb, weights, 3)
+        load_deepsort_weights(feats_hha, weights, 3)
+    net = TwoStreamNet(feats_rgb, feats_hha, 96, reduce_ch=64, fc=fc)
+    for feats in (feats_rgb, feats_hha):
+        for i in range(freeze_upto):
+            for p in feats[i].parameters():
+                p.requires_grad_(False)
+    return net
