@@ -17,8 +17,8 @@ use std::time::Duration;
 
 use anyhow::Context;
 use prop3d_bus::{
-    Bus, DEPTH, DETECTIONS, GROUND, PROPOSALS, PublishError, SCORING_CONTROL,
-    SCORING_CONTROL_REPLY, STEREO, StatsReporter, Wake, wait_loop,
+    Bus, DEPTH, DETECTIONS, GROUND, PROPOSALS, SCORING_CONTROL, SCORING_CONTROL_REPLY, STEREO,
+    StatsReporter, Wake, wait_loop,
 };
 use prop3d_config::StageArgs;
 use prop3d_frames::{
@@ -478,19 +478,9 @@ fn publish(
         count: dets.len() as u32,
         _reserved: 0,
     };
-    let res = publisher.publish(dets.len(), header, received_ns, |_, dst| {
-        for (d, s) in dst.iter_mut().zip(dets) {
-            d.write(*s);
-        }
-        Ok::<(), std::convert::Infallible>(())
-    });
-    if let Err(e) = res {
-        match e {
-            PublishError::Bus(b) => {
-                tracing::error!(frame = frame.frame_id, "publish failed: {b}")
-            }
-            PublishError::Fill(never) => match never {},
-        }
+    // One copy, from the scorer's buffer into the loaned shared memory.
+    if let Err(e) = publisher.publish_copy(header, received_ns, dets) {
+        tracing::error!(frame = frame.frame_id, "publish failed: {e}");
     }
 }
 
