@@ -409,11 +409,7 @@ pub mod daemon {
                 stereo_sub.as_ref().map(|s| s.counts()).unwrap_or_default(),
                 lidar_sub.as_ref().map(|s| s.counts()).unwrap_or_default(),
             ];
-            stats.absorb(&counts);
-            let s = stats.stats_mut();
-            s.rejected += rejected;
-            s.frames_out = publisher.sent();
-            stats.maybe_publish(false);
+            stats.update(&counts, rejected, publisher.sent());
             !stop()
         })?;
         stats.maybe_publish(true);

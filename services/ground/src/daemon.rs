@@ -309,13 +309,13 @@ pub fn run_on(
                 },
             }
         }
-        match &stereo_sub {
-            Some(s) => stats.absorb(&[depth_sub.counts(), s.counts()]),
-            None => stats.absorb(&[depth_sub.counts()]),
-        }
-        let s = stats.stats_mut();
-        s.rejected += rejected;
-        stats.maybe_publish(false);
+        let counts = [
+            depth_sub.counts(),
+            stereo_sub.as_ref().map(|s| s.counts()).unwrap_or_default(),
+        ];
+        // `publish` keeps frames_out (it holds the publisher).
+        let frames_out = stats.stats().frames_out;
+        stats.update(&counts, rejected, frames_out);
         !stop()
     })?;
     stats.maybe_publish(true);

@@ -248,11 +248,11 @@ pub fn run_on(
                 }
             }
         }
-        stats.absorb(&[depth_sub.counts(), ground_sub.counts()]);
-        let s = stats.stats_mut();
-        s.rejected += rejected;
-        s.frames_out = publisher.sent();
-        stats.maybe_publish(false);
+        stats.update(
+            &[depth_sub.counts(), ground_sub.counts()],
+            rejected,
+            publisher.sent(),
+        );
         !stop()
     })?;
     stats.maybe_publish(true);

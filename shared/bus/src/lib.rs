@@ -823,8 +823,8 @@ impl StatsReporter {
     /// input buffer meanwhile are skipped by design and reported as skipped. Only the sink, which never
     /// skips, reports overwritten samples as lost.
     ///
-    /// `rejected` becomes the subscribers' malformed-message count; a stage adds the frames it dropped
-    /// itself (`stats_mut().rejected += own`) after each call.
+    /// `rejected` becomes the subscribers' malformed-message count; [`Self::update`] adds the frames
+    /// the stage dropped itself.
     pub fn absorb(&mut self, counts: &[SubCounts]) {
         let sink = self.stats.stage == StageId::Sink as u32;
         let s = &mut self.stats;
@@ -836,6 +836,16 @@ impl StatsReporter {
         s.duplicates = counts.iter().map(|c| c.duplicates).sum();
         let rejected: u64 = counts.iter().map(|c| c.rejected).sum();
         s.rejected = rejected;
+    }
+
+    /// A processing stage's bookkeeping after each wake-up: its subscribers' counters, the frames it
+    /// dropped itself (`rejected` = malformed messages seen by the subscribers + `stage_rejected`), the
+    /// messages it published; then publishes if a period has passed.
+    pub fn update(&mut self, counts: &[SubCounts], stage_rejected: u64, frames_out: u64) {
+        self.absorb(counts);
+        self.stats.rejected += stage_rejected;
+        self.stats.frames_out = frames_out;
+        self.maybe_publish(false);
     }
 
     /// Publishes if a period has passed (or `force`).
