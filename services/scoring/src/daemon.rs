@@ -28,16 +28,18 @@ use prop3d_frames::{
 use serde::Deserialize;
 
 use crate::contract::Channels;
-use crate::scorer::{Box2dSource, FrameInput, Scorer, ScoringError, ScoringParams};
+use crate::scorer::{FrameInput, Scorer, ScoringError, ScoringParams};
 
 /// At most one warning per this many dropped frames.
 const WARN_EVERY: u64 = 100;
 /// The shipped model file, under deploy/models.
 pub const DEFAULT_MODEL: &str = "scoring-rgb-v1.onnx";
 
-/// `[scoring]` of a pipeline TOML.
+/// `[scoring]` of a pipeline TOML: the model and the stage's own keys, and the scorer's
+/// [`ScoringParams`] (`upscale`, `top_n`, ... in the same section). An unknown key is an error naming it
+/// (serde's `flatten` would pass it over silently, so the two parts are read one after the other).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(try_from = "toml::Table")]
 pub struct ScoringSection {
     /// The ONNX model (default: deploy/models/scoring-rgb-v1.onnx of the installation).
     pub model: Option<PathBuf>,
@@ -45,54 +47,53 @@ pub struct ScoringSection {
     pub ort_library: Option<PathBuf>,
     /// Frames of left images (and depth) kept while their proposals are computed.
     pub ring: usize,
-    pub upscale: f32,
-    pub top_n: usize,
-    pub score_threshold: f32,
-    pub nms_iou: f32,
-    pub max_detections: usize,
-    pub threads: usize,
-    pub cuda: bool,
-    /// Let ONNX Runtime's idle workers spin (see `ScoringParams::spin`).
-    pub spin: bool,
-    /// `proposal` (the scored RoI) or `regressed` (the projected 3D box).
-    pub box2d: Box2dSource,
+    pub params: ScoringParams,
+}
+
+impl TryFrom<toml::Table> for ScoringSection {
+    type Error = String;
+
+    fn try_from(mut t: toml::Table) -> Result<Self, String> {
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Own {
+            model: Option<PathBuf>,
+            ort_library: Option<PathBuf>,
+            ring: Option<usize>,
+        }
+        let mut own = toml::Table::new();
+        for key in ["model", "ort_library", "ring"] {
+            if let Some(v) = t.remove(key) {
+                own.insert(key.into(), v);
+            }
+        }
+        let own: Own = toml::Value::Table(own)
+            .try_into()
+            .map_err(|e: toml::de::Error| e.message().to_string())?;
+        let params: ScoringParams = toml::Value::Table(t)
+            .try_into()
+            .map_err(|e: toml::de::Error| e.message().to_string())?;
+        Ok(Self {
+            model: own.model,
+            ort_library: own.ort_library,
+            ring: own.ring.unwrap_or(Self::default().ring),
+            params,
+        })
+    }
 }
 
 impl Default for ScoringSection {
     fn default() -> Self {
-        let p = ScoringParams::default();
         Self {
             model: None,
             ort_library: None,
             ring: 8,
-            upscale: p.upscale,
-            top_n: p.top_n,
-            score_threshold: p.score_threshold,
-            nms_iou: p.nms_iou,
-            max_detections: p.max_detections,
-            threads: p.threads,
-            cuda: p.cuda,
-            spin: p.spin,
-            box2d: p.box2d,
+            params: ScoringParams::default(),
         }
     }
 }
 
 impl ScoringSection {
-    pub fn params(&self) -> ScoringParams {
-        ScoringParams {
-            upscale: self.upscale,
-            top_n: self.top_n,
-            score_threshold: self.score_threshold,
-            nms_iou: self.nms_iou,
-            max_detections: self.max_detections,
-            threads: self.threads,
-            cuda: self.cuda,
-            spin: self.spin,
-            box2d: self.box2d,
-        }
-    }
-
     /// The model file: `model`, else the shipped one.
     pub fn model_path(&self) -> PathBuf {
         self.model
@@ -160,27 +161,32 @@ struct PendingLoad {
     rx: Receiver<Result<Scorer, ScoringError>>,
     /// The control request to answer (None for a SIGHUP reload).
     request: Option<u64>,
-    path: PathBuf,
+    /// The settings the new scorer is built from: the stage's settings once it serves.
+    section: ScoringSection,
 }
 
-fn start_load(
-    path: PathBuf,
-    params: ScoringParams,
-    ort_library: Option<PathBuf>,
-    request: Option<u64>,
-) -> PendingLoad {
+/// Loads `section`'s model on a background thread.
+fn start_load(section: ScoringSection, request: Option<u64>) -> PendingLoad {
     let (tx, rx) = channel();
-    let p = path.clone();
+    let (path, params, lib) = (
+        section.model_path(),
+        section.params.clone(),
+        section.ort_library.clone(),
+    );
     let spawned = std::thread::Builder::new()
         .name("scoring-load".into())
         .spawn(move || {
-            let _ = tx.send(Scorer::load(&p, &params, ort_library.as_deref()));
+            let _ = tx.send(Scorer::load(&path, &params, lib.as_deref()));
         });
     // Without the thread the sender is gone: the next poll answers "the loader stopped".
     if let Err(e) = spawned {
         tracing::error!("cannot start the model loader: {e}");
     }
-    PendingLoad { rx, request, path }
+    PendingLoad {
+        rx,
+        request,
+        section,
+    }
 }
 
 /// Runs the stage until SIGTERM/SIGINT.
@@ -209,8 +215,12 @@ pub fn run_on(
 ) -> anyhow::Result<()> {
     prop3d_bus::install_signal_handlers();
     let model = section.model_path();
-    let mut scorer = Scorer::load(&model, &section.params(), section.ort_library.as_deref())
-        .with_context(|| format!("loading the scoring model {}", model.display()))?;
+    let mut scorer = Scorer::load(
+        &model,
+        &section.params.clone(),
+        section.ort_library.as_deref(),
+    )
+    .with_context(|| format!("loading the scoring model {}", model.display()))?;
     let mut section = section.clone();
     let stereo_sub = bus.subscriber(STEREO)?;
     let proposals_sub = bus.subscriber(PROPOSALS)?;
@@ -218,7 +228,7 @@ pub fn run_on(
     let ground_sub = bus.subscriber(GROUND)?;
     let control_sub = bus.subscriber(SCORING_CONTROL)?;
     let mut reply_pub = bus.publisher(SCORING_CONTROL_REPLY, StageId::Scoring, 1024)?;
-    let max_out = section.max_detections.max(1);
+    let max_out = section.params.max_detections.max(1);
     let mut publisher = bus.publisher(DETECTIONS, StageId::Scoring, max_out)?;
     let mut stats = StatsReporter::new(bus, StageId::Scoring, instance)?;
     let ring = section.ring.max(2);
@@ -240,8 +250,8 @@ pub fn run_on(
         channels = scorer.info().channels.as_str(),
         version = %scorer.info().version,
         cuda = scorer.uses_cuda(),
-        upscale = section.upscale,
-        top_n = section.top_n,
+        upscale = section.params.upscale,
+        top_n = section.params.top_n,
         "scoring ready"
     );
     let listeners = [
@@ -271,8 +281,7 @@ pub fn run_on(
                             new.info().version
                         );
                         tracing::info!(old = %scorer.path().display(), "{msg}");
-                        section.upscale = new.params().upscale;
-                        section.top_n = new.params().top_n;
+                        section = p.section.clone();
                         scorer = new;
                         swaps += 1;
                         (ControlMsg::OK, msg)
@@ -280,7 +289,7 @@ pub fn run_on(
                     Err(e) => {
                         let msg = format!(
                             "refused {}: {e}; still serving {}",
-                            p.path.display(),
+                            p.section.model_path().display(),
                             scorer.path().display()
                         );
                         tracing::error!("{msg}");
@@ -296,14 +305,8 @@ pub fn run_on(
         if prop3d_bus::take_reload_request() {
             match reload_section(config) {
                 Ok(new) if pending.is_none() => {
-                    let path = new.model_path();
-                    tracing::info!(model = %path.display(), "SIGHUP: reloading");
-                    pending = Some(start_load(
-                        path,
-                        new.params(),
-                        new.ort_library.clone(),
-                        None,
-                    ));
+                    tracing::info!(model = %new.model_path().display(), "SIGHUP: reloading");
+                    pending = Some(start_load(new, None));
                 }
                 Ok(_) => tracing::warn!("SIGHUP ignored: a model load is in progress"),
                 Err(e) => tracing::error!("SIGHUP: config not reloaded: {e:#}"),
@@ -325,16 +328,13 @@ pub fn run_on(
                     );
                     continue;
                 }
-                let path = PathBuf::from(ControlMsg::text(r.payload()));
-                tracing::info!(model = %path.display(), "swap requested");
-                let mut params = section.params();
-                params.upscale = scorer.params().upscale;
-                pending = Some(start_load(
-                    path,
-                    params,
-                    section.ort_library.clone(),
-                    Some(id),
-                ));
+                // Another model, the stage's other settings as they are.
+                let new = ScoringSection {
+                    model: Some(PathBuf::from(ControlMsg::text(r.payload()))),
+                    ..section.clone()
+                };
+                tracing::info!(model = %new.model_path().display(), "swap requested");
+                pending = Some(start_load(new, Some(id)));
             }
             // Left images: copy into the ring, release the sample.
             while let Ok(Some(r)) = stereo_sub.receive() {
@@ -436,16 +436,13 @@ pub fn run_on(
                 }
             }
         }
-        stats.absorb(&[
+        let counts = [
             stereo_sub.counts(),
             proposals_sub.counts(),
             depth_sub.counts(),
             ground_sub.counts(),
-        ]);
-        let s = stats.stats_mut();
-        s.rejected += rejected;
-        s.frames_out = publisher.sent();
-        stats.maybe_publish(false);
+        ];
+        stats.update(&counts, rejected, publisher.sent());
         !stop()
     })?;
     stats.maybe_publish(true);
@@ -553,4 +550,43 @@ pub fn request_model_swap(bus: &Bus, model: &Path, timeout: Duration) -> anyhow:
         "the scoring stage did not answer within {:.0} s",
         timeout.as_secs_f64()
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use prop3d_config::ConfigFile;
+
+    #[test]
+    fn the_section_reads_its_own_and_the_scorer_keys_and_names_unknown_ones() {
+        let path = Path::new("pipeline.toml");
+        let f = ConfigFile::parse(
+            path,
+            "[scoring]\nmodel = \"m.onnx\"\nring = 4\nupscale = 1.5\ntop_n = 100\nbox2d = \"regressed\"\n",
+        )
+        .expect("parse");
+        let s: ScoringSection = f.section("scoring").expect("section");
+        assert_eq!(s.model.as_deref(), Some(Path::new("m.onnx")));
+        assert_eq!((s.ring, s.params.top_n, s.params.upscale), (4, 100, 1.5));
+        assert_eq!(s.params.box2d, crate::scorer::Box2dSource::Regressed);
+        // Absent keys take the defaults.
+        assert_eq!(s.params.nms_iou, ScoringParams::default().nms_iou);
+        let f = ConfigFile::parse(path, "[scoring]\ntop_n = 100\nupscal = 2.0\n").expect("parse");
+        let e = f
+            .section::<ScoringSection>("scoring")
+            .expect_err("unknown key");
+        let msg = e.to_string();
+        assert!(
+            msg.contains("upscal") && msg.contains("pipeline.toml"),
+            "{msg}"
+        );
+        let f = ConfigFile::parse(path, "[scoring]\ntop_n = \"many\"\n").expect("parse");
+        let e = f
+            .section::<ScoringSection>("scoring")
+            .expect_err("bad type");
+        assert!(
+            e.to_string().contains("top_n") || e.to_string().contains("many"),
+            "{e}"
+        );
+    }
 }

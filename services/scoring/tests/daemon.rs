@@ -42,9 +42,12 @@ fn daemon_scores_frames_and_swaps_models_at_runtime() {
     let stop = Arc::new(AtomicBool::new(false));
     let section = ScoringSection {
         model: Some(common::model("tiny-rgb.onnx")),
-        threads: 1,
-        score_threshold: 0.0,
-        upscale: 1.0,
+        params: prop3d_scoring::ScoringParams {
+            threads: 1,
+            score_threshold: 0.0,
+            upscale: 1.0,
+            ..Default::default()
+        },
         ..ScoringSection::default()
     };
     // The config file SIGHUP re-reads.

@@ -65,7 +65,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         let section: prop3d_scoring::daemon::ScoringSection = file.section("scoring")?;
         let model = section.model_path();
         let s =
-            prop3d_scoring::Scorer::load(&model, &section.params(), section.ort_library.as_deref())
+            prop3d_scoring::Scorer::load(&model, &section.params, section.ort_library.as_deref())
                 .with_context(|| format!("[scoring] model {}", model.display()))?;
         Some(s)
     } else {

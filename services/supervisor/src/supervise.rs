@@ -164,7 +164,7 @@ fn validate(file: &ConfigFile) -> anyhow::Result<PipelineSection> {
     prop3d_sink::resolve_config(file, &prop3d_sink::Overrides::default())?;
     if pipeline.stages.iter().any(|s| s == "scoring") {
         let scoring: prop3d_scoring::daemon::ScoringSection = file.section("scoring")?;
-        scoring.params().validate()?;
+        scoring.params.validate()?;
         let model = scoring.model_path();
         anyhow::ensure!(
             model.is_file(),
