@@ -126,6 +126,38 @@ fn stage<'a>(s: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
         .expect("stage in status")
 }
 
+/// `prop3d swap ARGS --bus-prefix P` against the pipeline whose run directory is `dir`.
+fn swap(dir: &Path, prefix: &str, args: &[&std::ffi::OsStr]) -> std::process::Output {
+    prop3d()
+        .arg("swap")
+        .args(args)
+        .args(["--bus-prefix", prefix])
+        .env("PROP3D_RUN_DIR", dir)
+        .output()
+        .expect("swap")
+}
+
+/// The swap succeeded; its stdout.
+fn swapped(out: &std::process::Output) -> String {
+    let said = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{said}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    said
+}
+
+/// The sink's summary line says no frame was lost.
+fn assert_nothing_lost(stdout: &str) {
+    let line = stdout
+        .lines()
+        .rev()
+        .find(|l| l.starts_with("frames: published"))
+        .expect("summary");
+    assert!(line.contains(" lost 0,"), "{line}");
+}
+
 fn wait_for(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
     let end = Instant::now() + timeout;
     while Instant::now() < end {
@@ -216,17 +248,7 @@ fn a_runtime_swap_replaces_a_stage_while_frames_keep_flowing() {
             before >= 5
         })
     });
-    let out = prop3d()
-        .args(["swap", "depth", "--bus-prefix", &p])
-        .env("PROP3D_RUN_DIR", dir.path())
-        .output()
-        .expect("swap");
-    let said = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{said}{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let said = swapped(&swap(dir.path(), &p, &["depth".as_ref()]));
     assert!(said.contains("swapped depth"), "{said}");
     wait_for(
         "frames through the new depth process",
@@ -244,28 +266,16 @@ fn a_runtime_swap_replaces_a_stage_while_frames_keep_flowing() {
     // A bad swap is refused and the running process keeps serving.
     let bad = dir.path().join("bad.toml");
     std::fs::write(&bad, "[depth]\nno_such_key = 1\n").expect("bad config");
-    let out = prop3d()
-        .args([
-            "swap",
-            "depth",
-            "--config",
-            bad.to_str().expect("utf8"),
-            "--bus-prefix",
-            &p,
-        ])
-        .env("PROP3D_RUN_DIR", dir.path())
-        .output()
-        .expect("swap");
+    let out = swap(
+        dir.path(),
+        &p,
+        &["depth".as_ref(), "--config".as_ref(), bad.as_os_str()],
+    );
     assert!(!out.status.success());
     let (ok, stdout, stderr) = pipeline.stop();
     assert!(ok, "the supervisor did not exit 0\n{stderr}");
     // Nothing was lost at the sink across the swap.
-    let line = stdout
-        .lines()
-        .rev()
-        .find(|l| l.starts_with("frames: published"))
-        .expect("summary");
-    assert!(line.contains(" lost 0,"), "{line}");
+    assert_nothing_lost(&stdout);
 }
 
 #[test]
@@ -297,17 +307,16 @@ fn the_scoring_model_is_swapped_inside_the_running_stage() {
             before >= 2
         })
     });
-    let swap = |name: &str| {
-        prop3d()
-            .args(["swap", "scoring", "--model"])
-            .arg(models.join(name))
-            .args(["--bus-prefix", &p])
-            .env("PROP3D_RUN_DIR", dir.path())
-            .output()
-            .expect("swap")
+    let swap_model = |name: &str| {
+        let model = models.join(name);
+        swap(
+            dir.path(),
+            &p,
+            &["scoring".as_ref(), "--model".as_ref(), model.as_os_str()],
+        )
     };
     // A model that breaks the contract is refused, naming the output; the stage keeps serving.
-    let out = swap("bad-contract.onnx");
+    let out = swap_model("bad-contract.onnx");
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{err}");
     assert!(
@@ -315,13 +324,7 @@ fn the_scoring_model_is_swapped_inside_the_running_stage() {
         "{err}"
     );
     // A good one: same process, new model, frames keep coming.
-    let out = swap("tiny-rgbhha.onnx");
-    let said = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{said}{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let said = swapped(&swap_model("tiny-rgbhha.onnx"));
     assert!(said.contains("tiny-rgbhha"), "{said}");
     wait_for(
         "detections after the swap",
@@ -337,10 +340,5 @@ fn the_scoring_model_is_swapped_inside_the_running_stage() {
     let (ok, stdout, stderr) = pipeline.stop();
     assert!(ok, "the supervisor did not exit 0\n{stderr}");
     assert!(stderr.contains("scoring now serves"), "{stderr}");
-    let line = stdout
-        .lines()
-        .rev()
-        .find(|l| l.starts_with("frames: published"))
-        .expect("summary");
-    assert!(line.contains(" lost 0,"), "{line}");
+    assert_nothing_lost(&stdout);
 }
