@@ -172,62 +172,6 @@ pub fn grow_voxels(voxel_m: f32) -> usize {
     (GROW_M / voxel_m).round() as usize
 }
 
-/// `out[k] = C(min(i + lz + pad, nz)) - C(i - pad clamped at 0)` for `i = i0 + k`, where
-/// `C(z) = r[0][z] - r[1][z] - r[2][z] + r[3][z]`: box sums along z of a window `lz` long grown by `pad`
-/// on both sides. The interior loop has no clamps and vectorises.
-#[inline]
-fn window_sums(r: [&[u32]; 4], lz: usize, pad: usize, nz: usize, i0: usize, out: &mut [u32]) {
-    let c = |z: usize| {
-        r[0][z]
-            .wrapping_sub(r[1][z])
-            .wrapping_sub(r[2][z])
-            .wrapping_add(r[3][z])
-    };
-    let m = out.len();
-    let n_total = nz + 1 - lz;
-    let edge = |i: usize| c((i + lz + pad).min(nz)).wrapping_sub(c(i.saturating_sub(pad)));
-    let lo = pad.max(i0).min(i0 + m);
-    let hi = n_total.saturating_sub(pad).min(i0 + m).max(lo);
-    for i in i0..lo {
-        out[i - i0] = edge(i);
-    }
-    if hi > lo {
-        let len = hi - lo;
-        let a = lo + lz + pad;
-        let b = lo - pad;
-        let (ah, bh, ch, dh) = (
-            &r[0][a..a + len],
-            &r[1][a..a + len],
-            &r[2][a..a + len],
-            &r[3][a..a + len],
-        );
-        let (al, bl, cl, dl) = (
-            &r[0][b..b + len],
-            &r[1][b..b + len],
-            &r[2][b..b + len],
-            &r[3][b..b + len],
-        );
-        let o = &mut out[lo - i0..hi - i0];
-        for k in 0..len {
-            let up = ah[k]
-                .wrapping_sub(bh[k])
-                .wrapping_sub(ch[k])
-                .wrapping_add(dh[k]);
-            let dn = al[k]
-                .wrapping_sub(bl[k])
-                .wrapping_sub(cl[k])
-                .wrapping_add(dl[k]);
-            o[k] = up.wrapping_sub(dn);
-        }
-    }
-    for i in hi..i0 + m {
-        out[i - i0] = edge(i);
-    }
-}
-
-/// Positions per chunk of a sweep (scratch on the stack, hot in L1).
-const CHUNK: usize = 64;
-
 /// One row of candidates to sweep.
 #[derive(Debug, Clone, Copy)]
 pub struct RowJob<'a> {
@@ -241,17 +185,56 @@ pub struct RowJob<'a> {
     pub first_iz: usize,
 }
 
+/// The energy of one candidate from its raw sums: packed `P | (1-F) << 16`, `H` over the box and `H`
+/// over the grown box. `w` holds the weights pre-divided by the box volume (and the prior scale).
+/// `+inf` for an empty box. One expression shared by the vector and the edge paths, so both round alike.
+#[inline(always)]
+fn energy_of_sums(sp: u32, shi: u32, shg: u32, w: [f32; 4], eps: f32) -> f32 {
+    let h = shi as f32;
+    let shell = shg.wrapping_sub(shi) as f32;
+    let (p, nf) = (sp & 0xFFFF, sp >> NF_SHIFT);
+    let e = w[0] * p as f32 + w[1] * nf as f32 + w[2] * h + w[3] * h / (shell + eps);
+    if p == 0 { f32::INFINITY } else { e }
+}
+
+/// `C(z) = r[0][z] - r[1][z] - r[2][z] + r[3][z]`, the box sum over `(x, l)` of the prefix up to `z`.
+#[inline(always)]
+fn corner(r: &[&[u32]; 4], z: usize) -> u32 {
+    r[0][z]
+        .wrapping_sub(r[1][z])
+        .wrapping_sub(r[2][z])
+        .wrapping_add(r[3][z])
+}
+
+/// The four accumulator rows of a box's `(x, l)` corners, each cut to `len` values from `start`.
+#[inline(always)]
+fn cut<'a>(r: &[&'a [u32]; 4], start: usize, len: usize) -> [&'a [u32]; 4] {
+    [
+        &r[0][start..start + len],
+        &r[1][start..start + len],
+        &r[2][start..start + len],
+        &r[3][start..start + len],
+    ]
+}
+
 /// Energies of all candidates of a row, `out[iz]` for `iz in 0..nz` (`+inf` where skipped). Returns the
 /// minimum and maximum finite energy (`(inf, -inf)` if none).
+///
+/// Positions whose grown box is not clamped by the grid (all but `grow` at each end) go through one
+/// branch-free loop over `z` that reads the 24 accumulator rows and computes the energy directly (it
+/// vectorises); the few edge positions take the clamped scalar path. Both give the same bits: the box sums
+/// are exact integers either way and the energy is one shared expression.
 pub fn sweep_row(job: &RowJob<'_>, out: &mut [f32]) -> (f32, f32) {
     let g = job.grids;
     let d = g.dims();
     let sh = &job.shape;
-    out.iter_mut().for_each(|e| *e = f32::INFINITY);
-    if job.ix + sh.lx > d.nx || sh.lz > d.nz || d.nz > MAX_NZ {
+    let nz = d.nz;
+    if job.ix + sh.lx > d.nx || sh.lz > nz || nz > MAX_NZ || out.len() < nz {
+        out.iter_mut().for_each(|e| *e = f32::INFINITY);
         return (f32::INFINITY, f32::NEG_INFINITY);
     }
-    let n = d.nz + 1 - sh.lz;
+    let lz = sh.lz;
+    let n = nz + 1 - lz;
     let (x0, x1, l0, l1) = (job.ix, job.ix + sh.lx, sh.l0, sh.l0 + sh.lh);
     let vh = VOL_HEIGHT + job.prior;
     debug_assert!(vh < g.volumes());
@@ -271,40 +254,88 @@ pub fn sweep_row(job: &RowJob<'_>, out: &mut [f32]) -> (f32, f32) {
     let r_hg = rows(vh, gx0, gx1, gl0, gl1);
     let inv = 1.0 / sh.voxels() as f32;
     let w = job.weights;
-    let (w0, w1, w2, w3) = (
+    let wv = [
         w[0] * inv,
         w[1] * inv,
         w[2] * inv / HEIGHT_PRIOR_SCALE,
         w[3],
-    );
+    ];
     let eps = HTC_EPS_VOXELS * HEIGHT_PRIOR_SCALE;
-    let mut lo = f32::INFINITY;
-    let mut hi = f32::NEG_INFINITY;
-    let mut i0 = job.first_iz.min(n);
-    while i0 < n {
-        let m = CHUNK.min(n - i0);
-        let mut sp = [0u32; CHUNK];
-        let mut shi = [0u32; CHUNK];
-        let mut shg = [0u32; CHUNK];
-        window_sums(r_occ, sh.lz, 0, d.nz, i0, &mut sp[..m]);
-        window_sums(r_h, sh.lz, 0, d.nz, i0, &mut shi[..m]);
-        window_sums(r_hg, sh.lz, gw, d.nz, i0, &mut shg[..m]);
-        let o = &mut out[i0..i0 + m];
-        for k in 0..m {
-            let h = shi[k] as f32;
-            let shell = shg[k].wrapping_sub(shi[k]) as f32;
-            let (p, nf) = (sp[k] & 0xFFFF, sp[k] >> NF_SHIFT);
-            let e = w0 * p as f32 + w1 * nf as f32 + w2 * h + w3 * h / (shell + eps);
-            let e = if p == 0 { f32::INFINITY } else { e };
-            o[k] = e;
-            if e < f32::INFINITY {
-                lo = lo.min(e);
-                hi = hi.max(e);
-            }
-        }
-        i0 += m;
+    let start = job.first_iz.min(n);
+    out[..start].iter_mut().for_each(|e| *e = f32::INFINITY);
+    out[n..].iter_mut().for_each(|e| *e = f32::INFINITY);
+    // The clamped scalar path (the grown window cut by the grid's ends).
+    let edge = |i: usize| {
+        let sp = corner(&r_occ, i + lz).wrapping_sub(corner(&r_occ, i));
+        let shi = corner(&r_h, i + lz).wrapping_sub(corner(&r_h, i));
+        let shg =
+            corner(&r_hg, (i + lz + gw).min(nz)).wrapping_sub(corner(&r_hg, i.saturating_sub(gw)));
+        energy_of_sums(sp, shi, shg, wv, eps)
+    };
+    let lo_i = gw.max(start).min(n);
+    let hi_i = n.saturating_sub(gw).max(lo_i);
+    for (i, o) in out.iter_mut().enumerate().take(lo_i).skip(start) {
+        *o = edge(i);
     }
-    (lo, hi)
+    for (i, o) in out.iter_mut().enumerate().take(n).skip(hi_i) {
+        *o = edge(i);
+    }
+    let len = hi_i - lo_i;
+    if len > 0 {
+        let (of, on) = (cut(&r_occ, lo_i + lz, len), cut(&r_occ, lo_i, len));
+        let (hf, hn) = (cut(&r_h, lo_i + lz, len), cut(&r_h, lo_i, len));
+        let (gf, gn) = (cut(&r_hg, lo_i + lz + gw, len), cut(&r_hg, lo_i - gw, len));
+        let o = &mut out[lo_i..hi_i];
+        for k in 0..len {
+            let c = |r: &[&[u32]; 4]| {
+                r[0][k]
+                    .wrapping_sub(r[1][k])
+                    .wrapping_sub(r[2][k])
+                    .wrapping_add(r[3][k])
+            };
+            let sp = c(&of).wrapping_sub(c(&on));
+            let shi = c(&hf).wrapping_sub(c(&hn));
+            let shg = c(&gf).wrapping_sub(c(&gn));
+            o[k] = energy_of_sums(sp, shi, shg, wv, eps);
+        }
+    }
+    min_max_finite(&out[start..n])
+}
+
+/// Minimum and maximum of the finite values (`(inf, -inf)` if none), in 8 independent lanes so that it
+/// vectorises (min and max are exact, so the lane order does not matter).
+#[inline]
+pub fn min_max_finite(v: &[f32]) -> (f32, f32) {
+    const L: usize = 8;
+    let mut lo = [f32::INFINITY; L];
+    let mut hi = [f32::NEG_INFINITY; L];
+    let chunks = v.chunks_exact(L);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for j in 0..L {
+            let e = c[j];
+            lo[j] = if e < lo[j] { e } else { lo[j] };
+            let f = if e < f32::INFINITY {
+                e
+            } else {
+                f32::NEG_INFINITY
+            };
+            hi[j] = if f > hi[j] { f } else { hi[j] };
+        }
+    }
+    for (j, &e) in tail.iter().enumerate() {
+        lo[j] = if e < lo[j] { e } else { lo[j] };
+        let f = if e < f32::INFINITY {
+            e
+        } else {
+            f32::NEG_INFINITY
+        };
+        hi[j] = if f > hi[j] { f } else { hi[j] };
+    }
+    (
+        lo.iter().fold(f32::INFINITY, |a, &b| a.min(b)),
+        hi.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)),
+    )
 }
 
 /// The first `iz` whose candidate centre is farther than `FAR_SAMPLING_M` from the camera, for a row at
