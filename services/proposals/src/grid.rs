@@ -264,6 +264,9 @@ pub const MAX_PACKED_BOX_VOXELS: usize = 65_535;
 /// Index of the first height-prior volume (one per prior, in the order given to [`VoxelGrids::new`]).
 pub const VOL_HEIGHT: usize = 1;
 
+/// Marks a column whose centre is not in the camera's view (free-space build).
+const NOT_IN_VIEW: u32 = u32::MAX;
+
 /// Splits a packed [`VOL_OCC_NF`] box sum into `(sum P, sum (1 - F))`.
 #[inline]
 pub fn unpack_occ_nf(v: u32) -> (u32, u32) {
@@ -323,7 +326,8 @@ impl VoxelGrids {
         Ok(Self {
             occ: vec![0; dims.voxels()],
             occupied: Vec::with_capacity(dims.voxels().min(1 << 20)),
-            depth: vec![f32::INFINITY; depth_w * depth_h],
+            // One slot past the image: the `-inf` sentinel that no voxel depth is below.
+            depth: vec![f32::INFINITY; depth_w * depth_h + 1],
             depth_w,
             depth_h,
             integral: vec![0; (dims.nx + 1) * slab],
@@ -503,6 +507,7 @@ impl VoxelGrids {
         self.depth[..w * h]
             .iter_mut()
             .for_each(|d| *d = f32::INFINITY);
+        self.depth[w * h] = f32::NEG_INFINITY;
         for k in 0..self.occupied.len() {
             let Some((i0, i1, j0, j1, wmin)) =
                 self.voxel_footprint(plane, cam, self.occupied[k] as usize)
@@ -592,7 +597,7 @@ impl VoxelGrids {
         let ds = spec.depth_downsample as f32;
         let dw = (cam.width as usize).div_ceil(spec.depth_downsample as usize);
         let dh = (cam.height as usize).div_ceil(spec.depth_downsample as usize);
-        let depth = &self.depth[..dw * dh];
+        let depth = &self.depth[..dw * dh + 1];
         let (img_w, img_h) = (cam.width as f32, cam.height as f32);
         let s = spec.voxel_m;
         let rectified = cam.p2[1] == 0.0 && cam.p2[8] == 0.0 && cam.p2[9] == 0.0;
@@ -603,9 +608,13 @@ impl VoxelGrids {
                 data[..vplane].iter_mut().for_each(|v| *v = 0);
                 // Per-column road height and projection (free-space volume only).
                 let mut col_y = [0f32; MAX_NZ];
-                let mut col_u = [0f32; MAX_NZ];
+                let mut col_zc = [0f32; MAX_NZ];
                 let mut col_w = [0f32; MAX_NZ];
                 let mut col_iw = [0f32; MAX_NZ];
+                // Depth pixel column of the column centre, or `NOT_IN_VIEW` (behind the camera or
+                // beside the image).
+                let mut col_pu = [0u32; MAX_NZ];
+                let mut pix = [0u32; MAX_NZ];
                 for ix in 0..nx {
                     let (done, todo) = data.split_at_mut((ix + 1) * vplane);
                     let slab = &mut todo[..vplane];
@@ -613,32 +622,54 @@ impl VoxelGrids {
                     if vol == VOL_OCC_NF {
                         for iz in 0..nz {
                             let zc = spec.z_min + (iz as f32 + 0.5) * s;
+                            col_zc[iz] = zc;
                             col_y[iz] = plane.y_at(xc, zc);
                             let (u, _, w) = cam.project(xc, col_y[iz], zc);
-                            col_u[iz] = u;
                             col_w[iz] = w;
                             col_iw[iz] = 1.0 / w;
+                            col_pu[iz] = if w > 0.1 && u >= 0.0 && u < img_w {
+                                ((u / ds) as usize).min(dw - 1) as u32
+                            } else {
+                                NOT_IN_VIEW
+                            };
                         }
                     }
                     for l in 0..nl {
                         let orow = &occ[(ix * nl + l) * nz..(ix * nl + l + 1) * nz];
                         let dst = &mut slab[(l + 1) * (nz + 1) + 1..(l + 2) * (nz + 1)];
                         match vol {
-                            VOL_OCC_NF => {
+                            VOL_OCC_NF if rectified => {
+                                // u and w do not depend on y for a rectified P2: they come from the
+                                // column; v is `Camera::project`'s expression. First the depth pixel
+                                // of every voxel centre (the sentinel past the image where the centre
+                                // is not in view), in a loop that vectorises; then one lookup each.
                                 let hl = spec.layer_center_height(l);
                                 let p = &cam.p2;
+                                let a = p[4] * xc;
+                                let sentinel = (dw * dh) as u32;
                                 for iz in 0..nz {
-                                    let zc = spec.z_min + (iz as f32 + 0.5) * s;
                                     let yc = col_y[iz] - hl;
-                                    // Same arithmetic as `Camera::project`; u and w do not depend on y
-                                    // for a rectified P2, so they come from the column.
-                                    let (u, v, w) = if rectified {
-                                        let v =
-                                            (p[4] * xc + p[5] * yc + p[6] * zc + p[7]) * col_iw[iz];
-                                        (col_u[iz], v, col_w[iz])
+                                    let v = (a + p[5] * yc + p[6] * col_zc[iz] + p[7]) * col_iw[iz];
+                                    let pu = col_pu[iz];
+                                    let inside = pu != NOT_IN_VIEW && v >= 0.0 && v < img_h;
+                                    // `v / ds` is in [0, 8192) where used, so i32 truncates as usize.
+                                    let pv = ((v / ds) as i32).clamp(0, dh as i32 - 1) as u32;
+                                    pix[iz] = if inside {
+                                        pv * dw as u32 + pu
                                     } else {
-                                        cam.project(xc, yc, zc)
+                                        sentinel
                                     };
+                                }
+                                for iz in 0..nz {
+                                    let free = orow[iz] == 0 && col_w[iz] < depth[pix[iz] as usize];
+                                    dst[iz] = orow[iz] as u32 | (((!free) as u32) << NF_SHIFT);
+                                }
+                            }
+                            VOL_OCC_NF => {
+                                let hl = spec.layer_center_height(l);
+                                for iz in 0..nz {
+                                    let zc = col_zc[iz];
+                                    let (u, v, w) = cam.project(xc, col_y[iz] - hl, zc);
                                     let inside =
                                         w > 0.1 && u >= 0.0 && u < img_w && v >= 0.0 && v < img_h;
                                     let free = orow[iz] == 0 && inside && {

@@ -2,10 +2,15 @@
 //! NMS (paper Sec. 3.2 "Inference"). `new` allocates every buffer; `process` allocates nothing in the
 //! normal case and never panics on its inputs.
 //!
-//! Ranking without sorting everything: the sweep records each row's energy range; per group, one pass
-//! builds a histogram of the energies over that range, and the candidates of the lowest bins (a band
-//! holding about `select_factor * k` of them) are collected, sorted and fed to NMS. Only if NMS runs out
-//! of candidates before keeping `k` boxes is the next band collected.
+//! Ranking without sorting everything: the sweep records each row's energy range; one pass builds a
+//! histogram per group of the energies over the group's range, and the candidates of the lowest bins (a
+//! band holding about `select_factor * k` of them) are collected, sorted and fed to NMS. Only if NMS runs
+//! out of candidates before keeping `k` boxes is the next band collected. The histogram and the first
+//! band's collection run over [`RANK_CHUNKS`] blocks of `x` for all groups at once (so both cores share
+//! them whatever the number of groups); each block counting-sorts its part of the band into its own
+//! region, and NMS gathers a bin from the regions when it reaches it. The proposals do not depend on the
+//! binning: bins are monotone in the energy and each bin is sorted by `(energy, id)`, so NMS always sees
+//! the candidates in `(energy, id)` order.
 
 use prop3d_frames::Proposal;
 use rayon::prelude::*;
@@ -89,6 +94,8 @@ struct GroupState {
     /// Write offsets of the counting sort, per bin.
     offs: Vec<u32>,
     cand: Vec<(f32, u32)>,
+    /// One bin of the first band, gathered from the blocks' regions of `cand`.
+    bin_buf: Vec<(f32, u32)>,
     nms: Nms,
 }
 
@@ -103,6 +110,10 @@ pub struct ProposalStage {
     energies: Vec<f32>,
     row_range: Vec<(f32, f32)>,
     grow: usize,
+    /// Per block of `x` and group: histogram (`[block][group][bin]`).
+    block_hist: Vec<u32>,
+    /// Per block of `x` and group: write cursors of the first band's counting sort, region-relative.
+    block_offs: Vec<u32>,
 }
 
 /// One decoded candidate.
@@ -180,6 +191,7 @@ impl ProposalStage {
                 // Room for the first two bands (the second is twice the first), so that the normal
                 // path does not allocate; a third band (rare) may grow it.
                 cand: Vec::with_capacity(cfg.k * cfg.select_factor * 4),
+                bin_buf: Vec::with_capacity(cfg.k * cfg.select_factor * 4),
                 nms: Nms::new(cfg.nms_delta, cfg.k, max_width, max_height),
             });
         }
@@ -202,7 +214,10 @@ impl ProposalStage {
             });
         }
         let grow = sweep::grow_voxels(cfg.grid.voxel_m);
+        let block_bins = RANK_CHUNKS * groups.len() * BINS;
         Ok(Self {
+            block_hist: vec![0; block_bins],
+            block_offs: vec![0; block_bins],
             energies: vec![f32::INFINITY; rows * d.nz],
             row_range: vec![(f32::INFINITY, f32::NEG_INFINITY); rows],
             grids,
@@ -424,17 +439,149 @@ impl ProposalStage {
             *o = a;
             rest = b;
         }
-        // Groups in parallel, each into its own chunk of `out`.
+        // Binning of each group: its energy range from the row ranges.
+        let mut binning = [Binning::EMPTY; MAX_GROUPS];
+        for (gi, g) in self.groups.iter().enumerate() {
+            let (lo, hi) = (0..d.nx)
+                .flat_map(|ix| (g.s0..g.s1).map(move |s| ix * ctx.slots.len() + s))
+                .map(|r| ctx.row_range[r])
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |a, r| {
+                    (a.0.min(r.0), a.1.max(r.1))
+                });
+            binning[gi] = Binning::new(lo, hi);
+        }
+        // Histograms: blocks of x in parallel, all groups at once.
+        let gb = n_groups * BINS;
+        let nxb = d.nx.div_ceil(RANK_CHUNKS);
+        let ns = ctx.slots.len();
+        let th = std::time::Instant::now();
+        self.block_hist
+            .par_chunks_mut(gb)
+            .enumerate()
+            .for_each(|(c, h)| {
+                h.iter_mut().for_each(|v| *v = 0);
+                for ix in (c * nxb)..((c + 1) * nxb).min(d.nx) {
+                    for (s, sl) in ctx.slots.iter().enumerate() {
+                        let r = ix * ns + s;
+                        if ctx.row_range[r].0 == f32::INFINITY {
+                            continue;
+                        }
+                        let bn = binning[sl.group];
+                        let hg = &mut h[sl.group * BINS..(sl.group + 1) * BINS];
+                        for &e in &ctx.energies[r * d.nz..(r + 1) * d.nz] {
+                            if e < f32::INFINITY {
+                                hg[bn.bin(e)] += 1;
+                            }
+                        }
+                    }
+                }
+            });
+        // Merge, and choose each group's first band [0, b1).
+        let target = (ctx.factor * ctx.k).max(1);
+        let mut band_end = [0usize; MAX_GROUPS];
+        let mut region_start = [[0usize; MAX_GROUPS]; RANK_CHUNKS];
+        for (gi, g) in self.groups.iter_mut().enumerate() {
+            g.hist.iter_mut().for_each(|v| *v = 0);
+            for c in 0..RANK_CHUNKS {
+                let h = &self.block_hist[c * gb + gi * BINS..c * gb + (gi + 1) * BINS];
+                for (a, &v) in g.hist.iter_mut().zip(h) {
+                    *a += v;
+                }
+            }
+            let mut b1 = 0usize;
+            let mut n = 0usize;
+            while b1 < BINS && n < target {
+                n += g.hist[b1] as usize;
+                b1 += 1;
+            }
+            if n == 0 {
+                b1 = 0;
+            }
+            band_end[gi] = b1;
+            // Block regions of the band in `cand`, and each block's cursors per bin.
+            let mut at = 0usize;
+            for c in 0..RANK_CHUNKS {
+                region_start[c][gi] = at;
+                let base = c * gb + gi * BINS;
+                let mut local = 0u32;
+                for b in 0..b1 {
+                    self.block_offs[base + b] = local;
+                    local += self.block_hist[base + b];
+                }
+                at += local as usize;
+            }
+            g.cand.clear();
+            g.cand.resize(at, (0.0, 0));
+        }
+        let t_hist = th.elapsed().as_secs_f64();
+        // Collection of the first band: blocks in parallel, each into its own regions.
+        let tc = std::time::Instant::now();
+        {
+            let mut regions: [[&mut [(f32, u32)]; MAX_GROUPS]; RANK_CHUNKS] = Default::default();
+            for (gi, g) in self.groups.iter_mut().enumerate() {
+                let mut rest = &mut g.cand[..];
+                for c in 0..RANK_CHUNKS {
+                    let len = region_start
+                        .get(c + 1)
+                        .map_or(rest.len(), |n| n[gi] - region_start[c][gi]);
+                    let (a, b) = rest.split_at_mut(len.min(rest.len()));
+                    regions[c][gi] = a;
+                    rest = b;
+                }
+            }
+            self.block_offs
+                .par_chunks_mut(gb)
+                .zip(regions.par_iter_mut())
+                .enumerate()
+                .for_each(|(c, (offs, regs))| {
+                    for ix in (c * nxb)..((c + 1) * nxb).min(d.nx) {
+                        for (s, sl) in ctx.slots.iter().enumerate() {
+                            let (gi, r) = (sl.group, ix * ns + s);
+                            let (bn, b1) = (binning[gi], band_end[gi]);
+                            let rr = ctx.row_range[r];
+                            if rr.0 == f32::INFINITY || bn.bin(rr.0) >= b1 {
+                                continue;
+                            }
+                            let (o, reg) = (&mut offs[gi * BINS..(gi + 1) * BINS], &mut regs[gi]);
+                            let row = &ctx.energies[r * d.nz..(r + 1) * d.nz];
+                            for (i, &e) in row.iter().enumerate() {
+                                if e < f32::INFINITY {
+                                    let b = bn.bin(e);
+                                    if b < b1 {
+                                        let at = &mut o[b];
+                                        if let Some(slot) = reg.get_mut(*at as usize) {
+                                            *slot = (e, (r * d.nz + i) as u32);
+                                        }
+                                        *at += 1;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                });
+        }
+        let t_collect = tc.elapsed().as_secs_f64();
+        let first = FirstBands {
+            block_hist: &self.block_hist,
+            block_offs: &self.block_offs,
+            region_start: &region_start,
+            band_end: &band_end,
+            binning: &binning,
+            groups: n_groups,
+        };
+        // NMS: groups in parallel, each into its own chunk of `out`.
         self.groups
             .par_iter_mut()
+            .enumerate()
             .zip(outs.par_iter_mut())
             .zip(counts.par_iter_mut())
-            .for_each(|((g, o), c)| *c = rank_and_suppress(g, &ctx, o));
+            .for_each(|(((gi, g), o), c)| *c = rank_and_suppress(g, gi, &ctx, &first, o));
+        stats.t_hist_s = t_hist;
+        stats.t_collect_s = t_collect;
         let mut written = 0;
         for (gi, c) in counts.iter().enumerate().take(n_groups) {
             stats.scored += c.scored;
             stats.offered += c.offered;
-            stats.t_hist_s += c.t_hist_s;
             stats.t_collect_s += c.t_collect_s;
             stats.t_sort_s += c.t_sort_s;
             if gi * chunk != written {
@@ -456,7 +603,6 @@ struct RankCounts {
     scored: usize,
     offered: usize,
     written: usize,
-    t_hist_s: f64,
     t_collect_s: f64,
     t_sort_s: f64,
 }
@@ -564,48 +710,158 @@ pub fn project_box(c: &CandidateBox, cam: &Camera) -> Option<[f32; 4]> {
     (b[2] > b[0] && b[3] > b[1]).then_some(b)
 }
 
-/// Histogram ranking + band collection + greedy NMS for one group.
-fn rank_and_suppress(g: &mut GroupState, c: &RankCtx<'_>, out: &mut [Proposal]) -> RankCounts {
-    let t0 = std::time::Instant::now();
+/// Blocks of `x` of the histogram and the first band's collection.
+pub const RANK_CHUNKS: usize = 16;
+
+/// Monotone binning of one group's energies over its range.
+#[derive(Debug, Clone, Copy)]
+struct Binning {
+    lo: f32,
+    scale: f32,
+    /// Whether the group has any candidate.
+    any: bool,
+}
+
+impl Binning {
+    const EMPTY: Self = Self {
+        lo: f32::INFINITY,
+        scale: 0.0,
+        any: false,
+    };
+
+    fn new(lo: f32, hi: f32) -> Self {
+        if lo == f32::INFINITY {
+            return Self::EMPTY;
+        }
+        let scale = if hi > lo {
+            (BINS as f32 - 0.5) / (hi - lo)
+        } else {
+            0.0
+        };
+        Self {
+            lo,
+            scale,
+            any: true,
+        }
+    }
+
+    #[inline(always)]
+    fn bin(&self, e: f32) -> usize {
+        (((e - self.lo) * self.scale) as usize).min(BINS - 1)
+    }
+}
+
+/// The first bands of all groups, counting-sorted by block (see the module docs).
+struct FirstBands<'a> {
+    block_hist: &'a [u32],
+    block_offs: &'a [u32],
+    region_start: &'a [[usize; MAX_GROUPS]; RANK_CHUNKS],
+    band_end: &'a [usize; MAX_GROUPS],
+    binning: &'a [Binning; MAX_GROUPS],
+    groups: usize,
+}
+
+/// Offers one bin's candidates (sorted here) to NMS; returns whether `limit` proposals are written.
+fn offer_bin(
+    g: &mut GroupState,
+    bin_c: &mut [(f32, u32)],
+    c: &RankCtx<'_>,
+    out: &mut [Proposal],
+    limit: usize,
+    counts: &mut RankCounts,
+) -> bool {
+    let ns = c.slots.len();
+    let nz = c.nz;
+    let ts = std::time::Instant::now();
+    bin_c.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    counts.t_sort_s += ts.elapsed().as_secs_f64();
+    for &(e, id) in bin_c.iter() {
+        let id = id as usize;
+        let r = id / nz;
+        let (ix, iz) = (r / ns, id % nz);
+        let sl = c.slots[r % ns];
+        let Some(sh) = sl.shape else { continue };
+        let cb = decode(
+            c.spec,
+            c.plane,
+            &g.templates[sl.template],
+            sl.template,
+            sl.orient,
+            &sh,
+            ix,
+            iz,
+        );
+        let Some(b2) = project_box(&cb, &c.cam) else {
+            continue;
+        };
+        counts.offered += 1;
+        if g.nms.offer(b2) {
+            out[counts.written] = Proposal {
+                class: cb.class,
+                template: cb.template,
+                location: cb.location,
+                size: cb.size,
+                yaw: cb.yaw,
+                energy: e,
+                bbox2d: b2,
+            };
+            counts.written += 1;
+            if counts.written >= limit {
+                return true;
+            }
+        }
+    }
+    false
+}
+
+/// Band collection (after the first) + greedy NMS for one group.
+fn rank_and_suppress(
+    g: &mut GroupState,
+    gi: usize,
+    c: &RankCtx<'_>,
+    first: &FirstBands<'_>,
+    out: &mut [Proposal],
+) -> RankCounts {
     let mut counts = RankCounts::default();
     g.nms.clear();
     let ns = c.slots.len();
     let nz = c.nz;
-    // The group's rows, in (x, slot) order.
-    let (s0, s1, nx) = (g.s0, g.s1, c.nx);
-    let group_rows = move || (0..nx).flat_map(move |ix| (s0..s1).map(move |s| ix * ns + s));
-    let (lo, hi) = group_rows()
-        .map(|r| c.row_range[r])
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |a, r| {
-            (a.0.min(r.0), a.1.max(r.1))
-        });
-    if lo == f32::INFINITY {
+    let bn = first.binning[gi];
+    if !bn.any {
         return counts;
     }
-    let scale = if hi > lo {
-        (BINS as f32 - 0.5) / (hi - lo)
-    } else {
-        0.0
-    };
-    let bin = |e: f32| (((e - lo) * scale) as usize).min(BINS - 1);
-    g.hist.iter_mut().for_each(|h| *h = 0);
-    for r in group_rows() {
-        if c.row_range[r].0 == f32::INFINITY {
+    counts.scored = g.hist.iter().map(|&v| v as usize).sum();
+    let limit = c.k.min(out.len());
+    // The first band: each bin gathered from the blocks' regions when NMS reaches it.
+    let b1 = first.band_end[gi];
+    let gb = first.groups * BINS;
+    let mut bin_buf = std::mem::take(&mut g.bin_buf);
+    let mut done = false;
+    for b in 0..b1 {
+        if g.hist[b] == 0 {
             continue;
         }
-        for &e in &c.energies[r * nz..(r + 1) * nz] {
-            if e < f32::INFINITY {
-                g.hist[bin(e)] += 1;
-                counts.scored += 1;
+        bin_buf.clear();
+        for (blk, starts) in first.region_start.iter().enumerate() {
+            let k = blk * gb + gi * BINS + b;
+            let (n, end) = (first.block_hist[k] as usize, first.block_offs[k] as usize);
+            let at = starts[gi] + end - n;
+            if let Some(seg) = g.cand.get(at..at + n) {
+                bin_buf.extend_from_slice(seg);
             }
         }
+        if offer_bin(g, &mut bin_buf, c, out, limit, &mut counts) {
+            done = true;
+            break;
+        }
     }
-    let t1 = std::time::Instant::now();
-    counts.t_hist_s = (t1 - t0).as_secs_f64();
-    let limit = c.k.min(out.len());
-    let mut b0 = 0usize;
-    let mut target = (c.factor * c.k).max(1);
-    while counts.written < limit && b0 < BINS {
+    g.bin_buf = bin_buf;
+    // Later bands (rare): collected over the group's rows here.
+    let (s0, s1, nx) = (g.s0, g.s1, c.nx);
+    let group_rows = move || (0..nx).flat_map(move |ix| (s0..s1).map(move |s| ix * ns + s));
+    let mut b0 = b1;
+    let mut target = (c.factor * c.k).max(1).saturating_mul(2);
+    while !done && counts.written < limit && b0 < BINS {
         let tc = std::time::Instant::now();
         // The band [b0, b1): the lowest bins holding at least `target` candidates.
         let mut b1 = b0;
@@ -623,12 +879,12 @@ fn rank_and_suppress(g: &mut GroupState, c: &RankCtx<'_>, out: &mut [Proposal]) 
         g.cand.resize(n, (0.0, 0));
         for r in group_rows() {
             let rr = c.row_range[r];
-            if rr.0 == f32::INFINITY || bin(rr.0) >= b1 || bin(rr.1) < b0 {
+            if rr.0 == f32::INFINITY || bn.bin(rr.0) >= b1 || bn.bin(rr.1) < b0 {
                 continue;
             }
             for (i, &e) in c.energies[r * nz..(r + 1) * nz].iter().enumerate() {
                 if e < f32::INFINITY {
-                    let b = bin(e);
+                    let b = bn.bin(e);
                     if b >= b0 && b < b1 {
                         let o = &mut g.offs[b];
                         g.cand[*o as usize] = (e, (r * nz + i) as u32);
@@ -639,51 +895,18 @@ fn rank_and_suppress(g: &mut GroupState, c: &RankCtx<'_>, out: &mut [Proposal]) 
         }
         counts.t_collect_s += tc.elapsed().as_secs_f64();
         // Bins in order, each sorted only when NMS reaches it.
+        let mut cand = std::mem::take(&mut g.cand);
         let mut start = 0usize;
-        'bins: for b in b0..b1 {
+        for b in b0..b1 {
             let end = start + g.hist[b] as usize;
-            let bin_c = &mut g.cand[start..end];
+            let bin_c = &mut cand[start..end];
             start = end;
-            let ts = std::time::Instant::now();
-            bin_c.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            counts.t_sort_s += ts.elapsed().as_secs_f64();
-            for &(e, id) in bin_c.iter() {
-                let id = id as usize;
-                let r = id / nz;
-                let (ix, iz) = (r / ns, id % nz);
-                let sl = c.slots[r % ns];
-                let Some(sh) = sl.shape else { continue };
-                let cb = decode(
-                    c.spec,
-                    c.plane,
-                    &g.templates[sl.template],
-                    sl.template,
-                    sl.orient,
-                    &sh,
-                    ix,
-                    iz,
-                );
-                let Some(b2) = project_box(&cb, &c.cam) else {
-                    continue;
-                };
-                counts.offered += 1;
-                if g.nms.offer(b2) {
-                    out[counts.written] = Proposal {
-                        class: cb.class,
-                        template: cb.template,
-                        location: cb.location,
-                        size: cb.size,
-                        yaw: cb.yaw,
-                        energy: e,
-                        bbox2d: b2,
-                    };
-                    counts.written += 1;
-                    if counts.written >= limit {
-                        break 'bins;
-                    }
-                }
+            if offer_bin(g, bin_c, c, out, limit, &mut counts) {
+                done = true;
+                break;
             }
         }
+        g.cand = cand;
         b0 = b1;
         target = target.saturating_mul(2);
     }
