@@ -53,10 +53,17 @@ fn main() -> anyhow::Result<()> {
     let mut out = vec![0f32; w * h];
     sgm.compute(&l, &r, &mut out)?;
     let mut t = Vec::with_capacity(iters);
+    // Per phase: census, vertical, horizontal, LR check, post.
+    let mut phases: [Vec<f64>; 5] = Default::default();
     for _ in 0..iters {
         let t0 = Instant::now();
         sgm.compute(&l, &r, &mut out)?;
         t.push(t0.elapsed().as_secs_f64() * 1e3);
+        let p = sgm.timings();
+        let all = [p.census, p.vertical, p.horizontal, p.lr_check, p.post];
+        for (v, d) in phases.iter_mut().zip(all) {
+            v.push(d.as_secs_f64() * 1e3);
+        }
     }
     t.sort_by(f64::total_cmp);
     let q = |p: f64| t[((t.len() - 1) as f64 * p).round() as usize];
@@ -67,6 +74,19 @@ fn main() -> anyhow::Result<()> {
         q(0.5),
         q(0.99),
         t[t.len() - 1]
+    );
+    let med = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let [c, v, hz, lr, post] = &mut phases;
+    println!(
+        "  phase medians: census {:.1}  vertical {:.1}  horizontal {:.1}  lr-check {:.1}  post {:.1} ms",
+        med(c),
+        med(v),
+        med(hz),
+        med(lr),
+        med(post)
     );
     Ok(())
 }

@@ -163,6 +163,39 @@ fn fast_matches_reference_on_random_images() {
     }
 }
 
+/// The fast SGM splits its work by the rayon thread count it is built under (column stripes, row
+/// blocks whose bottom-up path starts from a state carried across the block boundary): every count
+/// gives the reference's map, bit for bit.
+#[test]
+fn fast_matches_reference_for_every_thread_count() {
+    let (w, h) = (71, 23);
+    let (l, r) = render(w, h, 7, 8.0, |x, y| 4.0 + x * 0.08 + y * 0.05);
+    for paths in [Paths::Four, Paths::Eight] {
+        let cfg = raw_cfg(64, paths);
+        let want = reference_raw(&l, &r, w, h, &cfg);
+        for threads in [1, 2, 3, 5, 8] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("pool");
+            let got = pool.install(|| {
+                let mut sgm = Sgm::new(w, h, cfg.clone()).expect("config");
+                let mut got = vec![0f32; w * h];
+                sgm.compute_raw(&l, &r, &mut got).expect("compute");
+                got
+            });
+            let bad = got
+                .iter()
+                .zip(&want)
+                .position(|(a, b)| a.to_bits() != b.to_bits());
+            assert_eq!(
+                bad, None,
+                "{paths:?}, {threads} threads: first differing pixel"
+            );
+        }
+    }
+}
+
 #[test]
 fn recovers_a_subpixel_shift_of_a_textured_plane() {
     let (w, h) = (160, 48);

@@ -20,6 +20,7 @@ use super::{
 };
 use crate::DepthError;
 use rayon::prelude::*;
+use std::time::{Duration, Instant};
 
 /// Semi-global matcher for one image size, with all scratch allocated.
 #[derive(Debug)]
@@ -39,9 +40,26 @@ pub struct Sgm {
     census_r: Vec<u64>,
     /// Right census, each row reversed and padded by `nd`: row stride `w + nd`.
     crr: Vec<u64>,
-    /// Pass-1 result, stripe-major `[stripe][y][x - x0][d]`: u8 with 4 paths, u16 with 8.
+    /// Pass-1 result, stripe-major `[stripe][y][x - x0][d]`: u8 with 4 paths (top-down), u16 with 8.
     store8: Vec<u8>,
     store16: Vec<u16>,
+    /// 4 paths only: the bottom-up path's state at the first row of every row block but the top one,
+    /// stripe-major `[stripe][block - 1][x - x0][d]`, and its per-column minimum `[stripe][block - 1][x - x0]`.
+    bnd: Vec<u8>,
+    bnd_min: Vec<u8>,
+    /// 4 paths only: per-stripe bottom-up row states of phase 1, two row slots (`2 * sw * nd` each).
+    v_bu: Vec<u8>,
+    /// 4 paths only: per-task scratch of phase 2: costs and left-right path (`w * nd` each), the
+    /// bottom-up state (two row slots, `2 * w * nd`) and its per-column minimum (`w`), the right-left
+    /// double buffer (`2 * nd`) and the sums (`nd`).
+    h_cost: Vec<u8>,
+    h_lr: Vec<u8>,
+    h_bu: Vec<u8>,
+    h_bumin: Vec<u8>,
+    h_rl: Vec<u8>,
+    h_sum: Vec<u16>,
+    /// Rows per block of phase 2 (one block per thread).
+    rows_per_task: usize,
     /// Per-column minimum of the vertical path state: pass 1 (`w`), pass 2 (two row slots of `w`).
     vmin1: Vec<u8>,
     vmin2: Vec<u8>,
@@ -61,6 +79,24 @@ pub struct Sgm {
     claim_d: Vec<i32>,
     claim_c: Vec<u32>,
     post: PostProcessor,
+    timings: SgmTimings,
+}
+
+/// Wall time of each phase of one frame (see [`Sgm::timings`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct SgmTimings {
+    /// Census transform of both images.
+    pub census: Duration,
+    /// Phase 1 (4 paths: top-down stored, bottom-up block boundaries; 8 paths: the three downward
+    /// paths).
+    pub vertical: Duration,
+    /// Phase 2 (4 paths: the other three paths, the sum and the WTA; 8 paths: the upward and
+    /// horizontal paths, the sum and the WTA).
+    pub horizontal: Duration,
+    /// Left-right consistency check.
+    pub lr_check: Duration,
+    /// Speckle filter, median and hole filling (zero after [`Sgm::compute_raw`]).
+    pub post: Duration,
 }
 
 impl Sgm {
@@ -81,6 +117,10 @@ impl Sgm {
         let pw = w + 2 * CENSUS_RX;
         let ph = h + 2 * CENSUS_RY;
         let eight = cfg.paths == Paths::Eight;
+        // Horizontal pass (4 paths): contiguous row blocks, one per thread.
+        let rows_per_task = h.div_ceil(rayon::current_num_threads().clamp(1, h));
+        let n_tasks = h.div_ceil(rows_per_task);
+        let four = usize::from(!eight);
         // With 4 paths the diagonal states are one dummy byte per stripe (never read).
         let st = std::array::from_fn(|i| {
             if i < 2 || eight {
@@ -112,13 +152,24 @@ impl Sgm {
             } else {
                 Vec::new()
             },
-            vmin1: vec![0; w],
+            // At least one element per stripe, so that phase 1 zips one chunk per stripe.
+            bnd: vec![0; four * n_stripes * ((n_tasks - 1) * sw * nd).max(1)],
+            bnd_min: vec![0; four * n_stripes * ((n_tasks - 1) * sw).max(1)],
+            v_bu: vec![0; four * n_stripes * (2 * sw * nd + GAP)],
+            h_cost: vec![0; four * n_tasks * (w * nd + GAP)],
+            h_lr: vec![0; four * n_tasks * (w * nd + GAP)],
+            h_bu: vec![0; four * n_tasks * (2 * w * nd + GAP)],
+            h_bumin: vec![0; four * n_tasks * (w + GAP)],
+            h_rl: vec![0; four * n_tasks * (2 * nd + GAP)],
+            h_sum: vec![0; four * n_tasks * (nd + GAP)],
+            rows_per_task,
+            vmin1: vec![0; n_stripes * (sw + GAP)],
             vmin2: vec![0; 2 * w],
-            cost_tmp: vec![0; n_stripes * nd],
+            cost_tmp: vec![0; n_stripes * (nd + GAP)],
             st,
-            cost_row: vec![0; 2 * w * nd],
-            lr: vec![0; 2 * w * nd],
-            psum: vec![0; 2 * w * nd],
+            cost_row: vec![0; if eight { 2 * w * nd } else { 0 }],
+            lr: vec![0; if eight { 2 * w * nd } else { 0 }],
+            psum: vec![0; if eight { 2 * w * nd } else { 0 }],
             rl: vec![0; 2 * nd],
             wta_tmp: vec![0; nd],
             best: vec![-1; w * h],
@@ -126,6 +177,7 @@ impl Sgm {
             claim_d: vec![0; w * h],
             claim_c: vec![0; w * h],
             post: PostProcessor::new(w, h),
+            timings: SgmTimings::default(),
             cfg,
         })
     }
@@ -145,6 +197,11 @@ impl Sgm {
         &self.cfg
     }
 
+    /// How long each phase of the last [`Sgm::compute`] / [`Sgm::compute_raw`] took.
+    pub fn timings(&self) -> SgmTimings {
+        self.timings
+    }
+
     /// The instruction set the kernels run with.
     pub fn isa(&self) -> Isa {
         self.isa
@@ -159,8 +216,10 @@ impl Sgm {
         disp: &mut [f32],
     ) -> Result<(), DepthError> {
         self.compute_raw(left, right, disp)?;
+        let t = Instant::now();
         let (post, cfg) = (&mut self.post, &self.cfg);
         rayon::scope(|_| post.run(disp, cfg));
+        self.timings.post = t.elapsed();
         Ok(())
     }
 
@@ -174,16 +233,30 @@ impl Sgm {
         check_len("left image", left.len(), self.w, self.h)?;
         check_len("right image", right.len(), self.w, self.h)?;
         check_len("disparity map", disp.len(), self.w, self.h)?;
+        self.timings.post = Duration::ZERO;
         // Run everything on a pool thread: a `rayon::join` from outside the pool is injected and the
         // caller sleeps on a latch, which costs two thread wake-ups for each of pass 2's row joins.
         rayon::scope(|_| {
+            let t0 = Instant::now();
             self.census(left, right);
+            let t1 = Instant::now();
             if self.cfg.paths == Paths::Eight {
                 self.pass1_eight();
+                let t2 = Instant::now();
+                self.pass2(disp);
+                self.timings.vertical = t2 - t1;
+                self.timings.horizontal = t2.elapsed();
             } else {
-                self.pass1_four();
+                self.vertical_four();
+                let t2 = Instant::now();
+                self.horizontal_four(disp);
+                self.timings.vertical = t2 - t1;
+                self.timings.horizontal = t2.elapsed();
             }
-            self.pass2(disp);
+            let t3 = Instant::now();
+            self.lr_check(disp);
+            self.timings.census = t1 - t0;
+            self.timings.lr_check = t3.elapsed();
         });
         Ok(())
     }
@@ -203,19 +276,148 @@ impl Sgm {
             });
     }
 
-    fn pass1_four(&mut self) {
+    /// 4 paths, phase 1, each column stripe an independent task (no synchronisation): the top-down
+    /// path, stored one byte per `(x, y, d)`, and the bottom-up path from the bottom row up to the
+    /// first row of the second row block, keeping only its state at every block's first row (phase 2
+    /// runs it again, block by block, from there).
+    fn vertical_four(&mut self) {
         let (w, h, nd, sw, pw, isa) = (self.w, self.h, self.nd, self.sw, self.pw, self.isa);
-        let (p1, lut) = (self.cfg.p1, &self.lut);
+        let (p1, lut, rpt) = (self.cfg.p1, &self.lut, self.rows_per_task);
         let (cl, crr, img) = (&self.census_l, &self.crr, &self.pad_l);
+        let nb = h.div_ceil(rpt) - 1;
         self.store8
             .par_chunks_mut(sw * h * nd)
-            .zip(self.cost_tmp.par_chunks_mut(nd))
-            .zip(self.vmin1.par_chunks_mut(sw))
+            .zip(self.bnd.par_chunks_mut((nb * sw * nd).max(1)))
+            .zip(self.bnd_min.par_chunks_mut((nb * sw).max(1)))
+            .zip(self.v_bu.par_chunks_mut(2 * sw * nd + GAP))
+            .zip(self.cost_tmp.par_chunks_mut(nd + GAP))
+            .zip(self.vmin1.par_chunks_mut(sw + GAP))
             .enumerate()
-            .for_each(|(s, ((blk, cost), vmin))| {
+            .for_each(|(s, (((((td, bnd), bnd_min), state), cost), vmin))| {
                 let geo = Geo { w, h, nd, pw };
-                pass1_stripe(isa, geo, s * sw, blk, cost, vmin, cl, crr, img, p1, lut);
+                let ws = td.len() / (h * nd);
+                let (cost, vmin) = (&mut cost[..nd], &mut vmin[..ws]);
+                let state = &mut state[..2 * ws * nd];
+                vertical_stripe(
+                    isa,
+                    geo,
+                    s * sw,
+                    td,
+                    state,
+                    cost,
+                    vmin,
+                    cl,
+                    crr,
+                    img,
+                    p1,
+                    lut,
+                );
+                if nb > 0 {
+                    let bnd = &mut bnd[..nb * ws * nd];
+                    let bnd_min = &mut bnd_min[..nb * ws];
+                    bu_boundaries(
+                        isa,
+                        geo,
+                        s * sw,
+                        rpt,
+                        bnd,
+                        bnd_min,
+                        state,
+                        cost,
+                        vmin,
+                        cl,
+                        crr,
+                        img,
+                        p1,
+                        lut,
+                    );
+                }
             });
+    }
+
+    /// 4 paths, phase 2: row blocks, one task each, each swept bottom-up: per row, costs, the
+    /// bottom-up and left-right paths, then right-left fused with the sum of all four paths and the
+    /// WTA.
+    fn horizontal_four(&mut self, disp: &mut [f32]) {
+        let (w, h, nd, sw, pw, isa) = (self.w, self.h, self.nd, self.sw, self.pw, self.isa);
+        let (p1, lut, uniq) = (self.cfg.p1, &self.lut, self.cfg.uniqueness);
+        let (cl, crr, img) = (&self.census_l, &self.crr, &self.pad_l);
+        let geo = Geo { w, h, nd, pw };
+        let rpt = self.rows_per_task;
+        let nb = h.div_ceil(rpt) - 1;
+        let (td, bnd, bnd_min) = (&self.store8, &self.bnd, &self.bnd_min);
+        disp.par_chunks_mut(rpt * w)
+            .zip(self.best.par_chunks_mut(rpt * w))
+            .zip(self.bcost.par_chunks_mut(rpt * w))
+            .zip(self.h_cost.par_chunks_mut(w * nd + GAP))
+            .zip(self.h_lr.par_chunks_mut(w * nd + GAP))
+            .zip(self.h_bu.par_chunks_mut(2 * w * nd + GAP))
+            .zip(self.h_bumin.par_chunks_mut(w + GAP))
+            .zip(self.h_rl.par_chunks_mut(2 * nd + GAP))
+            .zip(self.h_sum.par_chunks_mut(nd + GAP))
+            .enumerate()
+            .for_each(
+                |(t, ((((((((d, best), bcost), cost), lr), bu), bumin), rl), sc))| {
+                    let (cost, lr) = (&mut cost[..w * nd], &mut lr[..w * nd]);
+                    let (bu, bumin) = (&mut bu[..2 * w * nd], &mut bumin[..w]);
+                    let (rl, sc) = (&mut rl[..2 * nd], &mut sc[..nd]);
+                    let y0 = t * rpt;
+                    let rows = d.len() / w;
+                    // The bottom-up state below this block (none for the bottom block), into the slot
+                    // its first row (the block's last) reads.
+                    let mut slot = 0;
+                    if t < nb {
+                        let (prev, _) = bu.split_at_mut(w * nd);
+                        for x in 0..w {
+                            let (s, xl) = (x / sw, x % sw);
+                            let ws = sw.min(w - s * sw);
+                            let o = s * sw * nb + t * ws + xl;
+                            prev[x * nd..(x + 1) * nd].copy_from_slice(&bnd[o * nd..(o + 1) * nd]);
+                            bumin[x] = bnd_min[o];
+                        }
+                    }
+                    for i in (0..rows).rev() {
+                        let y = y0 + i;
+                        let (s0, s1) = bu.split_at_mut(w * nd);
+                        let (prev, cur) = if slot == 0 { (&*s0, s1) } else { (&*s1, s0) };
+                        let r = i * w..(i + 1) * w;
+                        row_h(
+                            isa,
+                            geo,
+                            y,
+                            uniq,
+                            cost,
+                            lr,
+                            prev,
+                            cur,
+                            bumin,
+                            rl,
+                            sc,
+                            Stored4 { td, sw },
+                            &mut best[r.clone()],
+                            &mut bcost[r.clone()],
+                            &mut d[r],
+                            cl,
+                            crr,
+                            img,
+                            p1,
+                            lut,
+                        );
+                        slot ^= 1;
+                    }
+                },
+            );
+    }
+
+    /// Left-right check, rows in parallel.
+    fn lr_check(&mut self, disp: &mut [f32]) {
+        let (w, max_diff) = (self.w, self.cfg.lr_max_diff);
+        disp.par_chunks_mut(w)
+            .zip(self.best.par_chunks(w))
+            .zip(self.bcost.par_chunks(w))
+            .zip(self.claim_d.par_chunks_mut(w))
+            .zip(self.claim_c.par_chunks_mut(w))
+            .for_each(|((((d, b), c), cd), cc)| lr_check_row(b, c, d, cd, cc, max_diff));
     }
 
     fn pass1_eight(&mut self) {
@@ -238,12 +440,13 @@ impl Sgm {
             };
             self.store16
                 .par_chunks_mut(sw * h * nd)
-                .zip(self.cost_tmp.par_chunks_mut(nd))
+                .zip(self.cost_tmp.par_chunks_mut(nd + GAP))
                 .zip(tb_c.par_chunks_mut(sw * nd))
                 .zip(d1_c.par_chunks_mut(sw * nd))
                 .zip(d2_c.par_chunks_mut(sw * nd))
                 .enumerate()
                 .for_each(|(s, ((((blk, cost), tb), d1), d2))| {
+                    let cost = &mut cost[..nd];
                     pass1_eight_row(
                         isa,
                         geo,
@@ -334,16 +537,13 @@ impl Sgm {
                 },
             );
         }
-        // Left-right check, rows in parallel.
-        let max_diff = self.cfg.lr_max_diff;
-        disp.par_chunks_mut(w)
-            .zip(self.best.par_chunks(w))
-            .zip(self.bcost.par_chunks(w))
-            .zip(self.claim_d.par_chunks_mut(w))
-            .zip(self.claim_c.par_chunks_mut(w))
-            .for_each(|((((d, b), c), cd), cc)| lr_check_row(b, c, d, cd, cc, max_diff));
     }
 }
+
+/// Elements between two tasks' scratch regions, so that no cache line is written by two threads
+/// (false sharing cost the parallel passes up to half their speed). Two lines, as the adjacent-line
+/// prefetcher pairs them.
+const GAP: usize = 128;
 
 /// Image geometry passed to the kernels.
 #[derive(Debug, Clone, Copy)]
@@ -368,6 +568,13 @@ struct Prev3<'a> {
 struct Stored<'a> {
     s8: &'a [u8],
     s16: &'a [u16],
+    sw: usize,
+}
+
+/// Read access to the 4-path top-down store.
+#[derive(Debug, Clone, Copy)]
+struct Stored4<'a> {
+    td: &'a [u8],
     sw: usize,
 }
 
@@ -429,10 +636,13 @@ multiversion! {
 }
 
 multiversion! {
-    fn pass1_stripe(
+    /// The top-down path over a column stripe, stored. The path runs in `state` (two row slots of
+    /// the stripe, in cache); each finished row is streamed to `blk` past the cache.
+    fn vertical_stripe(
         geo: Geo,
         x0: usize,
         blk: &mut [u8],
+        state: &mut [u8],
         cost: &mut [u8],
         vmin: &mut [u8],
         cl: &[u64],
@@ -443,23 +653,199 @@ multiversion! {
     ) {
         let Geo { w, h, nd, pw } = geo;
         let ws = blk.len() / (h * nd);
+        let row = ws * nd;
         for y in 0..h {
             let crow = &crr[y * (w + nd)..(y + 1) * (w + nd)];
-            let (before, rest) = blk.split_at_mut(y * ws * nd);
-            let cur_row = &mut rest[..ws * nd];
+            let (s0, s1) = state.split_at_mut(row);
+            let (prev, cur) = if y % 2 == 0 { (&*s1, s0) } else { (&*s0, s1) };
             for xl in 0..ws {
                 let x = x0 + xl;
-                let out = &mut cur_row[xl * nd..(xl + 1) * nd];
+                let out = &mut cur[xl * nd..(xl + 1) * nd];
                 if y == 0 {
                     cost_pixel(cl[y * w + x], crow, x, w, out);
                     vmin[xl] = min_u8(out);
                 } else {
                     cost_pixel(cl[y * w + x], crow, x, w, cost);
-                    let prev = &before[((y - 1) * ws + xl) * nd..((y - 1) * ws + xl + 1) * nd];
+                    let p = &prev[xl * nd..(xl + 1) * nd];
                     let di = (pixel(img, pw, x, y) - pixel(img, pw, x, y - 1)).unsigned_abs();
-                    vmin[xl] = path_step(prev, vmin[xl], cost, out, p1, lut[di as usize]);
+                    vmin[xl] = path_step(p, vmin[xl], cost, out, p1, lut[di as usize]);
                 }
             }
+            stream_copy(&mut blk[y * row..(y + 1) * row], cur);
+        }
+        stream_fence();
+    }
+}
+
+/// `dst.copy_from_slice(src)` with non-temporal stores where the target has them (x86_64: SSE2,
+/// 16-byte aligned `dst`): the store is read back by another pass much later, so writing it through
+/// the cache would only cost a read-for-ownership per line and evict what the pass needs.
+#[inline(always)]
+fn stream_copy(dst: &mut [u8], src: &[u8]) {
+    #[cfg(target_arch = "x86_64")]
+    if dst.len() == src.len()
+        && dst.len().is_multiple_of(16)
+        && (dst.as_ptr() as usize).is_multiple_of(16)
+    {
+        use std::arch::x86_64::{__m128i, _mm_loadu_si128, _mm_stream_si128};
+        for (d, s) in dst.chunks_exact_mut(16).zip(src.chunks_exact(16)) {
+            // SAFETY: SSE2 is part of the x86_64 baseline; `s` and `d` are 16 valid bytes each, and
+            // `d` is 16-byte aligned (checked above: the start is, and every chunk is 16 bytes).
+            unsafe {
+                let v = _mm_loadu_si128(s.as_ptr().cast::<__m128i>());
+                _mm_stream_si128(d.as_mut_ptr().cast::<__m128i>(), v);
+            }
+        }
+        return;
+    }
+    dst.copy_from_slice(src);
+}
+
+/// Orders the non-temporal stores of [`stream_copy`] before anything that follows.
+#[inline(always)]
+fn stream_fence() {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: SSE (baseline on x86_64); a fence has no other effect.
+    unsafe {
+        std::arch::x86_64::_mm_sfence();
+    }
+}
+
+multiversion! {
+    /// The bottom-up path over a column stripe from the bottom row up to row `rpt`, unstored: its
+    /// state (and per-column minimum) at every row `k * rpt`, `k >= 1`, goes to block `k - 1` of
+    /// `bnd` (`bnd_min`). `state` holds two row slots of the stripe.
+    fn bu_boundaries(
+        geo: Geo,
+        x0: usize,
+        rpt: usize,
+        bnd: &mut [u8],
+        bnd_min: &mut [u8],
+        state: &mut [u8],
+        cost: &mut [u8],
+        vmin: &mut [u8],
+        cl: &[u64],
+        crr: &[u64],
+        img: &[u8],
+        p1: u8,
+        lut: &[u8; 256],
+    ) {
+        let Geo { w, h, nd, pw } = geo;
+        let ws = vmin.len();
+        let row = ws * nd;
+        for y in (rpt..h).rev() {
+            let crow = &crr[y * (w + nd)..(y + 1) * (w + nd)];
+            let (s0, s1) = state.split_at_mut(row);
+            let (prev, cur) = if (h - 1 - y) % 2 == 0 { (&*s1, s0) } else { (&*s0, s1) };
+            for xl in 0..ws {
+                let x = x0 + xl;
+                let out = &mut cur[xl * nd..(xl + 1) * nd];
+                if y + 1 == h {
+                    cost_pixel(cl[y * w + x], crow, x, w, out);
+                    vmin[xl] = min_u8(out);
+                } else {
+                    cost_pixel(cl[y * w + x], crow, x, w, cost);
+                    let p = &prev[xl * nd..(xl + 1) * nd];
+                    let di = (pixel(img, pw, x, y) - pixel(img, pw, x, y + 1)).unsigned_abs();
+                    vmin[xl] = path_step(p, vmin[xl], cost, out, p1, lut[di as usize]);
+                }
+            }
+            if y % rpt == 0 {
+                let k = y / rpt - 1;
+                bnd[k * row..(k + 1) * row].copy_from_slice(cur);
+                bnd_min[k * ws..(k + 1) * ws].copy_from_slice(vmin);
+            }
+        }
+    }
+}
+
+multiversion! {
+    /// 4 paths, one row of phase 2: costs, the bottom-up path (from `bu_prev`, the row below, into
+    /// `bu_cur`, with the per-column minimum `bumin` updated in place) and left-right forward, then
+    /// right-left backward with the sum of all four paths and the WTA.
+    fn row_h(
+        geo: Geo,
+        y: usize,
+        uniq: u8,
+        cost: &mut [u8],
+        lr: &mut [u8],
+        bu_prev: &[u8],
+        bu_cur: &mut [u8],
+        bumin: &mut [u8],
+        rl: &mut [u8],
+        sc: &mut [u16],
+        stored: Stored4<'_>,
+        best: &mut [i32],
+        bcost: &mut [u32],
+        disp: &mut [f32],
+        cl: &[u64],
+        crr: &[u64],
+        img: &[u8],
+        p1: u8,
+        lut: &[u8; 256],
+    ) {
+        let Geo { w, h, nd, pw } = geo;
+        let crow = &crr[y * (w + nd)..(y + 1) * (w + nd)];
+        let mut mn = 0u8;
+        for x in 0..w {
+            let r = x * nd..(x + 1) * nd;
+            cost_pixel(cl[y * w + x], crow, x, w, &mut cost[r.clone()]);
+            let c = &cost[r.clone()];
+            let i0 = pixel(img, pw, x, y);
+            if y + 1 == h {
+                bu_cur[r.clone()].copy_from_slice(c);
+                bumin[x] = min_u8(c);
+            } else {
+                let di = (i0 - pixel(img, pw, x, y + 1)).unsigned_abs() as usize;
+                let p = &bu_prev[r.clone()];
+                bumin[x] = path_step(p, bumin[x], c, &mut bu_cur[r.clone()], p1, lut[di]);
+            }
+            if x == 0 {
+                lr[..nd].copy_from_slice(c);
+                mn = min_u8(c);
+            } else {
+                let (done, rest) = lr.split_at_mut(x * nd);
+                let p = &done[(x - 1) * nd..];
+                let di = (i0 - pixel(img, pw, x - 1, y)).unsigned_abs() as usize;
+                mn = path_step(p, mn, c, &mut rest[..nd], p1, lut[di]);
+            }
+        }
+        let (mut ra, mut rb) = rl.split_at_mut(nd);
+        let sw = stored.sw;
+        for x in (0..w).rev() {
+            let r = x * nd..(x + 1) * nd;
+            let c = &cost[r.clone()];
+            if x + 1 == w {
+                rb[..nd].copy_from_slice(c);
+                mn = min_u8(c);
+            } else {
+                let di = (pixel(img, pw, x, y) - pixel(img, pw, x + 1, y)).unsigned_abs() as usize;
+                mn = path_step(&ra[..nd], mn, c, &mut rb[..nd], p1, lut[di]);
+            }
+            let (s, xl) = (x / sw, x % sw);
+            let ws = sw.min(w - s * sw);
+            let base = s * sw * h * nd + (y * ws + xl) * nd;
+            // The stored path comes from DRAM: ask for the pixel PREFETCH_PX to the left.
+            if xl >= PREFETCH_PX {
+                for line in (0..nd).step_by(64) {
+                    prefetch(stored.td, base - PREFETCH_PX * nd + line);
+                }
+            }
+            let (q, l, b) = (&rb[..nd], &lr[r.clone()], &bu_cur[r]);
+            let mut macc = [u16::MAX; LANES];
+            for k in 0..nd / LANES {
+                let o = k * LANES;
+                let (qv, lv, bv, tv) = (ld8(q, o), ld8(l, o), ld8(b, o), ld8(stored.td, base + o));
+                let mut t = [0u16; LANES];
+                for i in 0..LANES {
+                    t[i] = u16::from(qv[i]) + u16::from(lv[i]) + u16::from(tv[i]) + u16::from(bv[i]);
+                    macc[i] = macc[i].min(t[i]);
+                }
+                sc[o..o + LANES].copy_from_slice(&t);
+            }
+            std::mem::swap(&mut ra, &mut rb);
+            let mn_s = macc.iter().fold(u16::MAX, |a, &b| a.min(b));
+            wta_pixel(sc, mn_s, uniq, &mut best[x], &mut bcost[x], &mut disp[x]);
         }
     }
 }
@@ -675,45 +1061,58 @@ multiversion! {
             }
             std::mem::swap(&mut ra, &mut rb);
             let mn_s = macc.iter().fold(u16::MAX, |a, &b| a.min(b));
-            // The lowest disparity reaching it (ties go to the smaller disparity).
-            let mut bd = 0;
-            for k in 0..nd / LANES {
-                let t = ld16(sc, k * LANES);
-                let mut mask = 0u32;
-                for i in 0..LANES {
-                    mask |= u32::from(t[i] == mn_s) << i;
-                }
-                if mask != 0 {
-                    bd = k * LANES + mask.trailing_zeros() as usize;
-                    break;
-                }
-            }
-            if uniq > 0 {
-                let mut acc = [u16::MAX; LANES];
-                let bd16 = bd as u16;
-                for k in 0..nd / LANES {
-                    let t = ld16(sc, k * LANES);
-                    for i in 0..LANES {
-                        let d = (k * LANES + i) as u16;
-                        let near = d.abs_diff(bd16) <= 1;
-                        acc[i] = acc[i].min(if near { u16::MAX } else { t[i] });
-                    }
-                }
-                let second = acc.iter().fold(u16::MAX, |a, &b| a.min(b));
-                if u32::from(second) * (100 - u32::from(uniq)) < u32::from(mn_s) * 100 {
-                    best[x] = -1;
-                    bcost[x] = u32::MAX;
-                    disp[x] = INVALID_DISP;
-                    continue;
-                }
-            }
-            best[x] = bd as i32;
-            bcost[x] = u32::from(mn_s);
-            disp[x] = if bd > 0 && bd + 1 < nd {
-                subpixel(bd, u32::from(sc[bd - 1]), u32::from(mn_s), u32::from(sc[bd + 1]))
-            } else {
-                bd as f32
-            };
+            wta_pixel(sc, mn_s, uniq, &mut best[x], &mut bcost[x], &mut disp[x]);
         }
     }
+}
+
+/// Winner-take-all of one pixel over its aggregated costs `sc` (minimum `mn_s`): the lowest disparity
+/// reaching the minimum (ties go to the smaller disparity), the optional uniqueness test, and the
+/// sub-pixel refinement.
+#[inline(always)]
+fn wta_pixel(sc: &[u16], mn_s: u16, uniq: u8, best: &mut i32, bcost: &mut u32, disp: &mut f32) {
+    let nd = sc.len();
+    let mut bd = 0;
+    for k in 0..nd / LANES {
+        let t = ld16(sc, k * LANES);
+        let mut mask = 0u32;
+        for i in 0..LANES {
+            mask |= u32::from(t[i] == mn_s) << i;
+        }
+        if mask != 0 {
+            bd = k * LANES + mask.trailing_zeros() as usize;
+            break;
+        }
+    }
+    if uniq > 0 {
+        let mut acc = [u16::MAX; LANES];
+        let bd16 = bd as u16;
+        for k in 0..nd / LANES {
+            let t = ld16(sc, k * LANES);
+            for i in 0..LANES {
+                let d = (k * LANES + i) as u16;
+                let near = d.abs_diff(bd16) <= 1;
+                acc[i] = acc[i].min(if near { u16::MAX } else { t[i] });
+            }
+        }
+        let second = acc.iter().fold(u16::MAX, |a, &b| a.min(b));
+        if u32::from(second) * (100 - u32::from(uniq)) < u32::from(mn_s) * 100 {
+            *best = -1;
+            *bcost = u32::MAX;
+            *disp = INVALID_DISP;
+            return;
+        }
+    }
+    *best = bd as i32;
+    *bcost = u32::from(mn_s);
+    *disp = if bd > 0 && bd + 1 < nd {
+        subpixel(
+            bd,
+            u32::from(sc[bd - 1]),
+            u32::from(mn_s),
+            u32::from(sc[bd + 1]),
+        )
+    } else {
+        bd as f32
+    };
 }

@@ -24,7 +24,7 @@ pub mod reference;
 mod fast;
 mod kernels;
 
-pub use fast::Sgm;
+pub use fast::{Sgm, SgmTimings};
 pub use kernels::{Isa, LANES};
 
 use crate::DepthError;
