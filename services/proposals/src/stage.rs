@@ -500,8 +500,8 @@ impl ProposalStage {
             band_end[gi] = b1;
             // Block regions of the band in `cand`, and each block's cursors per bin.
             let mut at = 0usize;
-            for c in 0..RANK_CHUNKS {
-                region_start[c][gi] = at;
+            for (c, starts) in region_start.iter_mut().enumerate() {
+                starts[gi] = at;
                 let base = c * gb + gi * BINS;
                 let mut local = 0u32;
                 for b in 0..b1 {
