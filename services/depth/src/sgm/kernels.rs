@@ -5,7 +5,7 @@
 // Lane loops index several fixed-size arrays at once; that is what LLVM vectorises.
 #![allow(clippy::needless_range_loop)]
 
-use super::{CENSUS_RX, CENSUS_RY, COST_OUT_OF_VIEW, SimdChoice, census_offsets};
+use super::{CENSUS_BITS, CENSUS_RX, CENSUS_RY, COST_OUT_OF_VIEW, SimdChoice, census_offsets};
 
 /// Instruction set the fast kernels were dispatched to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -93,20 +93,59 @@ pub(crate) use multiversion;
 
 /// One census row: `out[x]` for `x in 0..w` from the border-replicated padded image (`pw` wide, the
 /// image at offset `(CENSUS_RX, CENSUS_RY)`).
+///
+/// Blocks of [`CENSUS_BLOCK`] pixels build the 62-bit words as 8 byte planes in u8 lanes (one compare,
+/// shift and or per neighbour for the whole block), then interleave the planes into the u64 words;
+/// the tail shorter than a block runs per pixel in u64 lanes. Both give the same bits.
 #[inline(always)]
 pub(crate) fn census_row(pad: &[u8], pw: usize, y: usize, out: &mut [u64]) {
     let w = out.len();
-    out.fill(0);
-    let centre = &pad[(y + CENSUS_RY) * pw + CENSUS_RX..][..w];
+    let cy = y + CENSUS_RY;
+    let centre_row = &pad[cy * pw + CENSUS_RX..][..w];
+    let full = w / CENSUS_BLOCK * CENSUS_BLOCK;
+    for x0 in (0..full).step_by(CENSUS_BLOCK) {
+        let mut c = [0u8; CENSUS_BLOCK];
+        c.copy_from_slice(&centre_row[x0..x0 + CENSUS_BLOCK]);
+        let mut planes = [[0u8; CENSUS_BLOCK]; 8];
+        for (k, (dx, dy)) in census_offsets().enumerate() {
+            // Bit `61 - k` of the word (most significant first): byte `(61 - k) / 8`.
+            let plane = &mut planes[(CENSUS_BITS as usize - 1 - k) / 8];
+            let row = cy.wrapping_add_signed(dy);
+            let col = CENSUS_RX.wrapping_add_signed(dx);
+            let mut nb = [0u8; CENSUS_BLOCK];
+            nb.copy_from_slice(&pad[row * pw + col + x0..][..CENSUS_BLOCK]);
+            for i in 0..CENSUS_BLOCK {
+                plane[i] = (plane[i] << 1) | u8::from(nb[i] < c[i]);
+            }
+        }
+        let o = &mut out[x0..x0 + CENSUS_BLOCK];
+        for i in 0..CENSUS_BLOCK {
+            let lo = u32::from(planes[0][i])
+                | u32::from(planes[1][i]) << 8
+                | u32::from(planes[2][i]) << 16
+                | u32::from(planes[3][i]) << 24;
+            let hi = u32::from(planes[4][i])
+                | u32::from(planes[5][i]) << 8
+                | u32::from(planes[6][i]) << 16
+                | u32::from(planes[7][i]) << 24;
+            o[i] = u64::from(lo) | u64::from(hi) << 32;
+        }
+    }
+    let tail = &mut out[full..];
+    tail.fill(0);
+    let centre = &centre_row[full..];
     for (dx, dy) in census_offsets() {
-        let row = (y + CENSUS_RY).wrapping_add_signed(dy);
+        let row = cy.wrapping_add_signed(dy);
         let col = CENSUS_RX.wrapping_add_signed(dx);
-        let nb = &pad[row * pw + col..][..w];
-        for ((o, &n), &c) in out.iter_mut().zip(nb).zip(centre) {
+        let nb = &pad[row * pw + col + full..][..tail.len()];
+        for ((o, &n), &c) in tail.iter_mut().zip(nb).zip(centre) {
             *o = (*o << 1) | u64::from(n < c);
         }
     }
 }
+
+/// Pixels per block of [`census_row`].
+const CENSUS_BLOCK: usize = 64;
 
 /// Lane count of the fixed-width blocks the kernels work in: disparities come in blocks of `LANES`
 /// (a multiple is required by [`super::SgmConfig::validate`]), so every inner loop is a fixed-size array
