@@ -466,3 +466,78 @@ fn fast_2d_projection_matches_the_eight_corners_and_the_geometry_crate() {
     }
     assert!(n > 200, "{n}");
 }
+
+/// The ranking (block histograms, first band gathered from the blocks' regions, later bands collected
+/// per group) equals the plain definition: every candidate of a group sorted by `(energy, id)`, projected,
+/// and greedy NMS to `k`; with small and large bands, so that later bands are exercised too.
+#[test]
+fn ranking_equals_sorting_every_candidate_then_greedy_nms() {
+    let mut rng = Rng(11);
+    let plane = RoadPlane::new(PLANE).expect("plane");
+    let mut pts = Vec::new();
+    for loc in [[2.1f64, 0.0, 14.3], [-3.2, 0.0, 8.9], [0.4, 0.0, 25.6]] {
+        let y = plane.y_at(loc[0] as f32, loc[2] as f32) as f64;
+        pts.extend(scene(
+            &Box3d::new([loc[0], y, loc[2]], 1.5, 1.6, 3.9, 0.0),
+            &mut rng,
+        ));
+    }
+    for _ in 0..2000 {
+        pts.push([
+            rng.f() * 20.0 - 10.0,
+            rng.f() * 3.0 - 1.0,
+            3.0 + rng.f() * 40.0,
+            0.0,
+        ]);
+    }
+    let mut model = car_model([-1.0, -1.0, -1.0, -0.1]);
+    let mut ped = model.groups[0].clone();
+    ped.name = "Pedestrian".into();
+    ped.templates = vec![Template {
+        class: 1,
+        size: [1.75, 0.6, 0.9],
+        cluster_size: 1,
+    }];
+    ped.prior = HeightPrior {
+        mean_m: 1.0,
+        sigma_m: 0.4,
+    };
+    ped.weights = [-0.5, -1.5, -1.0, -0.3];
+    model.groups.push(ped);
+    for (k, select_factor) in [(300usize, 1usize), (120, 40)] {
+        let cfg = StageConfig {
+            k,
+            select_factor,
+            ..StageConfig::default()
+        };
+        let mut stage = ProposalStage::new(cfg, &model, 1242, 375).expect("stage");
+        let mut out = vec![Proposal::default(); stage.max_output()];
+        let (n, _) = stage
+            .process(&pts, PLANE, camera(), &mut out)
+            .expect("process");
+        let mut at = 0;
+        for g in 0..stage.groups() {
+            let mut all = Vec::new();
+            stage.for_each_candidate(g, |id, e| all.push((e, id)));
+            all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            let mut boxes = Vec::new();
+            let mut energies = Vec::new();
+            for &(e, id) in &all {
+                let cb = stage.candidate_box(id).expect("box");
+                if let Some(b) = crate::stage::project_box(&cb, &camera()) {
+                    boxes.push(b);
+                    energies.push(e);
+                }
+            }
+            let kept = crate::nms::nms_reference(&boxes, 0.75, k);
+            assert!(kept.len() > 20, "group {g}: {} kept", kept.len());
+            let got = &out[at..at + kept.len()];
+            for (p, &i) in got.iter().zip(&kept) {
+                assert_eq!(p.energy.to_bits(), energies[i].to_bits(), "group {g}");
+                assert_eq!(p.bbox2d, boxes[i], "group {g}");
+            }
+            at += kept.len();
+        }
+        assert_eq!(at, n);
+    }
+}
