@@ -68,9 +68,10 @@ fn main() -> anyhow::Result<()> {
     t.sort_by(f64::total_cmp);
     let q = |p: f64| t[((t.len() - 1) as f64 * p).round() as usize];
     println!(
-        "sgm {w}x{h} d128 {paths:?} {:?} threads {}: p50 {:.1} ms  p99 {:.1} ms  max {:.1} ms  (n={iters})",
+        "sgm {w}x{h} d128 {paths:?} {:?} threads {}: min {:.1} ms  p50 {:.1} ms  p99 {:.1} ms  max {:.1} ms  (n={iters})",
         sgm.isa(),
         rayon::current_num_threads(),
+        t[0],
         q(0.5),
         q(0.99),
         t[t.len() - 1]

@@ -16,7 +16,7 @@ use super::kernels::{
 };
 use super::post::PostProcessor;
 use super::{
-    CENSUS_RX, CENSUS_RY, INVALID_DISP, Paths, SgmConfig, check_len, lr_check_row, p2_lut, subpixel,
+    CENSUS_RX, CENSUS_RY, INVALID_DISP, Paths, SgmConfig, check_len, lr_check_row, p2_lut,
 };
 use crate::DepthError;
 use rayon::prelude::*;
@@ -49,15 +49,9 @@ pub struct Sgm {
     bnd_min: Vec<u8>,
     /// 4 paths only: per-stripe bottom-up row states of phase 1, two row slots (`2 * sw * nd` each).
     v_bu: Vec<u8>,
-    /// 4 paths only: per-task scratch of phase 2: costs and left-right path (`w * nd` each), the
-    /// bottom-up state (two row slots, `2 * w * nd`) and its per-column minimum (`w`), the right-left
-    /// double buffer (`2 * nd`) and the sums (`nd`).
-    h_cost: Vec<u8>,
-    h_lr: Vec<u8>,
-    h_bu: Vec<u8>,
-    h_bumin: Vec<u8>,
-    h_rl: Vec<u8>,
-    h_sum: Vec<u16>,
+    /// 4 paths only: phase 2's scratch, one per row block (separate allocations: no cache line is
+    /// written by two threads).
+    rows: Vec<RowScratch>,
     /// Rows per block of phase 2 (one block per thread).
     rows_per_task: usize,
     /// Per-column minimum of the vertical path state: pass 1 (`w`), pass 2 (two row slots of `w`).
@@ -74,6 +68,8 @@ pub struct Sgm {
     rl: Vec<u8>,
     /// WTA scratch (`nd`).
     wta_tmp: Vec<u16>,
+    /// 8 paths: the costs either side of each winner of a row (`2 * w`), for the sub-pixel pass.
+    b_sub: Vec<u16>,
     best: Vec<i32>,
     bcost: Vec<u32>,
     claim_d: Vec<i32>,
@@ -156,12 +152,9 @@ impl Sgm {
             bnd: vec![0; four * n_stripes * ((n_tasks - 1) * sw * nd).max(1)],
             bnd_min: vec![0; four * n_stripes * ((n_tasks - 1) * sw).max(1)],
             v_bu: vec![0; four * n_stripes * (2 * sw * nd + GAP)],
-            h_cost: vec![0; four * n_tasks * (w * nd + GAP)],
-            h_lr: vec![0; four * n_tasks * (w * nd + GAP)],
-            h_bu: vec![0; four * n_tasks * (2 * w * nd + GAP)],
-            h_bumin: vec![0; four * n_tasks * (w + GAP)],
-            h_rl: vec![0; four * n_tasks * (2 * nd + GAP)],
-            h_sum: vec![0; four * n_tasks * (nd + GAP)],
+            rows: (0..four * n_tasks)
+                .map(|_| RowScratch::new(w, nd))
+                .collect(),
             rows_per_task,
             vmin1: vec![0; n_stripes * (sw + GAP)],
             vmin2: vec![0; 2 * w],
@@ -172,6 +165,7 @@ impl Sgm {
             psum: vec![0; if eight { 2 * w * nd } else { 0 }],
             rl: vec![0; 2 * nd],
             wta_tmp: vec![0; nd],
+            b_sub: vec![0; if eight { 2 * w } else { 0 }],
             best: vec![-1; w * h],
             bcost: vec![0; w * h],
             claim_d: vec![0; w * h],
@@ -349,64 +343,67 @@ impl Sgm {
         disp.par_chunks_mut(rpt * w)
             .zip(self.best.par_chunks_mut(rpt * w))
             .zip(self.bcost.par_chunks_mut(rpt * w))
-            .zip(self.h_cost.par_chunks_mut(w * nd + GAP))
-            .zip(self.h_lr.par_chunks_mut(w * nd + GAP))
-            .zip(self.h_bu.par_chunks_mut(2 * w * nd + GAP))
-            .zip(self.h_bumin.par_chunks_mut(w + GAP))
-            .zip(self.h_rl.par_chunks_mut(2 * nd + GAP))
-            .zip(self.h_sum.par_chunks_mut(nd + GAP))
+            .zip(self.rows.par_iter_mut())
             .enumerate()
-            .for_each(
-                |(t, ((((((((d, best), bcost), cost), lr), bu), bumin), rl), sc))| {
-                    let (cost, lr) = (&mut cost[..w * nd], &mut lr[..w * nd]);
-                    let (bu, bumin) = (&mut bu[..2 * w * nd], &mut bumin[..w]);
-                    let (rl, sc) = (&mut rl[..2 * nd], &mut sc[..nd]);
-                    let y0 = t * rpt;
-                    let rows = d.len() / w;
-                    // The bottom-up state below this block (none for the bottom block), into the slot
-                    // its first row (the block's last) reads.
-                    let mut slot = 0;
-                    if t < nb {
-                        let (prev, _) = bu.split_at_mut(w * nd);
-                        for x in 0..w {
-                            let (s, xl) = (x / sw, x % sw);
-                            let ws = sw.min(w - s * sw);
-                            let o = s * sw * nb + t * ws + xl;
-                            prev[x * nd..(x + 1) * nd].copy_from_slice(&bnd[o * nd..(o + 1) * nd]);
-                            bumin[x] = bnd_min[o];
-                        }
+            .for_each(|(t, (((d, best), bcost), sc))| {
+                let RowScratch {
+                    cost,
+                    lr,
+                    bu,
+                    bumin,
+                    rl,
+                    sum: sc,
+                    sub,
+                } = sc;
+                let (cost, lr) = (&mut cost[..w * nd], &mut lr[..w * nd]);
+                let (bu, bumin) = (&mut bu[..2 * w * nd], &mut bumin[..w]);
+                let (rl, sc, sub) = (&mut rl[..2 * nd], &mut sc[..nd], &mut sub[..2 * w]);
+                let y0 = t * rpt;
+                let rows = d.len() / w;
+                // The bottom-up state below this block (none for the bottom block), into the slot
+                // its first row (the block's last) reads.
+                let mut slot = 0;
+                if t < nb {
+                    let (prev, _) = bu.split_at_mut(w * nd);
+                    for x in 0..w {
+                        let (s, xl) = (x / sw, x % sw);
+                        let ws = sw.min(w - s * sw);
+                        let o = s * sw * nb + t * ws + xl;
+                        prev[x * nd..(x + 1) * nd].copy_from_slice(&bnd[o * nd..(o + 1) * nd]);
+                        bumin[x] = bnd_min[o];
                     }
-                    for i in (0..rows).rev() {
-                        let y = y0 + i;
-                        let (s0, s1) = bu.split_at_mut(w * nd);
-                        let (prev, cur) = if slot == 0 { (&*s0, s1) } else { (&*s1, s0) };
-                        let r = i * w..(i + 1) * w;
-                        row_h(
-                            isa,
-                            geo,
-                            y,
-                            uniq,
-                            cost,
-                            lr,
-                            prev,
-                            cur,
-                            bumin,
-                            rl,
-                            sc,
-                            Stored4 { td, sw },
-                            &mut best[r.clone()],
-                            &mut bcost[r.clone()],
-                            &mut d[r],
-                            cl,
-                            crr,
-                            img,
-                            p1,
-                            lut,
-                        );
-                        slot ^= 1;
-                    }
-                },
-            );
+                }
+                for i in (0..rows).rev() {
+                    let y = y0 + i;
+                    let (s0, s1) = bu.split_at_mut(w * nd);
+                    let (prev, cur) = if slot == 0 { (&*s0, s1) } else { (&*s1, s0) };
+                    let r = i * w..(i + 1) * w;
+                    row_h(
+                        isa,
+                        geo,
+                        y,
+                        uniq,
+                        cost,
+                        lr,
+                        prev,
+                        cur,
+                        bumin,
+                        rl,
+                        sc,
+                        sub,
+                        Stored4 { td, sw },
+                        &mut best[r.clone()],
+                        &mut bcost[r.clone()],
+                        &mut d[r],
+                        cl,
+                        crr,
+                        img,
+                        p1,
+                        lut,
+                    );
+                    slot ^= 1;
+                }
+            });
     }
 
     /// Left-right check, rows in parallel.
@@ -510,7 +507,7 @@ impl Sgm {
                 a: da_p,
                 b: db_p,
             };
-            let (rl, scratch) = (&mut self.rl, &mut self.wta_tmp);
+            let (rl, scratch, sub) = (&mut self.rl, &mut self.wta_tmp, &mut self.b_sub);
             let b_rows = yb.map(|y| {
                 (
                     &mut disp[y * w..(y + 1) * w],
@@ -530,8 +527,8 @@ impl Sgm {
                 || {
                     if let (Some(y), Some((d, best, bcost))) = (yb, b_rows) {
                         row_b(
-                            isa, geo, y, uniq, cost_b, ps_b, rl, scratch, best, bcost, d, img, p1,
-                            lut,
+                            isa, geo, y, uniq, cost_b, ps_b, rl, scratch, sub, best, bcost, d, img,
+                            p1, lut,
                         );
                     }
                 },
@@ -569,6 +566,38 @@ struct Stored<'a> {
     s8: &'a [u8],
     s16: &'a [u16],
     sw: usize,
+}
+
+/// Phase 2 scratch of one row block (4 paths).
+#[derive(Debug)]
+struct RowScratch {
+    /// Costs and the left-right path of the row (`w * nd` each).
+    cost: Vec<u8>,
+    lr: Vec<u8>,
+    /// The bottom-up state, two row slots (`2 * w * nd`), and its per-column minimum (`w`).
+    bu: Vec<u8>,
+    bumin: Vec<u8>,
+    /// Right-left double buffer (`2 * nd`) and the sums of one pixel (`nd`).
+    rl: Vec<u8>,
+    sum: Vec<u16>,
+    /// The costs either side of each winner of the row (`2 * w`).
+    sub: Vec<u16>,
+}
+
+impl RowScratch {
+    /// Every buffer has [`GAP`] spare elements at its end, so that two blocks' buffers never share
+    /// a cache line however the allocator places them.
+    fn new(w: usize, nd: usize) -> Self {
+        Self {
+            cost: vec![0; w * nd + GAP],
+            lr: vec![0; w * nd + GAP],
+            bu: vec![0; 2 * w * nd + GAP],
+            bumin: vec![0; w + GAP],
+            rl: vec![0; 2 * nd + GAP],
+            sum: vec![0; nd + GAP],
+            sub: vec![0; 2 * w + GAP],
+        }
+    }
 }
 
 /// Read access to the 4-path top-down store.
@@ -774,6 +803,7 @@ multiversion! {
         bumin: &mut [u8],
         rl: &mut [u8],
         sc: &mut [u16],
+        sub: &mut [u16],
         stored: Stored4<'_>,
         best: &mut [i32],
         bcost: &mut [u32],
@@ -845,8 +875,11 @@ multiversion! {
             }
             std::mem::swap(&mut ra, &mut rb);
             let mn_s = macc.iter().fold(u16::MAX, |a, &b| a.min(b));
-            wta_pixel(sc, mn_s, uniq, &mut best[x], &mut bcost[x], &mut disp[x]);
+            let (cm, cp) = sub.split_at_mut(w);
+            wta_pixel(sc, mn_s, uniq, &mut best[x], &mut bcost[x], &mut cm[x], &mut cp[x]);
         }
+        let (cm, cp) = sub.split_at(w);
+        subpixel_row(best, bcost, cm, cp, disp, nd);
     }
 }
 
@@ -1025,6 +1058,7 @@ multiversion! {
         psum: &[u16],
         rl: &mut [u8],
         scratch: &mut [u16],
+        sub: &mut [u16],
         best: &mut [i32],
         bcost: &mut [u32],
         disp: &mut [f32],
@@ -1061,19 +1095,33 @@ multiversion! {
             }
             std::mem::swap(&mut ra, &mut rb);
             let mn_s = macc.iter().fold(u16::MAX, |a, &b| a.min(b));
-            wta_pixel(sc, mn_s, uniq, &mut best[x], &mut bcost[x], &mut disp[x]);
+            let (cm, cp) = sub.split_at_mut(w);
+            wta_pixel(sc, mn_s, uniq, &mut best[x], &mut bcost[x], &mut cm[x], &mut cp[x]);
         }
+        let (cm, cp) = sub.split_at(w);
+        subpixel_row(best, bcost, cm, cp, disp, nd);
     }
 }
 
 /// Winner-take-all of one pixel over its aggregated costs `sc` (minimum `mn_s`): the lowest disparity
-/// reaching the minimum (ties go to the smaller disparity), the optional uniqueness test, and the
-/// sub-pixel refinement.
+/// reaching the minimum (ties go to the smaller disparity) and the optional uniqueness test. Writes
+/// the winner (`-1` when rejected), its cost, and the costs either side of it (`cm`, `cp`, 0 past
+/// the range) for [`subpixel_row`].
 #[inline(always)]
-fn wta_pixel(sc: &[u16], mn_s: u16, uniq: u8, best: &mut i32, bcost: &mut u32, disp: &mut f32) {
+fn wta_pixel(
+    sc: &[u16],
+    mn_s: u16,
+    uniq: u8,
+    best: &mut i32,
+    bcost: &mut u32,
+    cm: &mut u16,
+    cp: &mut u16,
+) {
     let nd = sc.len();
+    // Branch-free: every block is tested and the lowest matching one is kept (a data-dependent
+    // early exit mispredicted about once a pixel).
     let mut bd = 0;
-    for k in 0..nd / LANES {
+    for k in (0..nd / LANES).rev() {
         let t = ld16(sc, k * LANES);
         let mut mask = 0u32;
         for i in 0..LANES {
@@ -1081,7 +1129,6 @@ fn wta_pixel(sc: &[u16], mn_s: u16, uniq: u8, best: &mut i32, bcost: &mut u32, d
         }
         if mask != 0 {
             bd = k * LANES + mask.trailing_zeros() as usize;
-            break;
         }
     }
     if uniq > 0 {
@@ -1099,20 +1146,36 @@ fn wta_pixel(sc: &[u16], mn_s: u16, uniq: u8, best: &mut i32, bcost: &mut u32, d
         if u32::from(second) * (100 - u32::from(uniq)) < u32::from(mn_s) * 100 {
             *best = -1;
             *bcost = u32::MAX;
-            *disp = INVALID_DISP;
             return;
         }
     }
     *best = bd as i32;
     *bcost = u32::from(mn_s);
-    *disp = if bd > 0 && bd + 1 < nd {
-        subpixel(
-            bd,
-            u32::from(sc[bd - 1]),
-            u32::from(mn_s),
-            u32::from(sc[bd + 1]),
-        )
-    } else {
-        bd as f32
-    };
+    *cm = if bd > 0 { sc[bd - 1] } else { 0 };
+    *cp = if bd + 1 < nd { sc[bd + 1] } else { 0 };
+}
+
+/// The disparities of one row from its WTA results ([`wta_pixel`]): [`INVALID_DISP`] where rejected,
+/// else the parabola sub-pixel refinement, the same arithmetic as [`subpixel`] (so bit-identical),
+/// written select-only so that the row vectorises.
+#[inline(always)]
+fn subpixel_row(best: &[i32], bcost: &[u32], cm: &[u16], cp: &[u16], disp: &mut [f32], nd: usize) {
+    let n = disp.len();
+    let (best, bcost, cm, cp) = (&best[..n], &bcost[..n], &cm[..n], &cp[..n]);
+    for x in 0..n {
+        let d = best[x];
+        let (m, c0, p) = (i32::from(cm[x]), bcost[x] as i32, i32::from(cp[x]));
+        let denom = m + p - 2 * c0;
+        // Only used where `denom > 0`; elsewhere it may be inf or NaN and is discarded.
+        let off = (m - p) as f32 / (2 * denom) as f32;
+        let sub = d as f32 + off.clamp(-0.5, 0.5);
+        let refine = d > 0 && d + 1 < nd as i32 && denom > 0;
+        disp[x] = if d < 0 {
+            INVALID_DISP
+        } else if refine {
+            sub
+        } else {
+            d as f32
+        };
+    }
 }
