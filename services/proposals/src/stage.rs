@@ -46,7 +46,7 @@ impl Default for StageConfig {
             k: 2000,
             nms_delta: 0.75,
             variant: Variant::ClassDependent,
-            select_factor: 40,
+            select_factor: 64,
         }
     }
 }
@@ -96,8 +96,25 @@ struct GroupState {
     cand: Vec<(f32, u32)>,
     /// One bin of the first band, gathered from the blocks' regions of `cand`.
     bin_buf: Vec<(f32, u32)>,
+    /// Decoded and projected candidates of one batch (`PROJECT_BATCH`), computed in parallel.
+    boxes: Vec<(CandidateBox, Option<[f32; 4]>)>,
     nms: Nms,
 }
+
+/// Candidates decoded and projected in parallel before the sequential greedy NMS takes them in order.
+/// NMS stops at `k` kept, so up to one batch is projected for nothing; small enough for that, large
+/// enough to split into [`PROJECT_CHUNK`] tasks that keep the other core busy while the largest group
+/// (cars: ~120 k offers against ~30 k for the others) runs alone.
+const PROJECT_BATCH: usize = 4096;
+const PROJECT_CHUNK: usize = 512;
+
+const NO_BOX: CandidateBox = CandidateBox {
+    class: 0,
+    template: 0,
+    location: [0.0; 3],
+    size: [0.0; 3],
+    yaw: 0.0,
+};
 
 /// The proposal stage.
 #[derive(Debug)]
@@ -109,6 +126,9 @@ pub struct ProposalStage {
     /// Energies `[x][slot][z]`: one row per (x, slot); candidate id = row * nz + z.
     energies: Vec<f32>,
     row_range: Vec<(f32, f32)>,
+    /// Per row: its finite energies lie in `[first, end)` (see [`sweep::finite_span`]), so that the
+    /// ranking passes read ~40 % of the rows that have any (`(0, 0)` for the others).
+    row_span: Vec<(u32, u32)>,
     grow: usize,
     /// Per block of `x` and group: histogram (`[block][group][bin]`).
     block_hist: Vec<u32>,
@@ -192,6 +212,7 @@ impl ProposalStage {
                 // path does not allocate; a third band (rare) may grow it.
                 cand: Vec::with_capacity(cfg.k * cfg.select_factor * 4),
                 bin_buf: Vec::with_capacity(cfg.k * cfg.select_factor * 4),
+                boxes: vec![(NO_BOX, None); PROJECT_BATCH],
                 nms: Nms::new(cfg.nms_delta, cfg.k, max_width, max_height),
             });
         }
@@ -220,6 +241,7 @@ impl ProposalStage {
             block_offs: vec![0; block_bins],
             energies: vec![f32::INFINITY; rows * d.nz],
             row_range: vec![(f32::INFINITY, f32::NEG_INFINITY); rows],
+            row_span: vec![(0, 0); rows],
             grids,
             groups,
             slots,
@@ -291,9 +313,10 @@ impl ProposalStage {
                 if self.row_range[r].0 == f32::INFINITY {
                     continue;
                 }
-                for (iz, &e) in self.energies[r * nz..(r + 1) * nz].iter().enumerate() {
+                let (a, b) = span(self.row_span[r], nz);
+                for (iz, &e) in self.energies[r * nz + a..r * nz + b].iter().enumerate() {
                     if e < f32::INFINITY {
-                        f(r * nz + iz, e);
+                        f(r * nz + a + iz, e);
                     }
                 }
             }
@@ -360,12 +383,19 @@ impl ProposalStage {
         self.energies
             .par_chunks_mut(ns * d.nz)
             .zip(self.row_range.par_chunks_mut(ns))
+            .zip(self.row_span.par_chunks_mut(ns))
             .enumerate()
-            .for_each(|(ix, (rows, ranges))| {
-                for ((sl, out), range) in slots.iter().zip(rows.chunks_mut(d.nz)).zip(ranges) {
+            .for_each(|(ix, ((rows, ranges), spans))| {
+                for (((sl, out), range), sp) in slots
+                    .iter()
+                    .zip(rows.chunks_mut(d.nz))
+                    .zip(ranges)
+                    .zip(spans)
+                {
                     let Some(shape) = sl.shape else {
                         out.iter_mut().for_each(|e| *e = f32::INFINITY);
                         *range = (f32::INFINITY, f32::NEG_INFINITY);
+                        *sp = (0, 0);
                         continue;
                     };
                     let g = &groups[sl.group];
@@ -385,6 +415,12 @@ impl ProposalStage {
                         first_iz,
                     };
                     *range = sweep::sweep_row(&job, out);
+                    *sp = if range.0 < f32::INFINITY {
+                        let (a, b) = sweep::finite_span(out);
+                        (a as u32, b as u32)
+                    } else {
+                        (0, 0)
+                    };
                 }
             });
         let t2 = std::time::Instant::now();
@@ -422,6 +458,7 @@ impl ProposalStage {
         let ctx = RankCtx {
             energies: &self.energies,
             row_range: &self.row_range,
+            row_span: &self.row_span,
             slots: &self.slots,
             spec: self.grids.spec(),
             plane,
@@ -468,7 +505,8 @@ impl ProposalStage {
                         }
                         let bn = binning[sl.group];
                         let hg = &mut h[sl.group * BINS..(sl.group + 1) * BINS];
-                        for &e in &ctx.energies[r * d.nz..(r + 1) * d.nz] {
+                        let (a, b) = span(ctx.row_span[r], d.nz);
+                        for &e in &ctx.energies[r * d.nz + a..r * d.nz + b] {
                             if e < f32::INFINITY {
                                 hg[bn.bin(e)] += 1;
                             }
@@ -543,14 +581,15 @@ impl ProposalStage {
                                 continue;
                             }
                             let (o, reg) = (&mut offs[gi * BINS..(gi + 1) * BINS], &mut regs[gi]);
-                            let row = &ctx.energies[r * d.nz..(r + 1) * d.nz];
+                            let (a, b) = span(ctx.row_span[r], d.nz);
+                            let row = &ctx.energies[r * d.nz + a..r * d.nz + b];
                             for (i, &e) in row.iter().enumerate() {
                                 if e < f32::INFINITY {
                                     let b = bn.bin(e);
                                     if b < b1 {
                                         let at = &mut o[b];
                                         if let Some(slot) = reg.get_mut(*at as usize) {
-                                            *slot = (e, (r * d.nz + i) as u32);
+                                            *slot = (e, (r * d.nz + a + i) as u32);
                                         }
                                         *at += 1;
                                     }
@@ -611,6 +650,7 @@ struct RankCounts {
 struct RankCtx<'a> {
     energies: &'a [f32],
     row_range: &'a [(f32, f32)],
+    row_span: &'a [(u32, u32)],
     slots: &'a [Slot],
     spec: &'a GridSpec,
     plane: RoadPlane,
@@ -619,6 +659,13 @@ struct RankCtx<'a> {
     nz: usize,
     k: usize,
     factor: usize,
+}
+
+/// A row's span as a valid range of `0..nz` (empty if the stored span is not one).
+#[inline]
+fn span((a, b): (u32, u32), nz: usize) -> (usize, usize) {
+    let b = (b as usize).min(nz);
+    ((a as usize).min(b), b)
 }
 
 /// sigma_road in layers, at least one (the far planes must differ from the road plane).
@@ -761,10 +808,19 @@ struct FirstBands<'a> {
     groups: usize,
 }
 
-/// Offers one bin's candidates (sorted here) to NMS; returns whether `limit` proposals are written.
-fn offer_bin(
+/// Sorts one bin's candidates by `(energy, id)` (bins are in energy order, so a run of sorted bins is in
+/// that order too).
+fn sort_bin(bin_c: &mut [(f32, u32)], counts: &mut RankCounts) {
+    let ts = std::time::Instant::now();
+    bin_c.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    counts.t_sort_s += ts.elapsed().as_secs_f64();
+}
+
+/// Offers sorted candidates to NMS in order: each batch decoded and projected in parallel first, then
+/// offered one by one. Returns whether `limit` proposals are written.
+fn offer_sorted(
     g: &mut GroupState,
-    bin_c: &mut [(f32, u32)],
+    cands: &[(f32, u32)],
     c: &RankCtx<'_>,
     out: &mut [Proposal],
     limit: usize,
@@ -772,42 +828,46 @@ fn offer_bin(
 ) -> bool {
     let ns = c.slots.len();
     let nz = c.nz;
-    let ts = std::time::Instant::now();
-    bin_c.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    counts.t_sort_s += ts.elapsed().as_secs_f64();
-    for &(e, id) in bin_c.iter() {
-        let id = id as usize;
-        let r = id / nz;
-        let (ix, iz) = (r / ns, id % nz);
-        let sl = c.slots[r % ns];
-        let Some(sh) = sl.shape else { continue };
-        let cb = decode(
-            c.spec,
-            c.plane,
-            &g.templates[sl.template],
-            sl.template,
-            sl.orient,
-            &sh,
-            ix,
-            iz,
-        );
-        let Some(b2) = project_box(&cb, &c.cam) else {
-            continue;
-        };
-        counts.offered += 1;
-        if g.nms.offer(b2) {
-            out[counts.written] = Proposal {
-                class: cb.class,
-                template: cb.template,
-                location: cb.location,
-                size: cb.size,
-                yaw: cb.yaw,
-                energy: e,
-                bbox2d: b2,
-            };
-            counts.written += 1;
-            if counts.written >= limit {
-                return true;
+    let templates = &g.templates;
+    for batch in cands.chunks(PROJECT_BATCH) {
+        let boxes = &mut g.boxes[..batch.len()];
+        boxes
+            .par_chunks_mut(PROJECT_CHUNK)
+            .zip(batch.par_chunks(PROJECT_CHUNK))
+            .for_each(|(bx, cs)| {
+                for (b, &(_, id)) in bx.iter_mut().zip(cs) {
+                    let id = id as usize;
+                    let r = id / nz;
+                    let (ix, iz) = (r / ns, id % nz);
+                    let Some(sl) = c.slots.get(r % ns) else {
+                        *b = (NO_BOX, None);
+                        continue;
+                    };
+                    let (Some(sh), Some(t)) = (sl.shape, templates.get(sl.template)) else {
+                        *b = (NO_BOX, None);
+                        continue;
+                    };
+                    let cb = decode(c.spec, c.plane, t, sl.template, sl.orient, &sh, ix, iz);
+                    *b = (cb, project_box(&cb, &c.cam));
+                }
+            });
+        for (&(e, _), &(cb, b2)) in batch.iter().zip(boxes.iter()) {
+            let Some(b2) = b2 else { continue };
+            counts.offered += 1;
+            if g.nms.offer(b2) {
+                out[counts.written] = Proposal {
+                    class: cb.class,
+                    template: cb.template,
+                    location: cb.location,
+                    size: cb.size,
+                    yaw: cb.yaw,
+                    energy: e,
+                    bbox2d: b2,
+                };
+                counts.written += 1;
+                if counts.written >= limit {
+                    return true;
+                }
             }
         }
     }
@@ -832,16 +892,18 @@ fn rank_and_suppress(
     }
     counts.scored = g.hist.iter().map(|&v| v as usize).sum();
     let limit = c.k.min(out.len());
-    // The first band: each bin gathered from the blocks' regions when NMS reaches it.
+    // The first band: bins gathered from the blocks' regions (and sorted) when NMS gets near them,
+    // offered a batch of bins at a time.
     let b1 = first.band_end[gi];
     let gb = first.groups * BINS;
     let mut bin_buf = std::mem::take(&mut g.bin_buf);
+    bin_buf.clear();
     let mut done = false;
     for b in 0..b1 {
         if g.hist[b] == 0 {
             continue;
         }
-        bin_buf.clear();
+        let s = bin_buf.len();
         for (blk, starts) in first.region_start.iter().enumerate() {
             let k = blk * gb + gi * BINS + b;
             let (n, end) = (first.block_hist[k] as usize, first.block_offs[k] as usize);
@@ -850,10 +912,17 @@ fn rank_and_suppress(
                 bin_buf.extend_from_slice(seg);
             }
         }
-        if offer_bin(g, &mut bin_buf, c, out, limit, &mut counts) {
-            done = true;
-            break;
+        sort_bin(&mut bin_buf[s..], &mut counts);
+        if bin_buf.len() >= PROJECT_BATCH {
+            if offer_sorted(g, &bin_buf, c, out, limit, &mut counts) {
+                done = true;
+                break;
+            }
+            bin_buf.clear();
         }
+    }
+    if !done && !bin_buf.is_empty() {
+        done = offer_sorted(g, &bin_buf, c, out, limit, &mut counts);
     }
     g.bin_buf = bin_buf;
     // Later bands (rare): collected over the group's rows here.
@@ -882,29 +951,36 @@ fn rank_and_suppress(
             if rr.0 == f32::INFINITY || bn.bin(rr.0) >= b1 || bn.bin(rr.1) < b0 {
                 continue;
             }
-            for (i, &e) in c.energies[r * nz..(r + 1) * nz].iter().enumerate() {
+            let (a, z1) = span(c.row_span[r], nz);
+            for (i, &e) in c.energies[r * nz + a..r * nz + z1].iter().enumerate() {
                 if e < f32::INFINITY {
                     let b = bn.bin(e);
                     if b >= b0 && b < b1 {
                         let o = &mut g.offs[b];
-                        g.cand[*o as usize] = (e, (r * nz + i) as u32);
+                        g.cand[*o as usize] = (e, (r * nz + a + i) as u32);
                         *o += 1;
                     }
                 }
             }
         }
         counts.t_collect_s += tc.elapsed().as_secs_f64();
-        // Bins in order, each sorted only when NMS reaches it.
+        // Bins in order, each sorted only when NMS gets near it, offered a batch of bins at a time.
         let mut cand = std::mem::take(&mut g.cand);
-        let mut start = 0usize;
+        let (mut start, mut offered_to) = (0usize, 0usize);
         for b in b0..b1 {
-            let end = start + g.hist[b] as usize;
-            let bin_c = &mut cand[start..end];
+            let end = (start + g.hist[b] as usize).min(cand.len());
+            sort_bin(&mut cand[start..end], &mut counts);
             start = end;
-            if offer_bin(g, bin_c, c, out, limit, &mut counts) {
-                done = true;
-                break;
+            if start - offered_to >= PROJECT_BATCH {
+                if offer_sorted(g, &cand[offered_to..start], c, out, limit, &mut counts) {
+                    done = true;
+                    break;
+                }
+                offered_to = start;
             }
+        }
+        if !done && start > offered_to {
+            done = offer_sorted(g, &cand[offered_to..start], c, out, limit, &mut counts);
         }
         g.cand = cand;
         b0 = b1;

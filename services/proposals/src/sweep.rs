@@ -302,6 +302,28 @@ pub fn sweep_row(job: &RowJob<'_>, out: &mut [f32]) -> (f32, f32) {
     min_max_finite(&out[start..n])
 }
 
+/// `(first, end)`: the finite values of `v` all lie in `v[first..end]` (`(0, 0)` if there are none), so
+/// that the ranking passes read only that span of a row. Found 16 values (one cache line) at a time.
+#[inline]
+pub fn finite_span(v: &[f32]) -> (usize, usize) {
+    const L: usize = 16;
+    let any = |c: &[f32]| c.iter().fold(f32::INFINITY, |a, &e| a.min(e)) < f32::INFINITY;
+    let Some(c0) = v.chunks(L).position(any) else {
+        return (0, 0);
+    };
+    let first = c0 * L
+        + v[c0 * L..]
+            .iter()
+            .position(|&e| e < f32::INFINITY)
+            .unwrap_or(0);
+    let c1 = v.len().div_ceil(L) - 1 - v.chunks(L).rev().position(any).unwrap_or(0);
+    let end = v[..((c1 + 1) * L).min(v.len())]
+        .iter()
+        .rposition(|&e| e < f32::INFINITY)
+        .map_or(first, |i| i + 1);
+    (first, end)
+}
+
 /// Minimum and maximum of the finite values (`(inf, -inf)` if none), in 8 independent lanes so that it
 /// vectorises (min and max are exact, so the lane order does not matter).
 #[inline]

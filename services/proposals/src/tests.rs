@@ -504,7 +504,8 @@ fn ranking_equals_sorting_every_candidate_then_greedy_nms() {
     };
     ped.weights = [-0.5, -1.5, -1.0, -0.3];
     model.groups.push(ped);
-    for (k, select_factor) in [(300usize, 1usize), (120, 40)] {
+    // Small bands (later bands run), mid ones, and ones over the projection batch (`PROJECT_BATCH`).
+    for (k, select_factor) in [(300usize, 1usize), (120, 40), (200, 64)] {
         let cfg = StageConfig {
             k,
             select_factor,
@@ -517,8 +518,23 @@ fn ranking_equals_sorting_every_candidate_then_greedy_nms() {
             .expect("process");
         let mut at = 0;
         for g in 0..stage.groups() {
+            // Every candidate of the group from the whole energy array (not the rows' finite spans).
+            let (nx, nz) = (stage.grids().dims().nx, stage.grids().dims().nz);
             let mut all = Vec::new();
-            stage.for_each_candidate(g, |id, e| all.push((e, id)));
+            for s in stage.group_slots(g) {
+                for ix in 0..nx {
+                    for iz in 0..nz {
+                        let id = stage.candidate_id(s, ix, iz);
+                        let e = stage.energy_of(id);
+                        if e < f32::INFINITY {
+                            all.push((e, id));
+                        }
+                    }
+                }
+            }
+            let mut via_spans = Vec::new();
+            stage.for_each_candidate(g, |id, e| via_spans.push((e, id)));
+            assert_eq!(via_spans.len(), all.len(), "group {g}");
             all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
             let mut boxes = Vec::new();
             let mut energies = Vec::new();
@@ -539,5 +555,32 @@ fn ranking_equals_sorting_every_candidate_then_greedy_nms() {
             at += kept.len();
         }
         assert_eq!(at, n);
+    }
+}
+
+#[test]
+fn finite_span_holds_every_finite_value() {
+    let mut rng = Rng(5);
+    for n in [0usize, 1, 15, 16, 17, 33, 352] {
+        for trial in 0..200 {
+            let density = [0.0, 0.02, 0.3, 1.0][trial % 4];
+            let v: Vec<f32> = (0..n)
+                .map(|_| {
+                    if rng.f() < density {
+                        rng.f() - 0.5
+                    } else {
+                        f32::INFINITY
+                    }
+                })
+                .collect();
+            let want = match (
+                v.iter().position(|&e| e < f32::INFINITY),
+                v.iter().rposition(|&e| e < f32::INFINITY),
+            ) {
+                (Some(a), Some(b)) => (a, b + 1),
+                _ => (0, 0),
+            };
+            assert_eq!(sweep::finite_span(&v), want, "n {n} trial {trial}");
+        }
     }
 }
