@@ -96,25 +96,18 @@ struct GroupState {
     cand: Vec<(f32, u32)>,
     /// One bin of the first band, gathered from the blocks' regions of `cand`.
     bin_buf: Vec<(f32, u32)>,
-    /// Decoded and projected candidates of one batch (`PROJECT_BATCH`), computed in parallel.
-    boxes: Vec<(CandidateBox, Option<[f32; 4]>)>,
+    /// Decoded and projected candidates of one batch (`PROJECT_BATCH`), computed in parallel (`None`:
+    /// no 2D box).
+    boxes: Vec<Option<(CandidateBox, [f32; 4])>>,
     nms: Nms,
 }
 
 /// Candidates decoded and projected in parallel before the sequential greedy NMS takes them in order.
 /// NMS stops at `k` kept, so up to one batch is projected for nothing; small enough for that, large
 /// enough to split into [`PROJECT_CHUNK`] tasks that keep the other core busy while the largest group
-/// (cars: ~120 k offers against ~30 k for the others) runs alone.
+/// (cars: 105-158 k offers against 20-32 k for the others on LIDAR frames 000001-000005) runs alone.
 const PROJECT_BATCH: usize = 4096;
 const PROJECT_CHUNK: usize = 512;
-
-const NO_BOX: CandidateBox = CandidateBox {
-    class: 0,
-    template: 0,
-    location: [0.0; 3],
-    size: [0.0; 3],
-    yaw: 0.0,
-};
 
 /// The proposal stage.
 #[derive(Debug)]
@@ -212,7 +205,7 @@ impl ProposalStage {
                 // path does not allocate; a third band (rare) may grow it.
                 cand: Vec::with_capacity(cfg.k * cfg.select_factor * 4),
                 bin_buf: Vec::with_capacity(cfg.k * cfg.select_factor * 4),
-                boxes: vec![(NO_BOX, None); PROJECT_BATCH],
+                boxes: vec![None; PROJECT_BATCH],
                 nms: Nms::new(cfg.nms_delta, cfg.k, max_width, max_height),
             });
         }
@@ -839,20 +832,15 @@ fn offer_sorted(
                     let id = id as usize;
                     let r = id / nz;
                     let (ix, iz) = (r / ns, id % nz);
-                    let Some(sl) = c.slots.get(r % ns) else {
-                        *b = (NO_BOX, None);
-                        continue;
-                    };
-                    let (Some(sh), Some(t)) = (sl.shape, templates.get(sl.template)) else {
-                        *b = (NO_BOX, None);
-                        continue;
-                    };
-                    let cb = decode(c.spec, c.plane, t, sl.template, sl.orient, &sh, ix, iz);
-                    *b = (cb, project_box(&cb, &c.cam));
+                    *b = c.slots.get(r % ns).and_then(|sl| {
+                        let (sh, t) = (sl.shape?, templates.get(sl.template)?);
+                        let cb = decode(c.spec, c.plane, t, sl.template, sl.orient, &sh, ix, iz);
+                        Some((cb, project_box(&cb, &c.cam)?))
+                    });
                 }
             });
-        for (&(e, _), &(cb, b2)) in batch.iter().zip(boxes.iter()) {
-            let Some(b2) = b2 else { continue };
+        for (&(e, _), b) in batch.iter().zip(boxes.iter()) {
+            let Some((cb, b2)) = *b else { continue };
             counts.offered += 1;
             if g.nms.offer(b2) {
                 out[counts.written] = Proposal {
