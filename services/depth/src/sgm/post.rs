@@ -18,6 +18,8 @@ pub struct PostProcessor {
     size: Vec<u32>,
     parent: Vec<u32>,
     tmp: Vec<f32>,
+    /// Speckle: per band, one row of horizontal and one of vertical join flags (`4 * w`).
+    joins: Vec<u8>,
 }
 
 impl PostProcessor {
@@ -31,6 +33,7 @@ impl PostProcessor {
             size: vec![0; w * h],
             parent: vec![0; w * h],
             tmp: vec![0.0; w * h],
+            joins: vec![0; 4 * w],
         }
     }
 
@@ -65,16 +68,16 @@ impl PostProcessor {
     pub fn speckle(&mut self, disp: &mut [f32], max_size: usize, range: f32) {
         let (w, h) = (self.w, self.h);
         let m = h / 2;
-        self.labels.fill(u32::MAX);
         {
             let (lt, lb) = self.labels.split_at_mut(m * w);
             let (rt, rb) = self.region.split_at_mut(m * w);
             let (st, sb) = self.size.split_at_mut(m * w);
             let (pt, pb) = self.parent.split_at_mut(m * w);
             let (dt, db) = disp.split_at(m * w);
+            let (jt, jb) = self.joins.split_at_mut(2 * w);
             rayon::join(
-                || label_band(dt, w, 0, lt, rt, st, pt, range),
-                || label_band(db, w, m * w, lb, rb, sb, pb, range),
+                || label_band(dt, w, 0, lt, rt, st, pt, jt, range),
+                || label_band(db, w, m * w, lb, rb, sb, pb, jb, range),
             );
         }
         if m > 0 {
@@ -100,15 +103,21 @@ impl PostProcessor {
         let (labels, parent, size) = (&self.labels, &self.parent, &self.size);
         let max = max_size.min(u32::MAX as usize) as u32;
         disp.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-            for (x, d) in row.iter_mut().enumerate() {
-                let mut l = labels[y * w + x];
+            // Neighbours mostly share a label: resolve each run of equal labels once.
+            let (mut prev, mut small) = (u32::MAX, false);
+            for (d, &l) in row.iter_mut().zip(&labels[y * w..][..w]) {
                 if l == u32::MAX {
                     continue;
                 }
-                while parent[l as usize] != l {
-                    l = parent[l as usize];
+                if l != prev {
+                    prev = l;
+                    let mut r = l;
+                    while parent[r as usize] != r {
+                        r = parent[r as usize];
+                    }
+                    small = size[r as usize] < max;
                 }
-                if size[l as usize] < max {
+                if small {
                     *d = INVALID_DISP;
                 }
             }
@@ -117,7 +126,9 @@ impl PostProcessor {
 
     /// Median 3x3 of each valid pixel, where invalid neighbours count as the centre's value (so they
     /// neither pull the median nor spread); invalid pixels stay invalid, borders are replicated.
-    /// A branch-free 19-exchange network (Devillard's `opt_med9`), vectorised along the row.
+    /// A branch-free 19-exchange network (Devillard's `opt_med9`) over blocks of [`MED_LANES`] pixels
+    /// in fixed-size arrays, which LLVM turns into vector min/max (the last block of a row is moved
+    /// back to end at the last interior column and recomputes a few outputs, from the same input).
     pub fn median(&mut self, disp: &mut [f32]) {
         let (w, h) = (self.w, self.h);
         self.tmp.copy_from_slice(disp);
@@ -126,29 +137,47 @@ impl PostProcessor {
             let r0 = &src[y.saturating_sub(1) * w..][..w];
             let r1 = &src[y * w..][..w];
             let r2 = &src[(y + 1).min(h - 1) * w..][..w];
+            // One output per column `x`, from columns `xl` and `xr` either side (replicated at a border).
             let at = |x: usize, xl: usize, xr: usize| {
                 let c = r1[x];
-                let pick = |v: f32| if v < 0.0 { c } else { v };
                 let mut p = [
-                    pick(r0[xl]),
-                    pick(r0[x]),
-                    pick(r0[xr]),
-                    pick(r1[xl]),
-                    c,
-                    pick(r1[xr]),
-                    pick(r2[xl]),
-                    pick(r2[x]),
-                    pick(r2[xr]),
+                    [r0[xl]],
+                    [r0[x]],
+                    [r0[xr]],
+                    [r1[xl]],
+                    [c],
+                    [r1[xr]],
+                    [r2[xl]],
+                    [r2[x]],
+                    [r2[xr]],
                 ];
-                let m = med9(&mut p);
-                if c < 0.0 { c } else { m }
+                med9(&mut p, [c])[0]
             };
-            // Interior columns select-only (no branch), so the row vectorises; the two border
-            // columns replicate.
-            if w >= 3 {
-                let out = &mut row[1..w - 1];
-                for (i, o) in out.iter_mut().enumerate() {
-                    *o = at(i + 1, i, i + 2);
+            if w >= MED_LANES + 2 {
+                for k in 0..(w - 2).div_ceil(MED_LANES) {
+                    let x0 = (1 + k * MED_LANES).min(w - 1 - MED_LANES);
+                    let ld = |r: &[f32], o: usize| -> [f32; MED_LANES] {
+                        let mut v = [0.0; MED_LANES];
+                        v.copy_from_slice(&r[o..o + MED_LANES]);
+                        v
+                    };
+                    let c = ld(r1, x0);
+                    let mut p = [
+                        ld(r0, x0 - 1),
+                        ld(r0, x0),
+                        ld(r0, x0 + 1),
+                        ld(r1, x0 - 1),
+                        c,
+                        ld(r1, x0 + 1),
+                        ld(r2, x0 - 1),
+                        ld(r2, x0),
+                        ld(r2, x0 + 1),
+                    ];
+                    row[x0..x0 + MED_LANES].copy_from_slice(&med9(&mut p, c));
+                }
+            } else if w >= 3 {
+                for x in 1..w - 1 {
+                    row[x] = at(x, x - 1, x + 1);
                 }
             }
             row[0] = at(0, 0, 1.min(w - 1));
@@ -159,14 +188,28 @@ impl PostProcessor {
     }
 }
 
-/// Median of 9 by Devillard's exchange network (unrolled, branch-free min/max).
+/// Pixels per block of the median.
+const MED_LANES: usize = 4;
+
+/// Lane-wise median 3x3 for [`PostProcessor::median`]: `p` holds the nine neighbourhoods (row-major),
+/// `c` the centres. An invalid neighbour is replaced by the centre, then Devillard's exchange network
+/// (unrolled, branch-free min/max) runs; an invalid centre is returned as it is.
 #[inline(always)]
-fn med9(p: &mut [f32; 9]) -> f32 {
+fn med9<const L: usize>(p: &mut [[f32; L]; 9], c: [f32; L]) -> [f32; L] {
+    for v in p.iter_mut() {
+        for i in 0..L {
+            if v[i] < 0.0 {
+                v[i] = c[i];
+            }
+        }
+    }
     macro_rules! s2 {
         ($a:literal, $b:literal) => {{
-            let (x, y) = (p[$a], p[$b]);
-            p[$a] = if x < y { x } else { y };
-            p[$b] = if x < y { y } else { x };
+            for i in 0..L {
+                let (x, y) = (p[$a][i], p[$b][i]);
+                p[$a][i] = if x < y { x } else { y };
+                p[$b][i] = if x < y { y } else { x };
+            }
         }};
     }
     s2!(1, 2);
@@ -188,17 +231,29 @@ fn med9(p: &mut [f32; 9]) -> f32 {
     s2!(4, 2);
     s2!(6, 4);
     s2!(4, 2);
-    p[4]
+    let mut out = p[4];
+    for i in 0..L {
+        if c[i] < 0.0 {
+            out[i] = c[i];
+        }
+    }
+    out
 }
 
 /// Connected-component labelling of one band of rows (`disp`, starting at global pixel `offset`):
-/// every valid pixel gets, in `labels`, the global index of its region's root; `size[root]` is the
-/// region's size within the band and `parent[root] = root` (both indexed by band pixel).
+/// every valid pixel gets, in `labels`, the global index of its region's root (`u32::MAX` for an
+/// invalid one); `size[root]` is the region's size within the band and `parent[root] = root` (both
+/// indexed by band pixel).
 ///
-/// One scanline pass of union-find (each pixel joins its left and upper neighbours when the step is
-/// within `range`, roots being the smaller index; path halving), then one pass that resolves every
-/// pixel to its root and counts. `tree` is scratch of the band's size. Sequential memory access
-/// only: 3-4x faster than the breadth-first flood fill it replaced, with the same regions.
+/// Run-based union-find: each row is first cut into runs (consecutive valid pixels whose steps are
+/// within `range`), each run a node named by its first pixel, with its length as size; then every
+/// pixel that joins the pixel above unites the two runs (skipped when the pair of runs is the one
+/// just united, the common case along a boundary), the smaller root winning and the sizes added;
+/// path halving. A last pass writes every pixel's root. `labels` holds run names until then; `tree`
+/// and `size` are only read at run names, so neither needs clearing. `joins` is scratch for one row
+/// of horizontal and one of vertical join flags (`2 * w`), computed in vectorised loops first, so
+/// the run pass has no data-dependent branch. Sequential memory access only, and one find per run
+/// pair instead of one per pixel.
 #[allow(clippy::too_many_arguments)]
 fn label_band(
     disp: &[f32],
@@ -208,6 +263,7 @@ fn label_band(
     tree: &mut [u32],
     size: &mut [u32],
     parent: &mut [u32],
+    joins: &mut [u8],
     range: f32,
 ) {
     let n = disp.len();
@@ -222,38 +278,66 @@ fn label_band(
         }
         a
     };
-    let joins = |a: f32, b: f32| b >= 0.0 && (a - b).abs() <= range;
+    let (hj, vj) = joins.split_at_mut(w);
+    // `a` and `b` both valid and within `range`; non-short-circuit, so the flag loops vectorise.
+    let join = |a: f32, b: f32| u8::from((a >= 0.0) & (b >= 0.0) & ((a - b).abs() <= range));
     for (y, row) in disp.chunks_exact(w).enumerate() {
+        let base = y * w;
+        hj[0] = 0;
+        for x in 1..w {
+            hj[x] = join(row[x], row[x - 1]);
+        }
+        // Runs, branch-free: a valid pixel that does not join its left neighbour starts a run (its
+        // own index); a run's size is its length. `tree` and `size` written at other pixels are
+        // never read.
+        let (mut run, mut end) = (base, base);
         for (x, &d) in row.iter().enumerate() {
-            let i = y * w + x;
-            if d < 0.0 {
+            let i = base + x;
+            let valid = d >= 0.0;
+            run = if valid & (hj[x] == 0) { i } else { run };
+            end = if valid { i } else { end };
+            tree[i] = i as u32;
+            size[run] = (end + 1 - run) as u32;
+            labels[i] = if valid { run as u32 } else { u32::MAX };
+        }
+        if y == 0 {
+            continue;
+        }
+        let above = &disp[base - w..base];
+        for x in 0..w {
+            vj[x] = join(row[x], above[x]);
+        }
+        let mut last = (u32::MAX, u32::MAX);
+        for x in 0..w {
+            if vj[x] == 0 {
                 continue;
             }
-            // Joining the left neighbour: `i` is still alone, so it simply takes the left root.
-            tree[i] = if x > 0 && joins(d, row[x - 1]) {
-                find(tree, (i - 1) as u32)
-            } else {
-                i as u32
-            };
-            if y > 0 && joins(d, disp[i - w]) {
-                let a = find(tree, (i - w) as u32);
-                let b = find(tree, i as u32);
-                if a != b {
-                    let (lo, hi) = (a.min(b), a.max(b));
-                    tree[hi as usize] = lo;
-                }
+            let pair = (labels[base - w + x], labels[base + x]);
+            if pair == last {
+                continue;
+            }
+            last = pair;
+            let a = find(tree, pair.0);
+            let b = find(tree, pair.1);
+            if a != b {
+                let (lo, hi) = (a.min(b), a.max(b));
+                tree[hi as usize] = lo;
+                size[lo as usize] += size[hi as usize];
             }
         }
     }
-    size.fill(0);
+    let (mut prev, mut root) = (u32::MAX, 0u32);
     for i in 0..n {
         if disp[i] < 0.0 {
             continue;
         }
-        let r = find(tree, i as u32);
-        labels[i] = (offset as u32) + r;
-        size[r as usize] += 1;
-        parent[r as usize] = (offset as u32) + r;
+        let l = labels[i];
+        if l != prev {
+            prev = l;
+            root = find(tree, l);
+            parent[root as usize] = (offset as u32) + root;
+        }
+        labels[i] = (offset as u32) + root;
     }
 }
 
@@ -388,7 +472,7 @@ mod tests {
             s
         };
         for case in 0..40 {
-            let (w, h) = (5 + (rnd() % 30) as usize, 1 + (rnd() % 25) as usize);
+            let (w, h) = (5 + (rnd() % 60) as usize, 1 + (rnd() % 25) as usize);
             // Few disparity levels and holes, so regions snake across the middle row.
             let d: Vec<f32> = (0..w * h)
                 .map(|_| match rnd() % 5 {
@@ -426,8 +510,8 @@ mod tests {
             s ^= s << 17;
             s
         };
-        for case in 0..20 {
-            let (w, h) = (1 + (rnd() % 40) as usize, 1 + (rnd() % 9) as usize);
+        for case in 0..40 {
+            let (w, h) = (1 + (rnd() % 70) as usize, 1 + (rnd() % 9) as usize);
             let d: Vec<f32> = (0..w * h)
                 .map(|_| match rnd() % 4 {
                     0 => I,
