@@ -27,7 +27,7 @@ fn main() -> anyhow::Result<()> {
     )?;
     let mut stage = ProposalStage::new(StageConfig::default(), &model, 1242, 376)?;
     let mut out = vec![Proposal::default(); stage.max_output()];
-    let mut best = [f64::INFINITY; 7];
+    let mut best = [f64::INFINITY; 9];
     for _ in 0..reps {
         let t = std::time::Instant::now();
         let (_, s) = stage.process(&points, plane, cam, &mut out)?;
@@ -40,12 +40,14 @@ fn main() -> anyhow::Result<()> {
             s.t_hist_s,
             s.t_collect_s,
             s.t_sort_s,
+            s.t_offer_s,
+            s.t_offer_max_s,
         ]) {
             *b = b.min(v);
         }
     }
     println!(
-        "{id}: {} points, threads {}: min over {reps}: total {:.1} ms, grids {:.1}, scoring {:.1}, rank+nms {:.1} (hist {:.1}, collect {:.1}, sort {:.1} summed over groups)",
+        "{id}: {} points, threads {}: min over {reps}: total {:.1} ms, grids {:.1}, scoring {:.1}, rank+nms {:.1} (hist {:.1}, collect {:.1}, sort {:.1}, offers {:.1} summed over groups; slowest group's offers {:.1})",
         points.len(),
         rayon::current_num_threads(),
         best[0] * 1e3,
@@ -54,7 +56,9 @@ fn main() -> anyhow::Result<()> {
         best[3] * 1e3,
         best[4] * 1e3,
         best[5] * 1e3,
-        best[6] * 1e3
+        best[6] * 1e3,
+        best[7] * 1e3,
+        best[8] * 1e3
     );
     Ok(())
 }

@@ -29,7 +29,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::Error;
-use crate::integral::{add_plane, build_slab_prefix};
+use crate::integral::{add_block_carries, add_plane, build_slab_prefix};
 use crate::sweep::MAX_NZ;
 
 /// Fixed-point scale of the height prior in its accumulator (`H = q / HEIGHT_PRIOR_SCALE`).
@@ -264,6 +264,14 @@ pub const MAX_PACKED_BOX_VOXELS: usize = 65_535;
 /// Index of the first height-prior volume (one per prior, in the order given to [`VoxelGrids::new`]).
 pub const VOL_HEIGHT: usize = 1;
 
+/// Blocks of x the occupancy / free-space volume is built in, in parallel: its free-space test makes it
+/// ~7x the work of a height-prior volume, so one task per volume left one core idle for most of the
+/// build.
+const VOL0_PARTS: usize = 8;
+
+/// Most build tasks (the occupancy / free-space volume's blocks plus one per height prior).
+const MAX_BUILD_TASKS: usize = 16;
+
 /// Marks a column whose centre is not in the camera's view (free-space build).
 const NOT_IN_VIEW: u32 = u32::MAX;
 
@@ -289,6 +297,8 @@ pub struct VoxelGrids {
     depth_h: usize,
     /// Accumulators, `[volume: nv][x: nx+1][l: nl+1][z: nz+1]`.
     integral: Vec<u32>,
+    /// Carry planes of the blocked scan along x of the occupancy / free-space volume.
+    carry: Vec<u32>,
     camera: Option<Camera>,
     plane: Option<RoadPlane>,
 }
@@ -311,6 +321,12 @@ impl VoxelGrids {
                 });
             }
         }
+        if VOL0_PARTS + priors.len() > MAX_BUILD_TASKS {
+            return Err(Error::BadConfig {
+                field: "priors",
+                reason: "too many height priors (at most 8)",
+            });
+        }
         let nv = VOL_HEIGHT + priors.len();
         let mut prior_q = Vec::with_capacity(priors.len() * dims.nl);
         for p in priors {
@@ -331,6 +347,7 @@ impl VoxelGrids {
             depth_w,
             depth_h,
             integral: vec![0; (dims.nx + 1) * slab],
+            carry: vec![0; VOL0_PARTS * (dims.nl + 1) * (dims.nz + 1)],
             spec,
             dims,
             priors: priors.to_vec(),
@@ -585,8 +602,11 @@ impl VoxelGrids {
         Some((i0, i1, j0, j1, wmin))
     }
 
-    /// Fills every volume and builds its accumulator: volumes in parallel, each slab by slab along x
-    /// (2D prefix of the slab, then the previous slab added while it is still in cache).
+    /// Fills every volume and builds its accumulator, slab by slab along x (2D prefix of the slab, then
+    /// the previous slab added while it is still in cache). Tasks run in parallel: each height-prior
+    /// volume whole, the occupancy / free-space volume in [`VOL0_PARTS`] blocks of x, each scanned
+    /// locally, then every block but the first gets the total of the blocks before it
+    /// ([`add_block_carries`]; wrapping sums, so the result is the same as one sequential scan).
     fn build_accumulators(&mut self, plane: RoadPlane, cam: Camera) {
         let Dims { nx, nl, nz } = self.dims;
         let vplane = (nl + 1) * (nz + 1);
@@ -601,97 +621,120 @@ impl VoxelGrids {
         let (img_w, img_h) = (cam.width as f32, cam.height as f32);
         let s = spec.voxel_m;
         let rectified = cam.p2[1] == 0.0 && cam.p2[8] == 0.0 && cam.p2[9] == 0.0;
-        self.integral
-            .par_chunks_mut(vol_len)
-            .enumerate()
-            .for_each(|(vol, data)| {
-                data[..vplane].iter_mut().for_each(|v| *v = 0);
-                // Per-column road height and projection (free-space volume only).
-                let mut col_y = [0f32; MAX_NZ];
-                let mut col_zc = [0f32; MAX_NZ];
-                let mut col_w = [0f32; MAX_NZ];
-                let mut col_iw = [0f32; MAX_NZ];
-                // Depth pixel column of the column centre, or `NOT_IN_VIEW` (behind the camera or
-                // beside the image).
-                let mut col_pu = [0u32; MAX_NZ];
-                let mut pix = [0u32; MAX_NZ];
-                for ix in 0..nx {
-                    let (done, todo) = data.split_at_mut((ix + 1) * vplane);
-                    let slab = &mut todo[..vplane];
-                    let xc = spec.x_min + (ix as f32 + 0.5) * s;
-                    if vol == VOL_OCC_NF {
-                        for iz in 0..nz {
-                            let zc = spec.z_min + (iz as f32 + 0.5) * s;
-                            col_zc[iz] = zc;
-                            col_y[iz] = plane.y_at(xc, zc);
-                            let (u, _, w) = cam.project(xc, col_y[iz], zc);
-                            col_w[iz] = w;
-                            col_iw[iz] = 1.0 / w;
-                            col_pu[iz] = if w > 0.1 && u >= 0.0 && u < img_w {
-                                ((u / ds) as usize).min(dw - 1) as u32
-                            } else {
-                                NOT_IN_VIEW
-                            };
-                        }
+        let per0 = nx.div_ceil(VOL0_PARTS.min(nx).max(1)).max(1);
+        let mut tasks: [(usize, usize, &mut [u32]); MAX_BUILD_TASKS] = Default::default();
+        let mut nt = 0;
+        for (vol, data) in self.integral.chunks_mut(vol_len).enumerate() {
+            let (zero, mut slabs) = data.split_at_mut(vplane);
+            zero.fill(0);
+            let per = if vol == VOL_OCC_NF { per0 } else { nx.max(1) };
+            let mut x0 = 0;
+            while x0 < nx && nt < MAX_BUILD_TASKS {
+                let x1 = (x0 + per).min(nx);
+                let (a, b) = std::mem::take(&mut slabs).split_at_mut((x1 - x0) * vplane);
+                tasks[nt] = (vol, x0, a);
+                nt += 1;
+                slabs = b;
+                x0 = x1;
+            }
+        }
+        tasks[..nt].par_iter_mut().for_each(|(vol, x0, region)| {
+            let (vol, x0) = (*vol, *x0);
+            // Per-column road height and projection (free-space volume only).
+            let mut col_y = [0f32; MAX_NZ];
+            let mut col_zc = [0f32; MAX_NZ];
+            let mut col_w = [0f32; MAX_NZ];
+            let mut col_iw = [0f32; MAX_NZ];
+            // Depth pixel column of the column centre, or `NOT_IN_VIEW` (behind the camera or
+            // beside the image).
+            let mut col_pu = [0u32; MAX_NZ];
+            let mut pix = [0u32; MAX_NZ];
+            for j in 0..region.len() / vplane {
+                let ix = x0 + j;
+                let (done, todo) = region.split_at_mut(j * vplane);
+                let slab = &mut todo[..vplane];
+                let xc = spec.x_min + (ix as f32 + 0.5) * s;
+                if vol == VOL_OCC_NF {
+                    for iz in 0..nz {
+                        let zc = spec.z_min + (iz as f32 + 0.5) * s;
+                        col_zc[iz] = zc;
+                        col_y[iz] = plane.y_at(xc, zc);
+                        let (u, _, w) = cam.project(xc, col_y[iz], zc);
+                        col_w[iz] = w;
+                        col_iw[iz] = 1.0 / w;
+                        col_pu[iz] = if w > 0.1 && u >= 0.0 && u < img_w {
+                            ((u / ds) as usize).min(dw - 1) as u32
+                        } else {
+                            NOT_IN_VIEW
+                        };
                     }
-                    for l in 0..nl {
-                        let orow = &occ[(ix * nl + l) * nz..(ix * nl + l + 1) * nz];
-                        let dst = &mut slab[(l + 1) * (nz + 1) + 1..(l + 2) * (nz + 1)];
-                        match vol {
-                            VOL_OCC_NF if rectified => {
-                                // u and w do not depend on y for a rectified P2: they come from the
-                                // column; v is `Camera::project`'s expression. First the depth pixel
-                                // of every voxel centre (the sentinel past the image where the centre
-                                // is not in view), in a loop that vectorises; then one lookup each.
-                                let hl = spec.layer_center_height(l);
-                                let p = &cam.p2;
-                                let a = p[4] * xc;
-                                let sentinel = (dw * dh) as u32;
-                                for iz in 0..nz {
-                                    let yc = col_y[iz] - hl;
-                                    let v = (a + p[5] * yc + p[6] * col_zc[iz] + p[7]) * col_iw[iz];
-                                    let pu = col_pu[iz];
-                                    let inside = pu != NOT_IN_VIEW && v >= 0.0 && v < img_h;
-                                    // `v / ds` is in [0, 8192) where used, so i32 truncates as usize.
-                                    let pv = ((v / ds) as i32).clamp(0, dh as i32 - 1) as u32;
-                                    pix[iz] = if inside {
-                                        pv * dw as u32 + pu
-                                    } else {
-                                        sentinel
-                                    };
-                                }
-                                for iz in 0..nz {
-                                    let free = orow[iz] == 0 && col_w[iz] < depth[pix[iz] as usize];
-                                    dst[iz] = orow[iz] as u32 | (((!free) as u32) << NF_SHIFT);
-                                }
-                            }
-                            VOL_OCC_NF => {
-                                let hl = spec.layer_center_height(l);
-                                for iz in 0..nz {
-                                    let zc = col_zc[iz];
-                                    let (u, v, w) = cam.project(xc, col_y[iz] - hl, zc);
-                                    let inside =
-                                        w > 0.1 && u >= 0.0 && u < img_w && v >= 0.0 && v < img_h;
-                                    let free = orow[iz] == 0 && inside && {
-                                        let pi = ((v / ds) as usize).min(dh - 1) * dw
-                                            + ((u / ds) as usize).min(dw - 1);
-                                        w < depth[pi]
-                                    };
-                                    dst[iz] = orow[iz] as u32 | (((!free) as u32) << NF_SHIFT);
-                                }
-                            }
-                            _ => {
-                                let q = prior_q[(vol - VOL_HEIGHT) * nl + l];
-                                for (d, &o) in dst.iter_mut().zip(orow) {
-                                    *d = q * o as u32;
-                                }
-                            }
-                        }
-                    }
-                    build_slab_prefix(slab, nl, nz);
-                    add_plane(slab, &done[ix * vplane..]);
                 }
-            });
+                for l in 0..nl {
+                    let orow = &occ[(ix * nl + l) * nz..(ix * nl + l + 1) * nz];
+                    let dst = &mut slab[(l + 1) * (nz + 1) + 1..(l + 2) * (nz + 1)];
+                    match vol {
+                        VOL_OCC_NF if rectified => {
+                            // u and w do not depend on y for a rectified P2: they come from the
+                            // column; v is `Camera::project`'s expression. First the depth pixel
+                            // of every voxel centre (the sentinel past the image where the centre
+                            // is not in view), in a loop that vectorises; then one lookup each.
+                            let hl = spec.layer_center_height(l);
+                            let p = &cam.p2;
+                            let a = p[4] * xc;
+                            let sentinel = (dw * dh) as u32;
+                            for iz in 0..nz {
+                                let yc = col_y[iz] - hl;
+                                let v = (a + p[5] * yc + p[6] * col_zc[iz] + p[7]) * col_iw[iz];
+                                let pu = col_pu[iz];
+                                let inside = pu != NOT_IN_VIEW && v >= 0.0 && v < img_h;
+                                // `v / ds` is in [0, 8192) where used, so i32 truncates as usize.
+                                let pv = ((v / ds) as i32).clamp(0, dh as i32 - 1) as u32;
+                                pix[iz] = if inside {
+                                    pv * dw as u32 + pu
+                                } else {
+                                    sentinel
+                                };
+                            }
+                            for iz in 0..nz {
+                                let free = orow[iz] == 0 && col_w[iz] < depth[pix[iz] as usize];
+                                dst[iz] = orow[iz] as u32 | (((!free) as u32) << NF_SHIFT);
+                            }
+                        }
+                        VOL_OCC_NF => {
+                            let hl = spec.layer_center_height(l);
+                            for iz in 0..nz {
+                                let zc = col_zc[iz];
+                                let (u, v, w) = cam.project(xc, col_y[iz] - hl, zc);
+                                let inside =
+                                    w > 0.1 && u >= 0.0 && u < img_w && v >= 0.0 && v < img_h;
+                                let free = orow[iz] == 0 && inside && {
+                                    let pi = ((v / ds) as usize).min(dh - 1) * dw
+                                        + ((u / ds) as usize).min(dw - 1);
+                                    w < depth[pi]
+                                };
+                                dst[iz] = orow[iz] as u32 | (((!free) as u32) << NF_SHIFT);
+                            }
+                        }
+                        _ => {
+                            let q = prior_q[(vol - VOL_HEIGHT) * nl + l];
+                            for (d, &o) in dst.iter_mut().zip(orow) {
+                                *d = q * o as u32;
+                            }
+                        }
+                    }
+                }
+                build_slab_prefix(slab, nl, nz);
+                if j > 0 {
+                    add_plane(slab, &done[(j - 1) * vplane..]);
+                }
+            }
+        });
+        if let Some(slabs) = self
+            .integral
+            .get_mut(VOL_OCC_NF * vol_len + vplane..vol_len)
+        {
+            add_block_carries(slabs, vplane, per0, &mut self.carry);
+        }
     }
 
     /// Scalar reference of the voxel values (for tests): `(P, 1-F, H_k...)` of voxel `(x, l, z)` after a

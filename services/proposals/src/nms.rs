@@ -37,20 +37,36 @@ pub struct Nms {
     delta: f32,
     capacity: usize,
     log_step: f32,
-    /// Hash table: key -> first node (`NONE` = empty slot).
-    keys: Vec<u64>,
+    /// Hash buckets, direct-mapped, no keys: bucket `hash(cell)` heads the list of the kept boxes
+    /// inserted under every cell hashing there (`NONE` = empty). Cells that share a bucket only add
+    /// boxes to a list, and a list holding more boxes than the cell's can only add IoU tests, never
+    /// miss a suppressor; a probe is one read from a u32 array that stays in L2.
     heads: Vec<u32>,
-    mask: usize,
-    touched: Vec<u32>,
-    /// Nodes: (kept box, next node).
-    nodes: Vec<(u32, u32)>,
+    /// `64 - log2(heads.len())`: the bucket is the top bits of a multiplicative hash.
+    shift: u32,
+    /// List nodes: a kept box (inline, so a list walk reads nodes only) and the next node.
+    nodes: Vec<Node>,
     boxes: Vec<[f32; 4]>,
     /// `cell_size(b)` for `b` in `BIN_MIN..BIN_MIN + cell_sizes.len()`.
     cell_sizes: Vec<f32>,
+    /// Lower edge of every size bin: `bin_lo[i] = exp((BIN_MIN + i) * log_step)`.
+    bin_lo: Vec<f32>,
+    /// Per binary exponent `e` of a side (`e + 127` as index), the highest bin whose lower edge is
+    /// at most `2^e`: the search for a side's bin starts there.
+    exp_bin: Vec<u16>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Node {
+    b: [f32; 4],
+    next: u32,
 }
 
 /// Smallest size bin with a precomputed cell size (sides below 1 px share the bins around 0).
 const BIN_MIN: i32 = -64;
+
+/// Number of size bins with a precomputed cell size and lower edge.
+const N_BINS: i32 = 160;
 
 /// `floor(x) as i32` without libm (the build's baseline x86-64 has no SSE4.1 `roundss`).
 #[inline]
@@ -59,8 +75,6 @@ fn ifloor(x: f32) -> i32 {
     if (i as f32) > x { i - 1 } else { i }
 }
 
-const EMPTY: u64 = u64::MAX;
-
 impl Nms {
     pub fn new(delta: f32, capacity: usize, _width: u32, _height: u32) -> Self {
         let log_step = if delta > 0.5 {
@@ -68,23 +82,34 @@ impl Nms {
         } else {
             f32::INFINITY
         };
-        let slots = (capacity * 9 * 2).next_power_of_two().max(64);
-        let cell_sizes = if log_step.is_finite() {
-            (BIN_MIN..BIN_MIN + 160)
+        // About 4 buckets per inserted node (9 per kept box).
+        let n_heads = (capacity * 9 * 4).next_power_of_two().max(64);
+        let (cell_sizes, bin_lo, exp_bin) = if log_step.is_finite() {
+            let cell: Vec<f32> = (BIN_MIN..BIN_MIN + N_BINS)
                 .map(|b| (1.0 - delta) * ((b + 1) as f32 * log_step).exp())
-                .collect()
+                .collect();
+            let lo: Vec<f32> = (BIN_MIN..BIN_MIN + N_BINS)
+                .map(|b| (b as f32 * log_step).exp())
+                .collect();
+            let eb = (0..256)
+                .map(|e| {
+                    let p = f32::from_bits((e as u32).clamp(1, 254) << 23);
+                    lo.iter().rposition(|&l| l <= p).unwrap_or(0) as u16
+                })
+                .collect();
+            (cell, lo, eb)
         } else {
-            Vec::new()
+            (Vec::new(), Vec::new(), Vec::new())
         };
         Self {
             cell_sizes,
+            bin_lo,
+            exp_bin,
             delta,
             capacity,
             log_step,
-            keys: vec![EMPTY; slots],
-            heads: vec![NONE; slots],
-            mask: slots - 1,
-            touched: Vec::with_capacity(capacity * 9),
+            heads: vec![NONE; n_heads],
+            shift: 64 - n_heads.trailing_zeros(),
             nodes: Vec::with_capacity(capacity * 9),
             boxes: Vec::with_capacity(capacity),
         }
@@ -92,11 +117,7 @@ impl Nms {
 
     /// Forgets every kept box.
     pub fn clear(&mut self) {
-        for &t in &self.touched {
-            self.keys[t as usize] = EMPTY;
-            self.heads[t as usize] = NONE;
-        }
-        self.touched.clear();
+        self.heads.fill(NONE);
         self.nodes.clear();
         self.boxes.clear();
     }
@@ -110,10 +131,18 @@ impl Nms {
         self.boxes.len() >= self.capacity
     }
 
+    /// Size bin of a side: the highest `b` with `exp(b * log_step) <= side` (clamped to the table),
+    /// found from the side's binary exponent and a step or two up the bins' lower edges (one octave
+    /// spans `ln 2 / log_step` bins, 2.4 at delta 0.75), instead of a logarithm.
     #[inline]
     fn size_bin(&self, side: f32) -> i32 {
-        let max = BIN_MIN + self.cell_sizes.len() as i32 - 2;
-        ifloor(side.max(1e-3).ln() / self.log_step).clamp(BIN_MIN + 1, max)
+        let side = side.max(1e-3);
+        let e = (side.to_bits() >> 23) as usize & 0xff;
+        let mut i = self.exp_bin[e] as usize;
+        while i + 1 < self.bin_lo.len() && self.bin_lo[i + 1] <= side {
+            i += 1;
+        }
+        (i as i32 + BIN_MIN).clamp(BIN_MIN + 1, BIN_MIN + N_BINS - 2)
     }
 
     /// Cell size of size bin `b`: `(1 - delta)` times the bin's largest side.
@@ -130,45 +159,20 @@ impl Nms {
             | (cy as u16 as u64)
     }
 
+    /// Bucket of a cell key: Fibonacci hashing, the top bits of the product, which depend on every
+    /// bit of the key.
     #[inline]
-    fn slot(&self, key: u64) -> usize {
-        let mut h = key.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        h ^= h >> 29;
-        (h as usize) & self.mask
+    fn bucket(&self, key: u64) -> usize {
+        (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> self.shift) as usize
     }
 
-    /// Table slot of `key`, if present.
-    #[inline]
-    fn find_slot(&self, key: u64) -> Option<usize> {
-        let mut i = self.slot(key);
-        loop {
-            let k = self.keys[i];
-            if k == key {
-                return Some(i);
-            }
-            if k == EMPTY {
-                return None;
-            }
-            i = (i + 1) & self.mask;
-        }
-    }
-
-    fn push(&mut self, key: u64, kept: u32) {
-        let mut i = self.slot(key);
-        loop {
-            let k = self.keys[i];
-            if k == EMPTY {
-                self.keys[i] = key;
-                self.touched.push(i as u32);
-                break;
-            }
-            if k == key {
-                break;
-            }
-            i = (i + 1) & self.mask;
-        }
+    fn push(&mut self, key: u64, b: [f32; 4]) {
+        let i = self.bucket(key);
         let node = self.nodes.len() as u32;
-        self.nodes.push((kept, self.heads[i]));
+        self.nodes.push(Node {
+            b,
+            next: self.heads[i],
+        });
         self.heads[i] = node;
     }
 
@@ -203,17 +207,15 @@ impl Nms {
             (1, 1),
         ];
         for (dx, dy) in ORDER {
-            let key = Self::key(bw, bh, cx + dx, cy + dy);
-            let slot = self.find_slot(key);
-            let Some(slot) = slot else { continue };
+            let slot = self.bucket(Self::key(bw, bh, cx + dx, cy + dy));
             let mut prev = NONE;
             let mut n = self.heads[slot];
             while n != NONE {
-                let (k, next) = self.nodes[n as usize];
-                if iou_at_least(&self.boxes[k as usize], &b, self.delta) {
+                let Node { b: k, next } = self.nodes[n as usize];
+                if iou_at_least(&k, &b, self.delta) {
                     if prev != NONE {
-                        self.nodes[prev as usize].1 = next;
-                        self.nodes[n as usize].1 = self.heads[slot];
+                        self.nodes[prev as usize].next = next;
+                        self.nodes[n as usize].next = self.heads[slot];
                         self.heads[slot] = n;
                     }
                     return false;
@@ -222,14 +224,13 @@ impl Nms {
                 n = next;
             }
         }
-        let id = self.boxes.len() as u32;
         self.boxes.push(b);
         for nbh in bh - 1..=bh + 1 {
             let sy = self.cell_size(nbh);
             for nbw in bw - 1..=bw + 1 {
                 let sx = self.cell_size(nbw);
                 let key = Self::key(nbw, nbh, ifloor(mx / sx), ifloor(my / sy));
-                self.push(key, id);
+                self.push(key, b);
             }
         }
         true

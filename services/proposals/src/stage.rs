@@ -69,6 +69,10 @@ pub struct ProcessStats {
     pub t_hist_s: f64,
     pub t_collect_s: f64,
     pub t_sort_s: f64,
+    /// The greedy NMS offers (projection excluded): summed over groups, and of the slowest group
+    /// (the critical path of the NMS phase).
+    pub t_offer_s: f64,
+    pub t_offer_max_s: f64,
 }
 
 /// A candidate slot: a group's template at an orientation on a plane.
@@ -616,6 +620,8 @@ impl ProposalStage {
             stats.offered += c.offered;
             stats.t_collect_s += c.t_collect_s;
             stats.t_sort_s += c.t_sort_s;
+            stats.t_offer_s += c.t_offer_s;
+            stats.t_offer_max_s = stats.t_offer_max_s.max(c.t_offer_s);
             if gi * chunk != written {
                 out.copy_within(gi * chunk..gi * chunk + c.written, written);
             }
@@ -637,6 +643,7 @@ struct RankCounts {
     written: usize,
     t_collect_s: f64,
     t_sort_s: f64,
+    t_offer_s: f64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -821,8 +828,8 @@ fn offer_sorted(
 ) -> bool {
     let ns = c.slots.len();
     let nz = c.nz;
-    let templates = &g.templates;
     for batch in cands.chunks(PROJECT_BATCH) {
+        let templates = &g.templates;
         let boxes = &mut g.boxes[..batch.len()];
         boxes
             .par_chunks_mut(PROJECT_CHUNK)
@@ -839,23 +846,41 @@ fn offer_sorted(
                     });
                 }
             });
-        for (&(e, _), b) in batch.iter().zip(boxes.iter()) {
-            let Some((cb, b2)) = *b else { continue };
-            counts.offered += 1;
-            if g.nms.offer(b2) {
-                out[counts.written] = Proposal {
-                    class: cb.class,
-                    template: cb.template,
-                    location: cb.location,
-                    size: cb.size,
-                    yaw: cb.yaw,
-                    energy: e,
-                    bbox2d: b2,
-                };
-                counts.written += 1;
-                if counts.written >= limit {
-                    return true;
-                }
+        let t_offer = std::time::Instant::now();
+        let full = offer_batch(g, batch, out, limit, counts);
+        counts.t_offer_s += t_offer.elapsed().as_secs_f64();
+        if full {
+            return true;
+        }
+    }
+    false
+}
+
+/// The sequential half of [`offer_sorted`]: one projected batch offered in order; true when `limit`
+/// proposals are written.
+fn offer_batch(
+    g: &mut GroupState,
+    batch: &[(f32, u32)],
+    out: &mut [Proposal],
+    limit: usize,
+    counts: &mut RankCounts,
+) -> bool {
+    for (&(e, _), b) in batch.iter().zip(&g.boxes[..batch.len()]) {
+        let Some((cb, b2)) = *b else { continue };
+        counts.offered += 1;
+        if g.nms.offer(b2) {
+            out[counts.written] = Proposal {
+                class: cb.class,
+                template: cb.template,
+                location: cb.location,
+                size: cb.size,
+                yaw: cb.yaw,
+                energy: e,
+                bbox2d: b2,
+            };
+            counts.written += 1;
+            if counts.written >= limit {
+                return true;
             }
         }
     }

@@ -176,8 +176,8 @@ impl PostProcessor {
                     row[x0..x0 + MED_LANES].copy_from_slice(&med9(&mut p, c));
                 }
             } else if w >= 3 {
-                for x in 1..w - 1 {
-                    row[x] = at(x, x - 1, x + 1);
+                for (x, o) in row.iter_mut().enumerate().take(w - 1).skip(1) {
+                    *o = at(x, x - 1, x + 1);
                 }
             }
             row[0] = at(0, 0, 1.min(w - 1));
