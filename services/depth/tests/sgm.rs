@@ -163,8 +163,9 @@ fn fast_matches_reference_on_random_images() {
     }
 }
 
-/// The fast SGM splits its work by the rayon thread count it is built under (column stripes, row
-/// blocks whose bottom-up path starts from a state carried across the block boundary): every count
+/// The fast SGM splits its work by the rayon thread count it is built under (column stripes, upper
+/// row blocks swept bottom-up and lower ones top-down, each starting from a vertical-path state
+/// carried across its boundary; 3, 5 and 8 threads give several blocks on both sides): every count
 /// gives the reference's map, bit for bit.
 #[test]
 fn fast_matches_reference_for_every_thread_count() {

@@ -2,11 +2,17 @@
 //!
 //! - The cost volume is never stored: census costs are recomputed per pixel in each pass (62-bit XOR +
 //!   popcount, vectorised), which is cheaper than writing and re-reading 60 MB.
-//! - Pass 1 (top to bottom) runs the top-down path (and, with 8 paths, the two top diagonals) and stores
-//!   it: one byte per `(x, y, d)` for 4 paths (a single path fits a byte), u16 sums for 8 paths. With 4
-//!   paths the columns split into independent stripes, one rayon task each, with no synchronisation.
-//! - Pass 2 (bottom to top) runs, per row, the bottom-up path(s) in column stripes, then left-right and
-//!   right-left at the same time (`rayon::join`), then the WTA in stripes, then the row's left-right check.
+//! - 4 paths: the rows are split into blocks, one per thread, the upper half of the blocks and the
+//!   lower half. Phase 1 runs, per column stripe and with no synchronisation, the top-down path over
+//!   the upper part and the bottom-up path over the lower part at the same time, each stored one byte
+//!   per `(x, y, d)` (a single path fits a byte), each leaving the other part's blocks their entering
+//!   state. Phase 2 sweeps each block away from the middle: upper blocks bottom-up, lower blocks
+//!   top-down, computing the other vertical path on the fly; per row the left-right path, then
+//!   right-left fused with the sum of the four paths and the WTA, then the row's left-right check.
+//!   With two threads every path is computed exactly once per pixel.
+//! - 8 paths: pass 1 (top to bottom) runs the top-down path and the two top diagonals and stores
+//!   their u16 sums; pass 2 (bottom to top) runs, per row, the bottom-up path(s) in column stripes,
+//!   then left-right and right-left at the same time (`rayon::join`), then the WTA in stripes.
 //! - Every buffer is allocated in [`Sgm::new`]; [`Sgm::compute`] allocates nothing.
 // Lane loops index several fixed-size arrays at once; that is what LLVM vectorises.
 #![allow(clippy::needless_range_loop)]
@@ -43,11 +49,19 @@ pub struct Sgm {
     /// Pass-1 result, stripe-major `[stripe][y][x - x0][d]`: u8 with 4 paths (top-down), u16 with 8.
     store8: Vec<u8>,
     store16: Vec<u16>,
-    /// 4 paths only: the bottom-up path's state at the first row of every row block but the top one,
-    /// stripe-major `[stripe][block - 1][x - x0][d]`, and its per-column minimum `[stripe][block - 1][x - x0]`.
-    bnd: Vec<u8>,
-    bnd_min: Vec<u8>,
-    /// 4 paths only: per-stripe bottom-up row states of phase 1, two row slots (`2 * sw * nd` each).
+    /// 4 paths only: the entering state of every phase-2 row block. Upper blocks (`t < t_top`,
+    /// swept bottom-up) start from the bottom-up path at their row `(t + 1) * rpt`: `bnd_a`,
+    /// stripe-major `[stripe][t][x - x0][d]`. Lower blocks (swept top-down) start from the top-down
+    /// path at row `t * rpt - 1`: `bnd_b`, `[stripe][t - t_top][x - x0][d]`. `*_min` hold the per-column
+    /// minima, `[stripe][slot][x - x0]`.
+    bnd_a: Vec<u8>,
+    bnd_a_min: Vec<u8>,
+    bnd_b: Vec<u8>,
+    bnd_b_min: Vec<u8>,
+    /// 4 paths only: phase-2 row blocks in the upper part (the rest are in the lower part).
+    t_top: usize,
+    /// 4 paths only: phase 1's row states, two row slots (`2 * sw * nd`) per sweep, two sweeps
+    /// (upper top-down, lower bottom-up) per stripe.
     v_bu: Vec<u8>,
     /// 4 paths only: phase 2's scratch, one per row block (separate allocations: no cache line is
     /// written by two threads).
@@ -107,15 +121,20 @@ impl Sgm {
             });
         }
         let (w, h, nd) = (width, height, cfg.num_disparities);
-        let n_stripes = rayon::current_num_threads().clamp(1, w);
+        let eight = cfg.paths == Paths::Eight;
+        let threads = rayon::current_num_threads().max(1);
+        // With 4 paths, phase 1 runs two sweeps per stripe (the upper part top-down, the lower part
+        // bottom-up), so half as many stripes keep every thread busy.
+        let n_stripes = if eight { threads } else { threads.div_ceil(2) }.clamp(1, w);
         let sw = w.div_ceil(n_stripes);
         let n_stripes = w.div_ceil(sw);
         let pw = w + 2 * CENSUS_RX;
         let ph = h + 2 * CENSUS_RY;
-        let eight = cfg.paths == Paths::Eight;
-        // Horizontal pass (4 paths): contiguous row blocks, one per thread.
-        let rows_per_task = h.div_ceil(rayon::current_num_threads().clamp(1, h));
+        // Horizontal pass (4 paths): contiguous row blocks, one per thread, the upper half of them
+        // swept bottom-up and the lower half top-down.
+        let rows_per_task = h.div_ceil(threads.clamp(1, h));
         let n_tasks = h.div_ceil(rows_per_task);
+        let t_top = n_tasks.div_ceil(2);
         let four = usize::from(!eight);
         // With 4 paths the diagonal states are one dummy byte per stripe (never read).
         let st = std::array::from_fn(|i| {
@@ -149,16 +168,19 @@ impl Sgm {
                 Vec::new()
             },
             // At least one element per stripe, so that phase 1 zips one chunk per stripe.
-            bnd: vec![0; four * n_stripes * ((n_tasks - 1) * sw * nd).max(1)],
-            bnd_min: vec![0; four * n_stripes * ((n_tasks - 1) * sw).max(1)],
-            v_bu: vec![0; four * n_stripes * (2 * sw * nd + GAP)],
+            bnd_a: vec![0; four * n_stripes * (t_top * sw * nd).max(1)],
+            bnd_a_min: vec![0; four * n_stripes * (t_top * sw).max(1)],
+            bnd_b: vec![0; four * n_stripes * ((n_tasks - t_top) * sw * nd).max(1)],
+            bnd_b_min: vec![0; four * n_stripes * ((n_tasks - t_top) * sw).max(1)],
+            t_top,
+            v_bu: vec![0; four * n_stripes * 2 * (2 * sw * nd + GAP)],
             rows: (0..four * n_tasks)
                 .map(|_| RowScratch::new(w, nd))
                 .collect(),
             rows_per_task,
-            vmin1: vec![0; n_stripes * (sw + GAP)],
+            vmin1: vec![0; 2 * n_stripes * (sw + GAP)],
             vmin2: vec![0; 2 * w],
-            cost_tmp: vec![0; n_stripes * (nd + GAP)],
+            cost_tmp: vec![0; 2 * n_stripes * (nd + GAP)],
             st,
             cost_row: vec![0; if eight { 2 * w * nd } else { 0 }],
             lr: vec![0; if eight { 2 * w * nd } else { 0 }],
@@ -270,76 +292,110 @@ impl Sgm {
             });
     }
 
-    /// 4 paths, phase 1, each column stripe an independent task (no synchronisation): the top-down
-    /// path, stored one byte per `(x, y, d)`, and the bottom-up path from the bottom row up to the
-    /// first row of the second row block, keeping only its state at every block's first row (phase 2
-    /// runs it again, block by block, from there).
+    /// 4 paths, phase 1: per column stripe, two independent sweeps (no synchronisation): the top-down
+    /// path over the upper part (rows `0..m`, `m = t_top * rpt`) and the bottom-up path over the lower
+    /// part (`m..h`), each stored one byte per `(x, y, d)`. Each also leaves the entering state of
+    /// the phase-2 blocks on the other side: the bottom-up sweep at row `m` (and, with more than one
+    /// upper block, continued unstored up to the block boundaries above), the top-down sweep at row
+    /// `m - 1` (and on down to the lower blocks' boundaries). With two threads every path is computed
+    /// once: half a path per pixel in each sweep, against one and a half when phase 1 ran the
+    /// top-down path everywhere and the bottom-up path over the lower block for its boundary.
     fn vertical_four(&mut self) {
         let (w, h, nd, sw, pw, isa) = (self.w, self.h, self.nd, self.sw, self.pw, self.isa);
-        let (p1, lut, rpt) = (self.cfg.p1, &self.lut, self.rows_per_task);
+        let (p1, lut, rpt, t_top) = (self.cfg.p1, &self.lut, self.rows_per_task, self.t_top);
         let (cl, crr, img) = (&self.census_l, &self.crr, &self.pad_l);
-        let nb = h.div_ceil(rpt) - 1;
+        let nblk = h.div_ceil(rpt);
+        let t_bot = nblk - t_top;
+        let m = (t_top * rpt).min(h);
+        let sched = Sched {
+            rpt,
+            t_top,
+            nblk,
+            m,
+        };
+        let slot = 2 * sw * nd + GAP;
         self.store8
             .par_chunks_mut(sw * h * nd)
-            .zip(self.bnd.par_chunks_mut((nb * sw * nd).max(1)))
-            .zip(self.bnd_min.par_chunks_mut((nb * sw).max(1)))
-            .zip(self.v_bu.par_chunks_mut(2 * sw * nd + GAP))
-            .zip(self.cost_tmp.par_chunks_mut(nd + GAP))
-            .zip(self.vmin1.par_chunks_mut(sw + GAP))
+            .zip(self.bnd_a.par_chunks_mut((t_top * sw * nd).max(1)))
+            .zip(self.bnd_a_min.par_chunks_mut((t_top * sw).max(1)))
+            .zip(self.bnd_b.par_chunks_mut((t_bot * sw * nd).max(1)))
+            .zip(self.bnd_b_min.par_chunks_mut((t_bot * sw).max(1)))
+            .zip(self.v_bu.par_chunks_mut(2 * slot))
+            .zip(self.cost_tmp.par_chunks_mut(2 * (nd + GAP)))
+            .zip(self.vmin1.par_chunks_mut(2 * (sw + GAP)))
             .enumerate()
-            .for_each(|(s, (((((td, bnd), bnd_min), state), cost), vmin))| {
-                let geo = Geo { w, h, nd, pw };
-                let ws = td.len() / (h * nd);
-                let (cost, vmin) = (&mut cost[..nd], &mut vmin[..ws]);
-                let state = &mut state[..2 * ws * nd];
-                vertical_stripe(
-                    isa,
-                    geo,
-                    s * sw,
-                    td,
-                    state,
-                    cost,
-                    vmin,
-                    cl,
-                    crr,
-                    img,
-                    p1,
-                    lut,
-                );
-                if nb > 0 {
-                    let bnd = &mut bnd[..nb * ws * nd];
-                    let bnd_min = &mut bnd_min[..nb * ws];
-                    bu_boundaries(
-                        isa,
-                        geo,
-                        s * sw,
-                        rpt,
-                        bnd,
-                        bnd_min,
-                        state,
-                        cost,
-                        vmin,
-                        cl,
-                        crr,
-                        img,
-                        p1,
-                        lut,
-                    );
-                }
-            });
+            .for_each(
+                |(s, (((((((blk, ba), bam), bb), bbm), state), cost), vmin))| {
+                    let geo = Geo { w, h, nd, pw };
+                    let ws = blk.len() / (h * nd);
+                    let (upper, lower) = blk.split_at_mut(m * ws * nd);
+                    let (st_u, st_l) = state.split_at_mut(slot);
+                    let (co_u, co_l) = cost.split_at_mut(nd + GAP);
+                    let (vm_u, vm_l) = vmin.split_at_mut(sw + GAP);
+                    let x0 = s * sw;
+                    let mut down = move || {
+                        sweep_stripe(
+                            isa,
+                            geo,
+                            sched,
+                            true,
+                            x0,
+                            upper,
+                            &mut st_u[..2 * ws * nd],
+                            &mut co_u[..nd],
+                            &mut vm_u[..ws],
+                            &mut bb[..t_bot * ws * nd],
+                            &mut bbm[..t_bot * ws],
+                            cl,
+                            crr,
+                            img,
+                            p1,
+                            lut,
+                        )
+                    };
+                    let up = move || {
+                        sweep_stripe(
+                            isa,
+                            geo,
+                            sched,
+                            false,
+                            x0,
+                            lower,
+                            &mut st_l[..2 * ws * nd],
+                            &mut co_l[..nd],
+                            &mut vm_l[..ws],
+                            &mut ba[..t_top * ws * nd],
+                            &mut bam[..t_top * ws],
+                            cl,
+                            crr,
+                            img,
+                            p1,
+                            lut,
+                        )
+                    };
+                    if t_bot > 0 {
+                        rayon::join(down, up);
+                    } else {
+                        down();
+                    }
+                },
+            );
     }
 
-    /// 4 paths, phase 2: row blocks, one task each, each swept bottom-up: per row, costs, the
-    /// bottom-up and left-right paths, then right-left fused with the sum of all four paths and the
-    /// WTA.
+    /// 4 paths, phase 2: row blocks, one task each. Upper blocks are swept bottom-up, computing the
+    /// bottom-up path on the fly and reading the stored top-down one; lower blocks top-down, the
+    /// other way round. Per row: costs, the on-the-fly vertical and left-right paths, then
+    /// right-left fused with the sum of all four paths and the WTA.
     fn horizontal_four(&mut self, disp: &mut [f32]) {
         let (w, h, nd, sw, pw, isa) = (self.w, self.h, self.nd, self.sw, self.pw, self.isa);
         let (p1, lut, uniq) = (self.cfg.p1, &self.lut, self.cfg.uniqueness);
         let (cl, crr, img) = (&self.census_l, &self.crr, &self.pad_l);
         let geo = Geo { w, h, nd, pw };
-        let rpt = self.rows_per_task;
-        let nb = h.div_ceil(rpt) - 1;
-        let (td, bnd, bnd_min) = (&self.store8, &self.bnd, &self.bnd_min);
+        let (rpt, t_top) = (self.rows_per_task, self.t_top);
+        let t_bot = h.div_ceil(rpt) - t_top;
+        let td = &self.store8;
+        let (bnd_a, bnd_a_min) = (&self.bnd_a, &self.bnd_a_min);
+        let (bnd_b, bnd_b_min) = (&self.bnd_b, &self.bnd_b_min);
         disp.par_chunks_mut(rpt * w)
             .zip(self.best.par_chunks_mut(rpt * w))
             .zip(self.bcost.par_chunks_mut(rpt * w))
@@ -360,20 +416,29 @@ impl Sgm {
                 let (rl, sc, sub) = (&mut rl[..2 * nd], &mut sc[..nd], &mut sub[..2 * w]);
                 let y0 = t * rpt;
                 let rows = d.len() / w;
-                // The bottom-up state below this block (none for the bottom block), into the slot
-                // its first row (the block's last) reads.
-                let mut slot = 0;
-                if t < nb {
+                let down = t >= t_top;
+                // The vertical path's state entering this block (none for a block that starts at
+                // the image's bottom row), into the slot its first row reads.
+                let entering = if down {
+                    Some((bnd_b, bnd_b_min, t_bot, t - t_top))
+                } else if y0 + rows < h {
+                    Some((bnd_a, bnd_a_min, t_top, t))
+                } else {
+                    None
+                };
+                if let Some((bnd, bnd_min, nslots, k)) = entering {
                     let (prev, _) = bu.split_at_mut(w * nd);
                     for x in 0..w {
                         let (s, xl) = (x / sw, x % sw);
                         let ws = sw.min(w - s * sw);
-                        let o = s * sw * nb + t * ws + xl;
+                        let o = s * sw * nslots + k * ws + xl;
                         prev[x * nd..(x + 1) * nd].copy_from_slice(&bnd[o * nd..(o + 1) * nd]);
                         bumin[x] = bnd_min[o];
                     }
                 }
-                for i in (0..rows).rev() {
+                let mut slot = 0;
+                for n in 0..rows {
+                    let i = if down { n } else { rows - 1 - n };
                     let y = y0 + i;
                     let (s0, s1) = bu.split_at_mut(w * nd);
                     let (prev, cur) = if slot == 0 { (&*s0, s1) } else { (&*s1, s0) };
@@ -382,6 +447,7 @@ impl Sgm {
                         isa,
                         geo,
                         y,
+                        down,
                         uniq,
                         cost,
                         lr,
@@ -664,48 +730,6 @@ multiversion! {
     }
 }
 
-multiversion! {
-    /// The top-down path over a column stripe, stored. The path runs in `state` (two row slots of
-    /// the stripe, in cache); each finished row is streamed to `blk` past the cache.
-    fn vertical_stripe(
-        geo: Geo,
-        x0: usize,
-        blk: &mut [u8],
-        state: &mut [u8],
-        cost: &mut [u8],
-        vmin: &mut [u8],
-        cl: &[u64],
-        crr: &[u64],
-        img: &[u8],
-        p1: u8,
-        lut: &[u8; 256],
-    ) {
-        let Geo { w, h, nd, pw } = geo;
-        let ws = blk.len() / (h * nd);
-        let row = ws * nd;
-        for y in 0..h {
-            let crow = &crr[y * (w + nd)..(y + 1) * (w + nd)];
-            let (s0, s1) = state.split_at_mut(row);
-            let (prev, cur) = if y % 2 == 0 { (&*s1, s0) } else { (&*s0, s1) };
-            for xl in 0..ws {
-                let x = x0 + xl;
-                let out = &mut cur[xl * nd..(xl + 1) * nd];
-                if y == 0 {
-                    cost_pixel(cl[y * w + x], crow, x, w, out);
-                    vmin[xl] = min_u8(out);
-                } else {
-                    cost_pixel(cl[y * w + x], crow, x, w, cost);
-                    let p = &prev[xl * nd..(xl + 1) * nd];
-                    let di = (pixel(img, pw, x, y) - pixel(img, pw, x, y - 1)).unsigned_abs();
-                    vmin[xl] = path_step(p, vmin[xl], cost, out, p1, lut[di as usize]);
-                }
-            }
-            stream_copy(&mut blk[y * row..(y + 1) * row], cur);
-        }
-        stream_fence();
-    }
-}
-
 /// `dst.copy_from_slice(src)` with non-temporal stores where the target has them (x86_64: SSE2,
 /// 16-byte aligned `dst`): the store is read back by another pass much later, so writing it through
 /// the cache would only cost a read-for-ownership per line and evict what the pass needs.
@@ -740,19 +764,35 @@ fn stream_fence() {
     }
 }
 
+/// The 4-path row-block schedule phase 1 works to: blocks of `rpt` rows, the first `t_top` of them
+/// (rows `0..m`) upper, the rest lower, `nblk` in all.
+#[derive(Debug, Clone, Copy)]
+struct Sched {
+    rpt: usize,
+    t_top: usize,
+    nblk: usize,
+    m: usize,
+}
+
 multiversion! {
-    /// The bottom-up path over a column stripe from the bottom row up to row `rpt`, unstored: its
-    /// state (and per-column minimum) at every row `k * rpt`, `k >= 1`, goes to block `k - 1` of
-    /// `bnd` (`bnd_min`). `state` holds two row slots of the stripe.
-    fn bu_boundaries(
+    /// One vertical path over a column stripe (`vmin.len()` columns from `x0`), for 4-path phase 1.
+    /// `down`: top-down from row 0, stored for rows `0..m` (`blk` row `y`), then continued unstored
+    /// to the last lower block's entering row; the state after row `t * rpt - 1` (lower block `t`)
+    /// goes to slot `t - t_top` of `bnd` / `bnd_min`. Otherwise bottom-up from row `h - 1`, stored
+    /// for rows `m..h` (`blk` row `y - m`), continued up to row `rpt`; the state at row
+    /// `(t + 1) * rpt` (upper block `t`) goes to slot `t`. The path runs in `state` (two row slots
+    /// of the stripe, in cache); stored rows are streamed past the cache.
+    fn sweep_stripe(
         geo: Geo,
+        sched: Sched,
+        down: bool,
         x0: usize,
-        rpt: usize,
-        bnd: &mut [u8],
-        bnd_min: &mut [u8],
+        blk: &mut [u8],
         state: &mut [u8],
         cost: &mut [u8],
         vmin: &mut [u8],
+        bnd: &mut [u8],
+        bnd_min: &mut [u8],
         cl: &[u64],
         crr: &[u64],
         img: &[u8],
@@ -760,41 +800,64 @@ multiversion! {
         lut: &[u8; 256],
     ) {
         let Geo { w, h, nd, pw } = geo;
+        let Sched { rpt, t_top, nblk, m } = sched;
         let ws = vmin.len();
         let row = ws * nd;
-        for y in (rpt..h).rev() {
+        // Rows swept, in sweep order: `down` covers `0..end`, otherwise `start..h` from the bottom.
+        let (n_rows, n_stored) = if down {
+            let end = if nblk > t_top { ((nblk - 1) * rpt).max(m) } else { m };
+            (end, m)
+        } else {
+            (h.saturating_sub(rpt), h - m)
+        };
+        for n in 0..n_rows {
+            let y = if down { n } else { h - 1 - n };
             let crow = &crr[y * (w + nd)..(y + 1) * (w + nd)];
             let (s0, s1) = state.split_at_mut(row);
-            let (prev, cur) = if (h - 1 - y) % 2 == 0 { (&*s1, s0) } else { (&*s0, s1) };
+            let (prev, cur) = if n % 2 == 0 { (&*s1, s0) } else { (&*s0, s1) };
+            let first = if down { y == 0 } else { y + 1 == h };
             for xl in 0..ws {
                 let x = x0 + xl;
                 let out = &mut cur[xl * nd..(xl + 1) * nd];
-                if y + 1 == h {
+                if first {
                     cost_pixel(cl[y * w + x], crow, x, w, out);
                     vmin[xl] = min_u8(out);
                 } else {
                     cost_pixel(cl[y * w + x], crow, x, w, cost);
                     let p = &prev[xl * nd..(xl + 1) * nd];
-                    let di = (pixel(img, pw, x, y) - pixel(img, pw, x, y + 1)).unsigned_abs();
+                    let yn = if down { y - 1 } else { y + 1 };
+                    let di = (pixel(img, pw, x, y) - pixel(img, pw, x, yn)).unsigned_abs();
                     vmin[xl] = path_step(p, vmin[xl], cost, out, p1, lut[di as usize]);
                 }
             }
-            if y % rpt == 0 {
-                let k = y / rpt - 1;
+            if n < n_stored {
+                let at = if down { y } else { y - m };
+                stream_copy(&mut blk[at * row..(at + 1) * row], cur);
+            }
+            let k = if down {
+                let t = (y + 1) / rpt;
+                ((y + 1) % rpt == 0 && t >= t_top && t < nblk).then(|| t - t_top)
+            } else {
+                (y % rpt == 0 && y >= rpt && y / rpt <= t_top).then(|| y / rpt - 1)
+            };
+            if let Some(k) = k {
                 bnd[k * row..(k + 1) * row].copy_from_slice(cur);
                 bnd_min[k * ws..(k + 1) * ws].copy_from_slice(vmin);
             }
         }
+        stream_fence();
     }
 }
 
 multiversion! {
-    /// 4 paths, one row of phase 2: costs, the bottom-up path (from `bu_prev`, the row below, into
-    /// `bu_cur`, with the per-column minimum `bumin` updated in place) and left-right forward, then
-    /// right-left backward with the sum of all four paths and the WTA.
+    /// 4 paths, one row of phase 2: costs, the on-the-fly vertical path (from `bu_prev`, the row
+    /// above when `down`, else below, into `bu_cur`, with the per-column minimum `bumin` updated in
+    /// place) and left-right forward, then right-left backward with the sum of all four paths (the
+    /// other vertical path read from the store) and the WTA.
     fn row_h(
         geo: Geo,
         y: usize,
+        down: bool,
         uniq: u8,
         cost: &mut [u8],
         lr: &mut [u8],
@@ -822,11 +885,12 @@ multiversion! {
             cost_pixel(cl[y * w + x], crow, x, w, &mut cost[r.clone()]);
             let c = &cost[r.clone()];
             let i0 = pixel(img, pw, x, y);
-            if y + 1 == h {
+            if (down && y == 0) || (!down && y + 1 == h) {
                 bu_cur[r.clone()].copy_from_slice(c);
                 bumin[x] = min_u8(c);
             } else {
-                let di = (i0 - pixel(img, pw, x, y + 1)).unsigned_abs() as usize;
+                let yn = if down { y - 1 } else { y + 1 };
+                let di = (i0 - pixel(img, pw, x, yn)).unsigned_abs() as usize;
                 let p = &bu_prev[r.clone()];
                 bumin[x] = path_step(p, bumin[x], c, &mut bu_cur[r.clone()], p1, lut[di]);
             }
