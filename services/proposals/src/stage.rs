@@ -101,8 +101,12 @@ struct GroupState {
     /// One bin of the first band, gathered from the blocks' regions of `cand`.
     bin_buf: Vec<(f32, u32)>,
     /// Decoded and projected candidates of one batch (`PROJECT_BATCH`), computed in parallel (`None`:
-    /// no 2D box).
+    /// no 2D box); two of them, so that the next batch is prepared while this one is offered.
     boxes: Vec<Option<(CandidateBox, [f32; 4])>>,
+    boxes2: Vec<Option<(CandidateBox, [f32; 4])>>,
+    /// The candidates of those two batches (`PROJECT_BATCH` each).
+    batch: Vec<(f32, u32)>,
+    batch2: Vec<(f32, u32)>,
     nms: Nms,
 }
 
@@ -210,6 +214,9 @@ impl ProposalStage {
                 cand: Vec::with_capacity(cfg.k * cfg.select_factor * 4),
                 bin_buf: Vec::with_capacity(cfg.k * cfg.select_factor * 4),
                 boxes: vec![None; PROJECT_BATCH],
+                boxes2: vec![None; PROJECT_BATCH],
+                batch: Vec::with_capacity(PROJECT_BATCH),
+                batch2: Vec::with_capacity(PROJECT_BATCH),
                 nms: Nms::new(cfg.nms_delta, cfg.k, max_width, max_height),
             });
         }
@@ -816,6 +823,31 @@ fn sort_bin(bin_c: &mut [(f32, u32)], counts: &mut RankCounts) {
     counts.t_sort_s += ts.elapsed().as_secs_f64();
 }
 
+/// Decodes and projects `batch` into `boxes` (same length), in parallel chunks.
+fn project_batch(
+    batch: &[(f32, u32)],
+    boxes: &mut [Option<(CandidateBox, [f32; 4])>],
+    templates: &[Template],
+    c: &RankCtx<'_>,
+) {
+    let (ns, nz) = (c.slots.len(), c.nz);
+    boxes
+        .par_chunks_mut(PROJECT_CHUNK)
+        .zip(batch.par_chunks(PROJECT_CHUNK))
+        .for_each(|(bx, cs)| {
+            for (b, &(_, id)) in bx.iter_mut().zip(cs) {
+                let id = id as usize;
+                let r = id / nz;
+                let (ix, iz) = (r / ns, id % nz);
+                *b = c.slots.get(r % ns).and_then(|sl| {
+                    let (sh, t) = (sl.shape?, templates.get(sl.template)?);
+                    let cb = decode(c.spec, c.plane, t, sl.template, sl.orient, &sh, ix, iz);
+                    Some((cb, project_box(&cb, &c.cam)?))
+                });
+            }
+        });
+}
+
 /// Offers sorted candidates to NMS in order: each batch decoded and projected in parallel first, then
 /// offered one by one. Returns whether `limit` proposals are written.
 fn offer_sorted(
@@ -826,28 +858,11 @@ fn offer_sorted(
     limit: usize,
     counts: &mut RankCounts,
 ) -> bool {
-    let ns = c.slots.len();
-    let nz = c.nz;
     for batch in cands.chunks(PROJECT_BATCH) {
-        let templates = &g.templates;
         let boxes = &mut g.boxes[..batch.len()];
-        boxes
-            .par_chunks_mut(PROJECT_CHUNK)
-            .zip(batch.par_chunks(PROJECT_CHUNK))
-            .for_each(|(bx, cs)| {
-                for (b, &(_, id)) in bx.iter_mut().zip(cs) {
-                    let id = id as usize;
-                    let r = id / nz;
-                    let (ix, iz) = (r / ns, id % nz);
-                    *b = c.slots.get(r % ns).and_then(|sl| {
-                        let (sh, t) = (sl.shape?, templates.get(sl.template)?);
-                        let cb = decode(c.spec, c.plane, t, sl.template, sl.orient, &sh, ix, iz);
-                        Some((cb, project_box(&cb, &c.cam)?))
-                    });
-                }
-            });
+        project_batch(batch, boxes, &g.templates, c);
         let t_offer = std::time::Instant::now();
-        let full = offer_batch(g, batch, out, limit, counts);
+        let full = offer_batch(&mut g.nms, batch, boxes, out, limit, counts);
         counts.t_offer_s += t_offer.elapsed().as_secs_f64();
         if full {
             return true;
@@ -856,19 +871,20 @@ fn offer_sorted(
     false
 }
 
-/// The sequential half of [`offer_sorted`]: one projected batch offered in order; true when `limit`
-/// proposals are written.
+/// The sequential half of NMS: one projected batch (`boxes[i]` of `batch[i]`) offered in order;
+/// true when `limit` proposals are written.
 fn offer_batch(
-    g: &mut GroupState,
+    nms: &mut Nms,
     batch: &[(f32, u32)],
+    boxes: &[Option<(CandidateBox, [f32; 4])>],
     out: &mut [Proposal],
     limit: usize,
     counts: &mut RankCounts,
 ) -> bool {
-    for (&(e, _), b) in batch.iter().zip(&g.boxes[..batch.len()]) {
+    for (&(e, _), b) in batch.iter().zip(boxes) {
         let Some((cb, b2)) = *b else { continue };
         counts.offered += 1;
-        if g.nms.offer(b2) {
+        if nms.offer(b2) {
             out[counts.written] = Proposal {
                 class: cb.class,
                 template: cb.template,
@@ -885,6 +901,65 @@ fn offer_batch(
         }
     }
     false
+}
+
+/// The first band of one group as a stream of sorted batches: bins gathered from the blocks'
+/// regions of `cand` in order, each sorted, into `pending`; a batch is the first `PROJECT_BATCH`
+/// pending candidates (the band is sorted across bins since bins are energy ranges).
+struct FirstBandFeed<'a> {
+    pending: &'a mut Vec<(f32, u32)>,
+    /// Pending candidates already handed out as a batch.
+    head: usize,
+    /// Next bin to gather.
+    next: usize,
+    b1: usize,
+    gi: usize,
+    hist: &'a [u32],
+    cand: &'a [(f32, u32)],
+    first: &'a FirstBands<'a>,
+}
+
+impl FirstBandFeed<'_> {
+    /// Fills `batch` (empty at the band's end) with the next candidates and `boxes` with their
+    /// projections; returns the seconds spent sorting.
+    fn next_batch(
+        &mut self,
+        batch: &mut Vec<(f32, u32)>,
+        boxes: &mut [Option<(CandidateBox, [f32; 4])>],
+        templates: &[Template],
+        c: &RankCtx<'_>,
+    ) -> f64 {
+        let mut sort = RankCounts::default();
+        self.pending.drain(..self.head);
+        self.head = 0;
+        let gb = self.first.groups * BINS;
+        while self.next < self.b1 && self.pending.len() < PROJECT_BATCH {
+            let b = self.next;
+            self.next += 1;
+            if self.hist[b] == 0 {
+                continue;
+            }
+            let s = self.pending.len();
+            for (blk, starts) in self.first.region_start.iter().enumerate() {
+                let k = blk * gb + self.gi * BINS + b;
+                let (n, end) = (
+                    self.first.block_hist[k] as usize,
+                    self.first.block_offs[k] as usize,
+                );
+                let at = starts[self.gi] + end - n;
+                if let Some(seg) = self.cand.get(at..at + n) {
+                    self.pending.extend_from_slice(seg);
+                }
+            }
+            sort_bin(&mut self.pending[s..], &mut sort);
+        }
+        let n = self.pending.len().min(PROJECT_BATCH).min(boxes.len());
+        batch.clear();
+        batch.extend_from_slice(&self.pending[..n]);
+        self.head = n;
+        project_batch(batch, &mut boxes[..n], templates, c);
+        sort.t_sort_s
+    }
 }
 
 /// Band collection (after the first) + greedy NMS for one group.
@@ -905,39 +980,51 @@ fn rank_and_suppress(
     }
     counts.scored = g.hist.iter().map(|&v| v as usize).sum();
     let limit = c.k.min(out.len());
-    // The first band: bins gathered from the blocks' regions (and sorted) when NMS gets near them,
-    // offered a batch of bins at a time.
+    // The first band: bins gathered from the blocks' regions (and sorted) when NMS gets near them;
+    // while one batch is offered (sequential), the next is gathered, sorted and projected on the
+    // other core, so that only the offers stay on the group's critical path.
     let b1 = first.band_end[gi];
-    let gb = first.groups * BINS;
-    let mut bin_buf = std::mem::take(&mut g.bin_buf);
-    bin_buf.clear();
+    let mut pending = std::mem::take(&mut g.bin_buf);
+    pending.clear();
+    let (mut batch_a, mut batch_b) = (std::mem::take(&mut g.batch), std::mem::take(&mut g.batch2));
+    let (mut boxes_a, mut boxes_b) = (std::mem::take(&mut g.boxes), std::mem::take(&mut g.boxes2));
     let mut done = false;
-    for b in 0..b1 {
-        if g.hist[b] == 0 {
-            continue;
-        }
-        let s = bin_buf.len();
-        for (blk, starts) in first.region_start.iter().enumerate() {
-            let k = blk * gb + gi * BINS + b;
-            let (n, end) = (first.block_hist[k] as usize, first.block_offs[k] as usize);
-            let at = starts[gi] + end - n;
-            if let Some(seg) = g.cand.get(at..at + n) {
-                bin_buf.extend_from_slice(seg);
-            }
-        }
-        sort_bin(&mut bin_buf[s..], &mut counts);
-        if bin_buf.len() >= PROJECT_BATCH {
-            if offer_sorted(g, &bin_buf, c, out, limit, &mut counts) {
+    {
+        let mut feed = FirstBandFeed {
+            pending: &mut pending,
+            head: 0,
+            next: 0,
+            b1,
+            gi,
+            hist: &g.hist,
+            cand: &g.cand,
+            first,
+        };
+        let (templates, nms) = (&g.templates, &mut g.nms);
+        counts.t_sort_s += feed.next_batch(&mut batch_a, &mut boxes_a, templates, c);
+        while !batch_a.is_empty() {
+            let n = batch_a.len();
+            let ((full, t_offer), t_sort) = rayon::join(
+                || {
+                    let t = std::time::Instant::now();
+                    let full = offer_batch(nms, &batch_a, &boxes_a[..n], out, limit, &mut counts);
+                    (full, t.elapsed().as_secs_f64())
+                },
+                || feed.next_batch(&mut batch_b, &mut boxes_b, templates, c),
+            );
+            counts.t_offer_s += t_offer;
+            counts.t_sort_s += t_sort;
+            if full {
                 done = true;
                 break;
             }
-            bin_buf.clear();
+            std::mem::swap(&mut batch_a, &mut batch_b);
+            std::mem::swap(&mut boxes_a, &mut boxes_b);
         }
     }
-    if !done && !bin_buf.is_empty() {
-        done = offer_sorted(g, &bin_buf, c, out, limit, &mut counts);
-    }
-    g.bin_buf = bin_buf;
+    g.bin_buf = pending;
+    (g.batch, g.batch2) = (batch_a, batch_b);
+    (g.boxes, g.boxes2) = (boxes_a, boxes_b);
     // Later bands (rare): collected over the group's rows here.
     let (s0, s1, nx) = (g.s0, g.s1, c.nx);
     let group_rows = move || (0..nx).flat_map(move |ix| (s0..s1).map(move |s| ix * ns + s));
