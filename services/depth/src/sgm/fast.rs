@@ -333,19 +333,26 @@ impl Sgm {
                     let (co_u, co_l) = cost.split_at_mut(nd + GAP);
                     let (vm_u, vm_l) = vmin.split_at_mut(sw + GAP);
                     let x0 = s * sw;
-                    let mut down = move || {
+                    // One sweep: direction, its stored rows, row states, cost and minimum scratch,
+                    // and the entering-state slots it fills (the other part's blocks).
+                    let sweep = move |down: bool,
+                                      blk: &mut [u8],
+                                      st: &mut [u8],
+                                      co: &mut [u8],
+                                      vm: &mut [u8],
+                                      (bnd, bnd_min, slots): (&mut [u8], &mut [u8], usize)| {
                         sweep_stripe(
                             isa,
                             geo,
                             sched,
-                            true,
+                            down,
                             x0,
-                            upper,
-                            &mut st_u[..2 * ws * nd],
-                            &mut co_u[..nd],
-                            &mut vm_u[..ws],
-                            &mut bb[..t_bot * ws * nd],
-                            &mut bbm[..t_bot * ws],
+                            blk,
+                            &mut st[..2 * ws * nd],
+                            &mut co[..nd],
+                            &mut vm[..ws],
+                            &mut bnd[..slots * ws * nd],
+                            &mut bnd_min[..slots * ws],
                             cl,
                             crr,
                             img,
@@ -353,26 +360,8 @@ impl Sgm {
                             lut,
                         )
                     };
-                    let up = move || {
-                        sweep_stripe(
-                            isa,
-                            geo,
-                            sched,
-                            false,
-                            x0,
-                            lower,
-                            &mut st_l[..2 * ws * nd],
-                            &mut co_l[..nd],
-                            &mut vm_l[..ws],
-                            &mut ba[..t_top * ws * nd],
-                            &mut bam[..t_top * ws],
-                            cl,
-                            crr,
-                            img,
-                            p1,
-                            lut,
-                        )
-                    };
+                    let mut down = move || sweep(true, upper, st_u, co_u, vm_u, (bb, bbm, t_bot));
+                    let up = move || sweep(false, lower, st_l, co_l, vm_l, (ba, bam, t_top));
                     if t_bot > 0 {
                         rayon::join(down, up);
                     } else {
