@@ -3,42 +3,17 @@
 //! `cargo bench -p prop3d-depth --bench sgm` (set `RAYON_NUM_THREADS=1` for one core).
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use prop3d_depth::sgm::{Paths, Sgm, SgmConfig, SimdChoice, rgb_to_gray};
-use std::path::{Path, PathBuf};
-
-fn kitti_root() -> Option<PathBuf> {
-    let mut dir = Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf();
-    loop {
-        let cand = dir.join("shared/data/kitti");
-        if cand.is_dir() {
-            return Some(cand);
-        }
-        let cand = dir.join("../shared/data/kitti");
-        if cand.is_dir() {
-            return Some(cand);
-        }
-        if !dir.pop() {
-            return None;
-        }
-    }
-}
-
-fn gray(path: &Path) -> (Vec<u8>, usize, usize) {
-    let img = image::open(path).expect("read png").to_rgb8();
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    let mut g = vec![0u8; w * h];
-    rgb_to_gray(img.as_raw(), &mut g).expect("rgb");
-    (g, w, h)
-}
+use prop3d_depth::cli::read_gray;
+use prop3d_depth::sgm::{Paths, Sgm, SgmConfig, SimdChoice};
 
 fn bench(c: &mut Criterion) {
-    let Some(root) = kitti_root() else {
+    let Some(root) = prop3d_kitti::kitti_root() else {
         eprintln!("skipping: shared/data/kitti not found");
         return;
     };
     let dir = root.join("object/training");
-    let (l, w, h) = gray(&dir.join("image_2/000107.png"));
-    let (r, _, _) = gray(&dir.join("image_3/000107.png"));
+    let (l, w, h) = read_gray(&dir.join("image_2/000107.png")).expect("read png");
+    let (r, _, _) = read_gray(&dir.join("image_3/000107.png")).expect("read png");
     let mut g = c.benchmark_group("sgm_1242x375_d128");
     g.throughput(Throughput::Elements((w * h) as u64));
     g.sample_size(30);

@@ -3,31 +3,10 @@
 //!
 //! `cargo run --release -p prop3d-depth --example post_time -- [iterations]`
 
+use prop3d_depth::cli::read_gray;
 use prop3d_depth::sgm::post::{PostProcessor, fill_holes};
-use prop3d_depth::sgm::{Sgm, SgmConfig, rgb_to_gray};
-use std::path::{Path, PathBuf};
+use prop3d_depth::sgm::{Sgm, SgmConfig};
 use std::time::Instant;
-
-fn kitti_root() -> Option<PathBuf> {
-    let mut dir = Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf();
-    loop {
-        let cand = dir.join("shared/data/kitti");
-        if cand.is_dir() {
-            return Some(cand);
-        }
-        if !dir.pop() {
-            return None;
-        }
-    }
-}
-
-fn gray(path: &Path) -> anyhow::Result<(Vec<u8>, usize, usize)> {
-    let img = image::open(path)?.to_rgb8();
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    let mut g = vec![0u8; w * h];
-    rgb_to_gray(img.as_raw(), &mut g)?;
-    Ok((g, w, h))
-}
 
 fn main() -> anyhow::Result<()> {
     let iters: usize = std::env::args()
@@ -36,10 +15,11 @@ fn main() -> anyhow::Result<()> {
         .transpose()?
         .unwrap_or(30)
         .max(1);
-    let root = kitti_root().ok_or_else(|| anyhow::anyhow!("shared/data/kitti not found"))?;
+    let root =
+        prop3d_kitti::kitti_root().ok_or_else(|| anyhow::anyhow!("shared/data/kitti not found"))?;
     let dir = root.join("object/training");
-    let (l, w, h) = gray(&dir.join("image_2/000107.png"))?;
-    let (r, _, _) = gray(&dir.join("image_3/000107.png"))?;
+    let (l, w, h) = read_gray(&dir.join("image_2/000107.png"))?;
+    let (r, _, _) = read_gray(&dir.join("image_3/000107.png"))?;
     let cfg = SgmConfig::default();
     let mut sgm = Sgm::new(w, h, cfg.clone())?;
     let mut raw = vec![0f32; w * h];
