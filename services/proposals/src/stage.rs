@@ -816,11 +816,11 @@ struct FirstBands<'a> {
 }
 
 /// Sorts one bin's candidates by `(energy, id)` (bins are in energy order, so a run of sorted bins is in
-/// that order too).
-fn sort_bin(bin_c: &mut [(f32, u32)], counts: &mut RankCounts) {
+/// that order too); returns the seconds it took.
+fn sort_bin(bin_c: &mut [(f32, u32)]) -> f64 {
     let ts = std::time::Instant::now();
     bin_c.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    counts.t_sort_s += ts.elapsed().as_secs_f64();
+    ts.elapsed().as_secs_f64()
 }
 
 /// Decodes and projects `batch` into `boxes` (same length), in parallel chunks.
@@ -929,7 +929,7 @@ impl FirstBandFeed<'_> {
         templates: &[Template],
         c: &RankCtx<'_>,
     ) -> f64 {
-        let mut sort = RankCounts::default();
+        let mut t_sort = 0.0;
         self.pending.drain(..self.head);
         self.head = 0;
         let gb = self.first.groups * BINS;
@@ -951,14 +951,14 @@ impl FirstBandFeed<'_> {
                     self.pending.extend_from_slice(seg);
                 }
             }
-            sort_bin(&mut self.pending[s..], &mut sort);
+            t_sort += sort_bin(&mut self.pending[s..]);
         }
         let n = self.pending.len().min(PROJECT_BATCH).min(boxes.len());
         batch.clear();
         batch.extend_from_slice(&self.pending[..n]);
         self.head = n;
         project_batch(batch, &mut boxes[..n], templates, c);
-        sort.t_sort_s
+        t_sort
     }
 }
 
@@ -1069,7 +1069,7 @@ fn rank_and_suppress(
         let (mut start, mut offered_to) = (0usize, 0usize);
         for b in b0..b1 {
             let end = (start + g.hist[b] as usize).min(cand.len());
-            sort_bin(&mut cand[start..end], &mut counts);
+            counts.t_sort_s += sort_bin(&mut cand[start..end]);
             start = end;
             if start - offered_to >= PROJECT_BATCH {
                 if offer_sorted(g, &cand[offered_to..start], c, out, limit, &mut counts) {
