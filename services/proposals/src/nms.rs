@@ -34,9 +34,8 @@ pub fn iou2d(a: &[f32; 4], b: &[f32; 4]) -> f32 {
 /// in an open-addressing hash table. For `delta <= 1/2` every kept box is checked.
 #[derive(Debug)]
 pub struct Nms {
-    delta: f32,
+    bins: NmsBins,
     capacity: usize,
-    log_step: f32,
     /// Hash buckets, direct-mapped, no keys: bucket `hash(cell)` heads the list of the kept boxes
     /// inserted under every cell hashing there (`NONE` = empty). Cells that share a bucket only add
     /// boxes to a list, and a list holding more boxes than the cell's can only add IoU tests, never
@@ -44,21 +43,42 @@ pub struct Nms {
     heads: Vec<u32>,
     /// `64 - log2(heads.len())`: the bucket is the top bits of a multiplicative hash.
     shift: u32,
-    /// List nodes: a kept box (inline, so a list walk reads nodes only) and the next node.
+    /// List nodes: the kept box's index in `boxes` and the next node. 8 bytes, so that the heads, the
+    /// nodes and the boxes of 2000 kept boxes (~300 KB) stay in L2; a walk's box reads hit `boxes`,
+    /// which is small enough for L1.
     nodes: Vec<Node>,
     boxes: Vec<[f32; 4]>,
+}
+
+/// The size bins and cell grids of an [`Nms`], without its state: what a query needs, so that the
+/// queries of a batch can be computed in parallel ([`NmsBins::query`]) while an earlier batch is being
+/// offered, leaving only the list walks on the sequential path.
+#[derive(Debug, Clone)]
+pub struct NmsBins {
+    delta: f32,
+    log_step: f32,
     /// `cell_size(b)` for `b` in `BIN_MIN..BIN_MIN + cell_sizes.len()`.
     cell_sizes: Vec<f32>,
     /// Lower edge of every size bin: `bin_lo[i] = exp((BIN_MIN + i) * log_step)`.
     bin_lo: Vec<f32>,
-    /// Per binary exponent `e` of a side (`e + 127` as index), the highest bin whose lower edge is
-    /// at most `2^e`: the search for a side's bin starts there.
+    /// Per binary exponent and top [`SUB_BITS`] mantissa bits of a side (its bits `>> (23 -
+    /// SUB_BITS)`), the highest bin whose lower edge is at most the smallest float with those bits: the
+    /// search for a side's bin starts there.
     exp_bin: Vec<u16>,
+}
+
+/// Where a box's query starts: its size bins and its centre cell in that bins' grid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Query {
+    bw: i32,
+    bh: i32,
+    cx: i32,
+    cy: i32,
 }
 
 #[derive(Debug, Clone, Copy)]
 struct Node {
-    b: [f32; 4],
+    kept: u32,
     next: u32,
 }
 
@@ -68,6 +88,9 @@ const BIN_MIN: i32 = -64;
 /// Number of size bins with a precomputed cell size and lower edge.
 const N_BINS: i32 = 160;
 
+/// Mantissa bits of a side that, with its exponent, index the start of its size-bin search.
+const SUB_BITS: u32 = 5;
+
 /// `floor(x) as i32` without libm (the build's baseline x86-64 has no SSE4.1 `roundss`).
 #[inline]
 fn ifloor(x: f32) -> i32 {
@@ -75,15 +98,13 @@ fn ifloor(x: f32) -> i32 {
     if (i as f32) > x { i - 1 } else { i }
 }
 
-impl Nms {
-    pub fn new(delta: f32, capacity: usize, _width: u32, _height: u32) -> Self {
+impl NmsBins {
+    pub fn new(delta: f32) -> Self {
         let log_step = if delta > 0.5 {
             (1.0 / delta).ln()
         } else {
             f32::INFINITY
         };
-        // About 4 buckets per inserted node (9 per kept box).
-        let n_heads = (capacity * 9 * 4).next_power_of_two().max(64);
         let (cell_sizes, bin_lo, exp_bin) = if log_step.is_finite() {
             let cell: Vec<f32> = (BIN_MIN..BIN_MIN + N_BINS)
                 .map(|b| (1.0 - delta) * ((b + 1) as f32 * log_step).exp())
@@ -91,9 +112,9 @@ impl Nms {
             let lo: Vec<f32> = (BIN_MIN..BIN_MIN + N_BINS)
                 .map(|b| (b as f32 * log_step).exp())
                 .collect();
-            let eb = (0..256)
-                .map(|e| {
-                    let p = f32::from_bits((e as u32).clamp(1, 254) << 23);
+            let eb = (0..1u32 << (8 + SUB_BITS))
+                .map(|k| {
+                    let p = f32::from_bits(k << (23 - SUB_BITS));
                     lo.iter().rposition(|&l| l <= p).unwrap_or(0) as u16
                 })
                 .collect();
@@ -102,12 +123,70 @@ impl Nms {
             (Vec::new(), Vec::new(), Vec::new())
         };
         Self {
+            delta,
+            log_step,
             cell_sizes,
             bin_lo,
             exp_bin,
-            delta,
+        }
+    }
+
+    /// Size bin of a side: the highest `b` with `exp(b * log_step) <= side` (clamped to the table),
+    /// found from the side's exponent and top mantissa bits and at most one step up the bins' lower
+    /// edges (a table entry spans 1/32 octave, less than a bin for any delta below 0.97; a bin spans
+    /// 0.42 octave at delta 0.75), instead of a logarithm. The step is an add, not a branch: the loop
+    /// after it only runs for delta >= 0.97.
+    #[inline]
+    fn size_bin(&self, side: f32) -> i32 {
+        let side = side.max(1e-3);
+        let k = (side.to_bits() >> (23 - SUB_BITS)) as usize & ((1 << (8 + SUB_BITS)) - 1);
+        let mut i = self.exp_bin[k] as usize;
+        let n = self.bin_lo.len();
+        i += (i + 1 < n && self.bin_lo[(i + 1).min(n - 1)] <= side) as usize;
+        while i + 1 < n && self.bin_lo[i + 1] <= side {
+            i += 1;
+        }
+        (i as i32 + BIN_MIN).clamp(BIN_MIN + 1, BIN_MIN + N_BINS - 2)
+    }
+
+    /// Cell size of size bin `b`: `(1 - delta)` times the bin's largest side.
+    #[inline]
+    fn cell_size(&self, b: i32) -> f32 {
+        self.cell_sizes[(b - BIN_MIN) as usize]
+    }
+
+    /// The query of box `b` (any box; [`Nms::offer_query`] rejects degenerate ones). Pure, so a batch's
+    /// queries can be computed in parallel.
+    #[inline]
+    pub fn query(&self, b: &[f32; 4]) -> Query {
+        if !self.log_step.is_finite() {
+            return Query {
+                bw: 0,
+                bh: 0,
+                cx: 0,
+                cy: 0,
+            };
+        }
+        let (w, h) = (b[2] - b[0], b[3] - b[1]);
+        let (mx, my) = (0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3]));
+        let (bw, bh) = (self.size_bin(w), self.size_bin(h));
+        let (sx, sy) = (self.cell_size(bw), self.cell_size(bh));
+        Query {
+            bw,
+            bh,
+            cx: ifloor(mx / sx),
+            cy: ifloor(my / sy),
+        }
+    }
+}
+
+impl Nms {
+    pub fn new(delta: f32, capacity: usize, _width: u32, _height: u32) -> Self {
+        // About 1-2 buckets per inserted node (9 per kept box): a shared bucket only lengthens a list.
+        let n_heads = (capacity * 9).next_power_of_two().max(64);
+        Self {
+            bins: NmsBins::new(delta),
             capacity,
-            log_step,
             heads: vec![NONE; n_heads],
             shift: 64 - n_heads.trailing_zeros(),
             nodes: Vec::with_capacity(capacity * 9),
@@ -131,26 +210,6 @@ impl Nms {
         self.boxes.len() >= self.capacity
     }
 
-    /// Size bin of a side: the highest `b` with `exp(b * log_step) <= side` (clamped to the table),
-    /// found from the side's binary exponent and a step or two up the bins' lower edges (one octave
-    /// spans `ln 2 / log_step` bins, 2.4 at delta 0.75), instead of a logarithm.
-    #[inline]
-    fn size_bin(&self, side: f32) -> i32 {
-        let side = side.max(1e-3);
-        let e = (side.to_bits() >> 23) as usize & 0xff;
-        let mut i = self.exp_bin[e] as usize;
-        while i + 1 < self.bin_lo.len() && self.bin_lo[i + 1] <= side {
-            i += 1;
-        }
-        (i as i32 + BIN_MIN).clamp(BIN_MIN + 1, BIN_MIN + N_BINS - 2)
-    }
-
-    /// Cell size of size bin `b`: `(1 - delta)` times the bin's largest side.
-    #[inline]
-    fn cell_size(&self, b: i32) -> f32 {
-        self.cell_sizes[(b - BIN_MIN) as usize]
-    }
-
     #[inline]
     fn key(bw: i32, bh: i32, cx: i32, cy: i32) -> u64 {
         ((bw as u16 as u64) << 48)
@@ -166,33 +225,42 @@ impl Nms {
         (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> self.shift) as usize
     }
 
-    fn push(&mut self, key: u64, b: [f32; 4]) {
+    fn push(&mut self, key: u64, kept: u32) {
         let i = self.bucket(key);
         let node = self.nodes.len() as u32;
         self.nodes.push(Node {
-            b,
+            kept,
             next: self.heads[i],
         });
         self.heads[i] = node;
     }
 
+    /// The size bins and cell grids (for [`NmsBins::query`]).
+    pub fn bins(&self) -> &NmsBins {
+        &self.bins
+    }
+
     /// Offers the next-best box; returns whether it was kept.
     pub fn offer(&mut self, b: [f32; 4]) -> bool {
+        let q = self.bins.query(&b);
+        self.offer_query(b, q)
+    }
+
+    /// [`Nms::offer`] with the box's query computed beforehand (`q` must be `self.bins().query(&b)`).
+    pub fn offer_query(&mut self, b: [f32; 4], q: Query) -> bool {
         if self.is_full() || !(b[2] > b[0] && b[3] > b[1]) {
             return false;
         }
-        if !self.log_step.is_finite() {
-            if self.boxes.iter().any(|k| iou_at_least(k, &b, self.delta)) {
+        let delta = self.bins.delta;
+        if !self.bins.log_step.is_finite() {
+            if self.boxes.iter().any(|k| iou_at_least(k, &b, delta)) {
                 return false;
             }
             self.boxes.push(b);
             return true;
         }
-        let (w, h) = (b[2] - b[0], b[3] - b[1]);
+        let Query { bw, bh, cx, cy } = q;
         let (mx, my) = (0.5 * (b[0] + b[2]), 0.5 * (b[1] + b[3]));
-        let (bw, bh) = (self.size_bin(w), self.size_bin(h));
-        let (sx, sy) = (self.cell_size(bw), self.cell_size(bh));
-        let (cx, cy) = (ifloor(mx / sx), ifloor(my / sy));
         // The centre cell first; a suppressing box moves to the front of its list, since the next
         // candidates (its 3D neighbours) are most likely suppressed by it again.
         const ORDER: [(i32, i32); 9] = [
@@ -211,8 +279,8 @@ impl Nms {
             let mut prev = NONE;
             let mut n = self.heads[slot];
             while n != NONE {
-                let Node { b: k, next } = self.nodes[n as usize];
-                if iou_at_least(&k, &b, self.delta) {
+                let Node { kept, next } = self.nodes[n as usize];
+                if iou_at_least(&self.boxes[kept as usize], &b, delta) {
                     if prev != NONE {
                         self.nodes[prev as usize].next = next;
                         self.nodes[n as usize].next = self.heads[slot];
@@ -224,13 +292,14 @@ impl Nms {
                 n = next;
             }
         }
+        let kept = self.boxes.len() as u32;
         self.boxes.push(b);
         for nbh in bh - 1..=bh + 1 {
-            let sy = self.cell_size(nbh);
+            let sy = self.bins.cell_size(nbh);
             for nbw in bw - 1..=bw + 1 {
-                let sx = self.cell_size(nbw);
+                let sx = self.bins.cell_size(nbw);
                 let key = Self::key(nbw, nbh, ifloor(mx / sx), ifloor(my / sy));
-                self.push(key, b);
+                self.push(key, kept);
             }
         }
         true

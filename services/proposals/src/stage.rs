@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use crate::Error;
 use crate::grid::{BuildStats, Camera, GridSpec, RoadPlane, VoxelGrids};
 use crate::model::{ProposalModel, Template, Variant, Weights};
-use crate::nms::Nms;
+use crate::nms::{Nms, NmsBins, Query};
 use crate::sweep::{self, BoxShape, ORIENTATIONS, PLANES, RowJob};
 
 /// Histogram bins of the ranking.
@@ -102,13 +102,18 @@ struct GroupState {
     bin_buf: Vec<(f32, u32)>,
     /// Decoded and projected candidates of one batch (`PROJECT_BATCH`), computed in parallel (`None`:
     /// no 2D box); two of them, so that the next batch is prepared while this one is offered.
-    boxes: Vec<Option<(CandidateBox, [f32; 4])>>,
-    boxes2: Vec<Option<(CandidateBox, [f32; 4])>>,
+    boxes: Vec<Option<Projected>>,
+    boxes2: Vec<Option<Projected>>,
     /// The candidates of those two batches (`PROJECT_BATCH` each).
     batch: Vec<(f32, u32)>,
     batch2: Vec<(f32, u32)>,
     nms: Nms,
+    /// A copy of `nms`'s size bins, read by the parallel projection while `nms` takes offers.
+    bins: NmsBins,
 }
+
+/// A decoded candidate, its 2D box and that box's NMS query.
+type Projected = (CandidateBox, [f32; 4], Query);
 
 /// Candidates decoded and projected in parallel before the sequential greedy NMS takes them in order.
 /// NMS stops at `k` kept, so up to one batch is projected for nothing; small enough for that, large
@@ -218,6 +223,7 @@ impl ProposalStage {
                 batch: Vec::with_capacity(PROJECT_BATCH),
                 batch2: Vec::with_capacity(PROJECT_BATCH),
                 nms: Nms::new(cfg.nms_delta, cfg.k, max_width, max_height),
+                bins: NmsBins::new(cfg.nms_delta),
             });
         }
         if let Some(big) = slots
@@ -826,8 +832,9 @@ fn sort_bin(bin_c: &mut [(f32, u32)]) -> f64 {
 /// Decodes and projects `batch` into `boxes` (same length), in parallel chunks.
 fn project_batch(
     batch: &[(f32, u32)],
-    boxes: &mut [Option<(CandidateBox, [f32; 4])>],
+    boxes: &mut [Option<Projected>],
     templates: &[Template],
+    bins: &NmsBins,
     c: &RankCtx<'_>,
 ) {
     let (ns, nz) = (c.slots.len(), c.nz);
@@ -842,7 +849,8 @@ fn project_batch(
                 *b = c.slots.get(r % ns).and_then(|sl| {
                     let (sh, t) = (sl.shape?, templates.get(sl.template)?);
                     let cb = decode(c.spec, c.plane, t, sl.template, sl.orient, &sh, ix, iz);
-                    Some((cb, project_box(&cb, &c.cam)?))
+                    let b2 = project_box(&cb, &c.cam)?;
+                    Some((cb, b2, bins.query(&b2)))
                 });
             }
         });
@@ -860,7 +868,7 @@ fn offer_sorted(
 ) -> bool {
     for batch in cands.chunks(PROJECT_BATCH) {
         let boxes = &mut g.boxes[..batch.len()];
-        project_batch(batch, boxes, &g.templates, c);
+        project_batch(batch, boxes, &g.templates, &g.bins, c);
         let t_offer = std::time::Instant::now();
         let full = offer_batch(&mut g.nms, batch, boxes, out, limit, counts);
         counts.t_offer_s += t_offer.elapsed().as_secs_f64();
@@ -876,15 +884,15 @@ fn offer_sorted(
 fn offer_batch(
     nms: &mut Nms,
     batch: &[(f32, u32)],
-    boxes: &[Option<(CandidateBox, [f32; 4])>],
+    boxes: &[Option<Projected>],
     out: &mut [Proposal],
     limit: usize,
     counts: &mut RankCounts,
 ) -> bool {
     for (&(e, _), b) in batch.iter().zip(boxes) {
-        let Some((cb, b2)) = *b else { continue };
+        let Some((cb, b2, q)) = *b else { continue };
         counts.offered += 1;
-        if nms.offer(b2) {
+        if nms.offer_query(b2, q) {
             out[counts.written] = Proposal {
                 class: cb.class,
                 template: cb.template,
@@ -925,8 +933,9 @@ impl FirstBandFeed<'_> {
     fn next_batch(
         &mut self,
         batch: &mut Vec<(f32, u32)>,
-        boxes: &mut [Option<(CandidateBox, [f32; 4])>],
+        boxes: &mut [Option<Projected>],
         templates: &[Template],
+        bins: &NmsBins,
         c: &RankCtx<'_>,
     ) -> f64 {
         let mut t_sort = 0.0;
@@ -957,7 +966,7 @@ impl FirstBandFeed<'_> {
         batch.clear();
         batch.extend_from_slice(&self.pending[..n]);
         self.head = n;
-        project_batch(batch, &mut boxes[..n], templates, c);
+        project_batch(batch, &mut boxes[..n], templates, bins, c);
         t_sort
     }
 }
@@ -1000,8 +1009,8 @@ fn rank_and_suppress(
             cand: &g.cand,
             first,
         };
-        let (templates, nms) = (&g.templates, &mut g.nms);
-        counts.t_sort_s += feed.next_batch(&mut batch_a, &mut boxes_a, templates, c);
+        let (templates, bins, nms) = (&g.templates, &g.bins, &mut g.nms);
+        counts.t_sort_s += feed.next_batch(&mut batch_a, &mut boxes_a, templates, bins, c);
         while !batch_a.is_empty() {
             let n = batch_a.len();
             let ((full, t_offer), t_sort) = rayon::join(
@@ -1010,7 +1019,7 @@ fn rank_and_suppress(
                     let full = offer_batch(nms, &batch_a, &boxes_a[..n], out, limit, &mut counts);
                     (full, t.elapsed().as_secs_f64())
                 },
-                || feed.next_batch(&mut batch_b, &mut boxes_b, templates, c),
+                || feed.next_batch(&mut batch_b, &mut boxes_b, templates, bins, c),
             );
             counts.t_offer_s += t_offer;
             counts.t_sort_s += t_sort;
