@@ -37,6 +37,8 @@ pub struct ProposalsSection {
     pub nms_delta: f32,
     pub variant: Variant,
     pub select_factor: usize,
+    /// Instruction set of the hot loops: `auto` (default), `avx2` or `portable`.
+    pub simd: prop3d_simd::SimdChoice,
     /// Model folder (default: deploy/models of the installation).
     pub model_dir: Option<PathBuf>,
     /// Image size the 2D boxes refer to when the depth frame carries no disparity map (LIDAR mode).
@@ -53,6 +55,7 @@ impl Default for ProposalsSection {
             nms_delta: s.nms_delta,
             variant: s.variant,
             select_factor: s.select_factor,
+            simd: s.simd,
             model_dir: None,
             image_width: 1242,
             image_height: 375,
@@ -68,6 +71,7 @@ impl ProposalsSection {
             nms_delta: self.nms_delta,
             variant: self.variant,
             select_factor: self.select_factor,
+            simd: self.simd,
         }
     }
 }

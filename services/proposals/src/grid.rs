@@ -28,6 +28,8 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use prop3d_simd::{Isa, SimdChoice, multiversion};
+
 use crate::Error;
 use crate::integral::{add_block_carries, add_plane, build_slab_prefix};
 use crate::sweep::MAX_NZ;
@@ -125,7 +127,7 @@ impl GridSpec {
     }
 
     /// Height above the road of the centre of layer `l` (m).
-    #[inline]
+    #[inline(always)]
     pub fn layer_center_height(&self, l: usize) -> f32 {
         (l as f32 - self.below_road_layers as f32 + 0.5) * self.voxel_m
     }
@@ -173,7 +175,7 @@ impl Camera {
     }
 
     /// Projects a rectified-camera point: `(u, v, w)` with `w` the homogeneous depth (~ z).
-    #[inline]
+    #[inline(always)]
     pub fn project(&self, x: f32, y: f32, z: f32) -> (f32, f32, f32) {
         let p = &self.p2;
         let w = p[8] * x + p[9] * y + p[10] * z + p[11];
@@ -218,7 +220,7 @@ impl RoadPlane {
     }
 
     /// Road height `y` under `(x, z)`.
-    #[inline]
+    #[inline(always)]
     pub fn y_at(&self, x: f32, z: f32) -> f32 {
         let [a, b, c, d] = self.coeffs;
         -(a * x + c * z + d) / b
@@ -301,6 +303,22 @@ pub struct VoxelGrids {
     carry: Vec<u32>,
     camera: Option<Camera>,
     plane: Option<RoadPlane>,
+    /// Instruction set of the build's loops (every one gives the same bits).
+    isa: Isa,
+}
+
+/// What every build task reads (see [`VoxelGrids::build_accumulators`]).
+struct BuildCtx<'a> {
+    spec: &'a GridSpec,
+    dims: Dims,
+    occ: &'a [u8],
+    prior_q: &'a [u32],
+    depth: &'a [f32],
+    dw: usize,
+    dh: usize,
+    plane: RoadPlane,
+    cam: Camera,
+    rectified: bool,
 }
 
 impl VoxelGrids {
@@ -355,7 +373,18 @@ impl VoxelGrids {
             nv,
             camera: None,
             plane: None,
+            isa: Isa::detect(SimdChoice::Auto),
         })
+    }
+
+    /// Instruction set of the build's loops.
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// Chooses the instruction set of the build's loops (every one gives the same bits).
+    pub fn set_isa(&mut self, isa: Isa) {
+        self.isa = isa;
     }
 
     pub fn spec(&self) -> &GridSpec {
@@ -405,7 +434,7 @@ impl VoxelGrids {
     }
 
     /// One accumulator row: `I_vol[x][l][0..=nz]`.
-    #[inline]
+    #[inline(always)]
     pub fn row(&self, vol: usize, x: usize, l: usize) -> &[u32] {
         let nz1 = self.dims.nz + 1;
         let start = ((vol * (self.dims.nx + 1) + x) * (self.dims.nl + 1) + l) * nz1;
@@ -614,12 +643,9 @@ impl VoxelGrids {
         let spec = &self.spec;
         let occ = &self.occ;
         let prior_q = &self.prior_q;
-        let ds = spec.depth_downsample as f32;
         let dw = (cam.width as usize).div_ceil(spec.depth_downsample as usize);
         let dh = (cam.height as usize).div_ceil(spec.depth_downsample as usize);
         let depth = &self.depth[..dw * dh + 1];
-        let (img_w, img_h) = (cam.width as f32, cam.height as f32);
-        let s = spec.voxel_m;
         let rectified = cam.p2[1] == 0.0 && cam.p2[8] == 0.0 && cam.p2[9] == 0.0;
         let per0 = nx.div_ceil(VOL0_PARTS.min(nx).max(1)).max(1);
         let mut tasks: [(usize, usize, &mut [u32]); MAX_BUILD_TASKS] = Default::default();
@@ -638,97 +664,22 @@ impl VoxelGrids {
                 x0 = x1;
             }
         }
-        tasks[..nt].par_iter_mut().for_each(|(vol, x0, region)| {
-            let (vol, x0) = (*vol, *x0);
-            // Per-column road height and projection (free-space volume only).
-            let mut col_y = [0f32; MAX_NZ];
-            let mut col_zc = [0f32; MAX_NZ];
-            let mut col_w = [0f32; MAX_NZ];
-            let mut col_iw = [0f32; MAX_NZ];
-            // Depth pixel column of the column centre, or `NOT_IN_VIEW` (behind the camera or
-            // beside the image).
-            let mut col_pu = [0u32; MAX_NZ];
-            let mut pix = [0u32; MAX_NZ];
-            for j in 0..region.len() / vplane {
-                let ix = x0 + j;
-                let (done, todo) = region.split_at_mut(j * vplane);
-                let slab = &mut todo[..vplane];
-                let xc = spec.x_min + (ix as f32 + 0.5) * s;
-                if vol == VOL_OCC_NF {
-                    for iz in 0..nz {
-                        let zc = spec.z_min + (iz as f32 + 0.5) * s;
-                        col_zc[iz] = zc;
-                        col_y[iz] = plane.y_at(xc, zc);
-                        let (u, _, w) = cam.project(xc, col_y[iz], zc);
-                        col_w[iz] = w;
-                        col_iw[iz] = 1.0 / w;
-                        col_pu[iz] = if w > 0.1 && u >= 0.0 && u < img_w {
-                            ((u / ds) as usize).min(dw - 1) as u32
-                        } else {
-                            NOT_IN_VIEW
-                        };
-                    }
-                }
-                for l in 0..nl {
-                    let orow = &occ[(ix * nl + l) * nz..(ix * nl + l + 1) * nz];
-                    let dst = &mut slab[(l + 1) * (nz + 1) + 1..(l + 2) * (nz + 1)];
-                    match vol {
-                        VOL_OCC_NF if rectified => {
-                            // u and w do not depend on y for a rectified P2: they come from the
-                            // column; v is `Camera::project`'s expression. First the depth pixel
-                            // of every voxel centre (the sentinel past the image where the centre
-                            // is not in view), in a loop that vectorises; then one lookup each.
-                            let hl = spec.layer_center_height(l);
-                            let p = &cam.p2;
-                            let a = p[4] * xc;
-                            let sentinel = (dw * dh) as u32;
-                            for iz in 0..nz {
-                                let yc = col_y[iz] - hl;
-                                let v = (a + p[5] * yc + p[6] * col_zc[iz] + p[7]) * col_iw[iz];
-                                let pu = col_pu[iz];
-                                let inside = pu != NOT_IN_VIEW && v >= 0.0 && v < img_h;
-                                // `v / ds` is in [0, 8192) where used, so i32 truncates as usize.
-                                let pv = ((v / ds) as i32).clamp(0, dh as i32 - 1) as u32;
-                                pix[iz] = if inside {
-                                    pv * dw as u32 + pu
-                                } else {
-                                    sentinel
-                                };
-                            }
-                            for iz in 0..nz {
-                                let free = orow[iz] == 0 && col_w[iz] < depth[pix[iz] as usize];
-                                dst[iz] = orow[iz] as u32 | (((!free) as u32) << NF_SHIFT);
-                            }
-                        }
-                        VOL_OCC_NF => {
-                            let hl = spec.layer_center_height(l);
-                            for iz in 0..nz {
-                                let zc = col_zc[iz];
-                                let (u, v, w) = cam.project(xc, col_y[iz] - hl, zc);
-                                let inside =
-                                    w > 0.1 && u >= 0.0 && u < img_w && v >= 0.0 && v < img_h;
-                                let free = orow[iz] == 0 && inside && {
-                                    let pi = ((v / ds) as usize).min(dh - 1) * dw
-                                        + ((u / ds) as usize).min(dw - 1);
-                                    w < depth[pi]
-                                };
-                                dst[iz] = orow[iz] as u32 | (((!free) as u32) << NF_SHIFT);
-                            }
-                        }
-                        _ => {
-                            let q = prior_q[(vol - VOL_HEIGHT) * nl + l];
-                            for (d, &o) in dst.iter_mut().zip(orow) {
-                                *d = q * o as u32;
-                            }
-                        }
-                    }
-                }
-                build_slab_prefix(slab, nl, nz);
-                if j > 0 {
-                    add_plane(slab, &done[(j - 1) * vplane..]);
-                }
-            }
-        });
+        let ctx = BuildCtx {
+            spec,
+            dims: self.dims,
+            occ,
+            prior_q,
+            depth,
+            dw,
+            dh,
+            plane,
+            cam,
+            rectified,
+        };
+        let isa = self.isa;
+        tasks[..nt]
+            .par_iter_mut()
+            .for_each(|(vol, x0, region)| build_task(isa, *vol, *x0, region, &ctx));
         if let Some(slabs) = self
             .integral
             .get_mut(VOL_OCC_NF * vol_len + vplane..vol_len)
@@ -765,5 +716,116 @@ impl VoxelGrids {
             out.push(self.prior_q[p * self.dims.nl + l] * occupied as u32);
         }
         Some(out)
+    }
+}
+
+multiversion! {
+    /// One build task: slabs `x0..` of volume `vol` into `region` (their values, each slab's 2D
+    /// prefix, and the previous slab of the task added).
+    fn build_task(vol: usize, x0: usize, region: &mut [u32], c: &BuildCtx<'_>) {
+        let BuildCtx {
+            spec,
+            dims: Dims { nx: _, nl, nz },
+            occ,
+            prior_q,
+            depth,
+            dw,
+            dh,
+            plane,
+            cam,
+            rectified,
+        } = *c;
+        let vplane = (nl + 1) * (nz + 1);
+        let ds = spec.depth_downsample as f32;
+        let (img_w, img_h) = (cam.width as f32, cam.height as f32);
+        let s = spec.voxel_m;
+        // Per-column road height and projection (free-space volume only).
+        let mut col_y = [0f32; MAX_NZ];
+        let mut col_zc = [0f32; MAX_NZ];
+        let mut col_w = [0f32; MAX_NZ];
+        let mut col_iw = [0f32; MAX_NZ];
+        // Depth pixel column of the column centre, or `NOT_IN_VIEW` (behind the camera or
+        // beside the image).
+        let mut col_pu = [0u32; MAX_NZ];
+        let mut pix = [0u32; MAX_NZ];
+        for j in 0..region.len() / vplane {
+            let ix = x0 + j;
+            let (done, todo) = region.split_at_mut(j * vplane);
+            let slab = &mut todo[..vplane];
+            let xc = spec.x_min + (ix as f32 + 0.5) * s;
+            if vol == VOL_OCC_NF {
+                for iz in 0..nz {
+                    let zc = spec.z_min + (iz as f32 + 0.5) * s;
+                    col_zc[iz] = zc;
+                    col_y[iz] = plane.y_at(xc, zc);
+                    let (u, _, w) = cam.project(xc, col_y[iz], zc);
+                    col_w[iz] = w;
+                    col_iw[iz] = 1.0 / w;
+                    col_pu[iz] = if w > 0.1 && u >= 0.0 && u < img_w {
+                        ((u / ds) as usize).min(dw - 1) as u32
+                    } else {
+                        NOT_IN_VIEW
+                    };
+                }
+            }
+            for l in 0..nl {
+                let orow = &occ[(ix * nl + l) * nz..(ix * nl + l + 1) * nz];
+                let dst = &mut slab[(l + 1) * (nz + 1) + 1..(l + 2) * (nz + 1)];
+                match vol {
+                    VOL_OCC_NF if rectified => {
+                        // u and w do not depend on y for a rectified P2: they come from the
+                        // column; v is `Camera::project`'s expression. First the depth pixel
+                        // of every voxel centre (the sentinel past the image where the centre
+                        // is not in view), in a loop that vectorises; then one lookup each.
+                        let hl = spec.layer_center_height(l);
+                        let p = &cam.p2;
+                        let a = p[4] * xc;
+                        let sentinel = (dw * dh) as u32;
+                        for iz in 0..nz {
+                            let yc = col_y[iz] - hl;
+                            let v = (a + p[5] * yc + p[6] * col_zc[iz] + p[7]) * col_iw[iz];
+                            let pu = col_pu[iz];
+                            let inside = pu != NOT_IN_VIEW && v >= 0.0 && v < img_h;
+                            // `v / ds` is in [0, 8192) where used, so i32 truncates as usize.
+                            let pv = ((v / ds) as i32).clamp(0, dh as i32 - 1) as u32;
+                            pix[iz] = if inside {
+                                pv * dw as u32 + pu
+                            } else {
+                                sentinel
+                            };
+                        }
+                        for iz in 0..nz {
+                            let free = orow[iz] == 0 && col_w[iz] < depth[pix[iz] as usize];
+                            dst[iz] = orow[iz] as u32 | (((!free) as u32) << NF_SHIFT);
+                        }
+                    }
+                    VOL_OCC_NF => {
+                        let hl = spec.layer_center_height(l);
+                        for iz in 0..nz {
+                            let zc = col_zc[iz];
+                            let (u, v, w) = cam.project(xc, col_y[iz] - hl, zc);
+                            let inside =
+                                w > 0.1 && u >= 0.0 && u < img_w && v >= 0.0 && v < img_h;
+                            let free = orow[iz] == 0 && inside && {
+                                let pi = ((v / ds) as usize).min(dh - 1) * dw
+                                    + ((u / ds) as usize).min(dw - 1);
+                                w < depth[pi]
+                            };
+                            dst[iz] = orow[iz] as u32 | (((!free) as u32) << NF_SHIFT);
+                        }
+                    }
+                    _ => {
+                        let q = prior_q[(vol - VOL_HEIGHT) * nl + l];
+                        for (d, &o) in dst.iter_mut().zip(orow) {
+                            *d = q * o as u32;
+                        }
+                    }
+                }
+            }
+            build_slab_prefix(slab, nl, nz);
+            if j > 0 {
+                add_plane(slab, &done[(j - 1) * vplane..]);
+            }
+        }
     }
 }

@@ -130,7 +130,8 @@ impl IntegralVolume {
 }
 
 /// In-place 2D prefix sum of one `(nl+1) x (nz+1)` slab whose rows `1..=nl`, columns `1..=nz` hold voxel
-/// values; row 0 and column 0 are set to 0.
+/// values; row 0 and column 0 are set to 0. Inlined into its callers' instruction-set builds.
+#[inline(always)]
 pub fn build_slab_prefix(slab: &mut [u32], nl: usize, nz: usize) {
     let w = nz + 1;
     slab[..w].iter_mut().for_each(|v| *v = 0);
@@ -149,7 +150,7 @@ pub fn build_slab_prefix(slab: &mut [u32], nl: usize, nz: usize) {
 }
 
 /// `dst[i] += src[i]` (wrapping), the step of the prefix sum along `x`. Auto-vectorised.
-#[inline]
+#[inline(always)]
 pub fn add_plane(dst: &mut [u32], src: &[u32]) {
     for (d, s) in dst.iter_mut().zip(src) {
         *d = d.wrapping_add(*s);

@@ -136,7 +136,7 @@ impl NmsBins {
     /// edges (a table entry spans 1/32 octave, less than a bin for any delta below 0.97; a bin spans
     /// 0.42 octave at delta 0.75), instead of a logarithm. The step is an add, not a branch: the loop
     /// after it only runs for delta >= 0.97.
-    #[inline]
+    #[inline(always)]
     fn size_bin(&self, side: f32) -> i32 {
         let side = side.max(1e-3);
         let k = (side.to_bits() >> (23 - SUB_BITS)) as usize & ((1 << (8 + SUB_BITS)) - 1);
@@ -150,14 +150,14 @@ impl NmsBins {
     }
 
     /// Cell size of size bin `b`: `(1 - delta)` times the bin's largest side.
-    #[inline]
+    #[inline(always)]
     fn cell_size(&self, b: i32) -> f32 {
         self.cell_sizes[(b - BIN_MIN) as usize]
     }
 
     /// The query of box `b` (any box; [`Nms::offer_query`] rejects degenerate ones). Pure, so a batch's
     /// queries can be computed in parallel.
-    #[inline]
+    #[inline(always)]
     pub fn query(&self, b: &[f32; 4]) -> Query {
         if !self.log_step.is_finite() {
             return Query {

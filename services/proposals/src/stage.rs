@@ -13,6 +13,7 @@
 //! the candidates in `(energy, id)` order.
 
 use prop3d_frames::Proposal;
+use prop3d_simd::{Isa, SimdChoice, multiversion};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -37,6 +38,8 @@ pub struct StageConfig {
     pub variant: Variant,
     /// The first ranking band holds about `select_factor * k` candidates.
     pub select_factor: usize,
+    /// Instruction set of the hot loops (`auto`, `avx2` or `portable`; every one gives the same bits).
+    pub simd: SimdChoice,
 }
 
 impl Default for StageConfig {
@@ -47,6 +50,7 @@ impl Default for StageConfig {
             nms_delta: 0.75,
             variant: Variant::ClassDependent,
             select_factor: 64,
+            simd: SimdChoice::Auto,
         }
     }
 }
@@ -140,6 +144,8 @@ pub struct ProposalStage {
     block_hist: Vec<u32>,
     /// Per block of `x` and group: write cursors of the first band's counting sort, region-relative.
     block_offs: Vec<u32>,
+    /// Instruction set of the hot loops.
+    isa: Isa,
 }
 
 /// One decoded candidate.
@@ -246,7 +252,11 @@ impl ProposalStage {
         }
         let grow = sweep::grow_voxels(cfg.grid.voxel_m);
         let block_bins = RANK_CHUNKS * groups.len() * BINS;
+        let isa = Isa::detect(cfg.simd);
+        let mut grids = grids;
+        grids.set_isa(isa);
         Ok(Self {
+            isa,
             block_hist: vec![0; block_bins],
             block_offs: vec![0; block_bins],
             energies: vec![f32::INFINITY; rows * d.nz],
@@ -388,6 +398,7 @@ impl ProposalStage {
         let groups = &self.groups;
         let slots = &self.slots;
         let grow = self.grow;
+        let isa = self.isa;
         // One task per x: all slots of all groups, so the accumulator slabs a task reads are shared by
         // every slot and stay in cache.
         self.energies
@@ -396,42 +407,9 @@ impl ProposalStage {
             .zip(self.row_span.par_chunks_mut(ns))
             .enumerate()
             .for_each(|(ix, ((rows, ranges), spans))| {
-                for (((sl, out), range), sp) in slots
-                    .iter()
-                    .zip(rows.chunks_mut(d.nz))
-                    .zip(ranges)
-                    .zip(spans)
-                {
-                    let Some(shape) = sl.shape else {
-                        out.iter_mut().for_each(|e| *e = f32::INFINITY);
-                        *range = (f32::INFINITY, f32::NEG_INFINITY);
-                        *sp = (0, 0);
-                        continue;
-                    };
-                    let g = &groups[sl.group];
-                    let far = if shape.plane == 0 {
-                        0
-                    } else {
-                        sweep::far_start(grids, &shape, ix)
-                    };
-                    let first_iz = far.max(sweep::view_start(grids, &shape, ix, &camera));
-                    let job = RowJob {
-                        grids,
-                        prior: g.prior,
-                        shape,
-                        ix,
-                        grow,
-                        weights: g.weights,
-                        first_iz,
-                    };
-                    *range = sweep::sweep_row(&job, out);
-                    *sp = if range.0 < f32::INFINITY {
-                        let (a, b) = sweep::finite_span(out);
-                        (a as u32, b as u32)
-                    } else {
-                        (0, 0)
-                    };
-                }
+                score_x(
+                    isa, ix, rows, ranges, spans, grids, groups, slots, grow, &camera,
+                )
             });
         let t2 = std::time::Instant::now();
         Ok(ProcessStats {
@@ -465,7 +443,9 @@ impl ProposalStage {
         if chunk == 0 {
             return Ok((0, stats));
         }
+        let isa = self.isa;
         let ctx = RankCtx {
+            isa,
             energies: &self.energies,
             row_range: &self.row_range,
             row_span: &self.row_span,
@@ -500,29 +480,12 @@ impl ProposalStage {
         // Histograms: blocks of x in parallel, all groups at once.
         let gb = n_groups * BINS;
         let nxb = d.nx.div_ceil(RANK_CHUNKS);
-        let ns = ctx.slots.len();
         let th = std::time::Instant::now();
         self.block_hist
             .par_chunks_mut(gb)
             .enumerate()
             .for_each(|(c, h)| {
-                h.iter_mut().for_each(|v| *v = 0);
-                for ix in (c * nxb)..((c + 1) * nxb).min(d.nx) {
-                    for (s, sl) in ctx.slots.iter().enumerate() {
-                        let r = ix * ns + s;
-                        if ctx.row_range[r].0 == f32::INFINITY {
-                            continue;
-                        }
-                        let bn = binning[sl.group];
-                        let hg = &mut h[sl.group * BINS..(sl.group + 1) * BINS];
-                        let (a, b) = span(ctx.row_span[r], d.nz);
-                        for &e in &ctx.energies[r * d.nz + a..r * d.nz + b] {
-                            if e < f32::INFINITY {
-                                hg[bn.bin(e)] += 1;
-                            }
-                        }
-                    }
-                }
+                hist_block(isa, c * nxb..((c + 1) * nxb).min(d.nx), h, &ctx, &binning)
             });
         // Merge, and choose each group's first band [0, b1).
         let target = (ctx.factor * ctx.k).max(1);
@@ -582,31 +545,8 @@ impl ProposalStage {
                 .zip(regions.par_iter_mut())
                 .enumerate()
                 .for_each(|(c, (offs, regs))| {
-                    for ix in (c * nxb)..((c + 1) * nxb).min(d.nx) {
-                        for (s, sl) in ctx.slots.iter().enumerate() {
-                            let (gi, r) = (sl.group, ix * ns + s);
-                            let (bn, b1) = (binning[gi], band_end[gi]);
-                            let rr = ctx.row_range[r];
-                            if rr.0 == f32::INFINITY || bn.bin(rr.0) >= b1 {
-                                continue;
-                            }
-                            let (o, reg) = (&mut offs[gi * BINS..(gi + 1) * BINS], &mut regs[gi]);
-                            let (a, b) = span(ctx.row_span[r], d.nz);
-                            let row = &ctx.energies[r * d.nz + a..r * d.nz + b];
-                            for (i, &e) in row.iter().enumerate() {
-                                if e < f32::INFINITY {
-                                    let b = bn.bin(e);
-                                    if b < b1 {
-                                        let at = &mut o[b];
-                                        if let Some(slot) = reg.get_mut(*at as usize) {
-                                            *slot = (e, (r * d.nz + a + i) as u32);
-                                        }
-                                        *at += 1;
-                                    }
-                                }
-                            }
-                        }
-                    }
+                    let xs = c * nxb..((c + 1) * nxb).min(d.nx);
+                    collect_block(isa, xs, offs, regs, &ctx, &binning, &band_end)
                 });
         }
         let t_collect = tc.elapsed().as_secs_f64();
@@ -646,6 +586,127 @@ impl ProposalStage {
     }
 }
 
+multiversion! {
+    /// Scores every slot of row `ix` (see [`ProposalStage::score`]).
+    fn score_x(
+        ix: usize,
+        rows: &mut [f32],
+        ranges: &mut [(f32, f32)],
+        spans: &mut [(u32, u32)],
+        grids: &VoxelGrids,
+        groups: &[GroupState],
+        slots: &[Slot],
+        grow: usize,
+        camera: &Camera,
+    ) {
+        let nz = grids.dims().nz;
+        for (((sl, out), range), sp) in slots
+            .iter()
+            .zip(rows.chunks_mut(nz))
+            .zip(ranges)
+            .zip(spans)
+        {
+            let Some(shape) = sl.shape else {
+                out.iter_mut().for_each(|e| *e = f32::INFINITY);
+                *range = (f32::INFINITY, f32::NEG_INFINITY);
+                *sp = (0, 0);
+                continue;
+            };
+            let g = &groups[sl.group];
+            let far = if shape.plane == 0 {
+                0
+            } else {
+                sweep::far_start(grids, &shape, ix)
+            };
+            let first_iz = far.max(sweep::view_start(grids, &shape, ix, camera));
+            let job = RowJob {
+                grids,
+                prior: g.prior,
+                shape,
+                ix,
+                grow,
+                weights: g.weights,
+                first_iz,
+            };
+            *range = sweep::sweep_row(&job, out);
+            *sp = if range.0 < f32::INFINITY {
+                let (a, b) = sweep::finite_span(out);
+                (a as u32, b as u32)
+            } else {
+                (0, 0)
+            };
+        }
+    }
+}
+
+multiversion! {
+    /// Histogram of one block of `x` (all groups, `h[group * BINS + bin]`).
+    fn hist_block(
+        xs: std::ops::Range<usize>,
+        h: &mut [u32],
+        ctx: &RankCtx<'_>,
+        binning: &[Binning; MAX_GROUPS],
+    ) {
+        h.iter_mut().for_each(|v| *v = 0);
+        let ns = ctx.slots.len();
+        for ix in xs {
+            for (s, sl) in ctx.slots.iter().enumerate() {
+                let r = ix * ns + s;
+                if ctx.row_range[r].0 == f32::INFINITY {
+                    continue;
+                }
+                let bn = binning[sl.group];
+                let hg = &mut h[sl.group * BINS..(sl.group + 1) * BINS];
+                let (a, b) = span(ctx.row_span[r], ctx.nz);
+                for &e in &ctx.energies[r * ctx.nz + a..r * ctx.nz + b] {
+                    if e < f32::INFINITY {
+                        hg[bn.bin(e)] += 1;
+                    }
+                }
+            }
+        }
+    }
+}
+
+multiversion! {
+    /// The first band's candidates of one block of `x`, counting-sorted into the block's regions.
+    fn collect_block(
+        xs: std::ops::Range<usize>,
+        offs: &mut [u32],
+        regs: &mut [&mut [(f32, u32)]; MAX_GROUPS],
+        ctx: &RankCtx<'_>,
+        binning: &[Binning; MAX_GROUPS],
+        band_end: &[usize; MAX_GROUPS],
+    ) {
+        let (ns, nz) = (ctx.slots.len(), ctx.nz);
+        for ix in xs {
+            for (s, sl) in ctx.slots.iter().enumerate() {
+                let (gi, r) = (sl.group, ix * ns + s);
+                let (bn, b1) = (binning[gi], band_end[gi]);
+                let rr = ctx.row_range[r];
+                if rr.0 == f32::INFINITY || bn.bin(rr.0) >= b1 {
+                    continue;
+                }
+                let (o, reg) = (&mut offs[gi * BINS..(gi + 1) * BINS], &mut regs[gi]);
+                let (a, b) = span(ctx.row_span[r], nz);
+                let row = &ctx.energies[r * nz + a..r * nz + b];
+                for (i, &e) in row.iter().enumerate() {
+                    if e < f32::INFINITY {
+                        let b = bn.bin(e);
+                        if b < b1 {
+                            let at = &mut o[b];
+                            if let Some(slot) = reg.get_mut(*at as usize) {
+                                *slot = (e, (r * nz + a + i) as u32);
+                            }
+                            *at += 1;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// Most groups a stage supports.
 pub const MAX_GROUPS: usize = 8;
 
@@ -661,6 +722,7 @@ struct RankCounts {
 
 #[derive(Debug, Clone, Copy)]
 struct RankCtx<'a> {
+    isa: Isa,
     energies: &'a [f32],
     row_range: &'a [(f32, f32)],
     row_span: &'a [(u32, u32)],
@@ -687,6 +749,7 @@ pub fn sigma_layers(sigma_road_m: f32, voxel_m: f32) -> usize {
 }
 
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn decode(
     spec: &GridSpec,
     plane: RoadPlane,
@@ -714,6 +777,7 @@ fn decode(
 /// plane or misses the image. The extremes of the projection are at the box's corners; for a rectified
 /// `P2` (`p1 = p8 = p9 = 0`) `u` depends on `(x, z)` only and `v` on `(y, z)` only, so 4 + 4 corner
 /// projections with one division per face depth suffice. Other cameras take all 8 corners.
+#[inline(always)]
 pub fn project_box(c: &CandidateBox, cam: &Camera) -> Option<[f32; 4]> {
     let [h, w, l] = c.size;
     let (dx, dz) = if c.yaw == 0.0 { (l, w) } else { (w, l) };
@@ -837,23 +901,34 @@ fn project_batch(
     bins: &NmsBins,
     c: &RankCtx<'_>,
 ) {
-    let (ns, nz) = (c.slots.len(), c.nz);
     boxes
         .par_chunks_mut(PROJECT_CHUNK)
         .zip(batch.par_chunks(PROJECT_CHUNK))
-        .for_each(|(bx, cs)| {
-            for (b, &(_, id)) in bx.iter_mut().zip(cs) {
-                let id = id as usize;
-                let r = id / nz;
-                let (ix, iz) = (r / ns, id % nz);
-                *b = c.slots.get(r % ns).and_then(|sl| {
-                    let (sh, t) = (sl.shape?, templates.get(sl.template)?);
-                    let cb = decode(c.spec, c.plane, t, sl.template, sl.orient, &sh, ix, iz);
-                    let b2 = project_box(&cb, &c.cam)?;
-                    Some((cb, b2, bins.query(&b2)))
-                });
-            }
-        });
+        .for_each(|(bx, cs)| project_chunk(c.isa, cs, bx, templates, bins, c));
+}
+
+multiversion! {
+    /// Decodes and projects one chunk of a batch.
+    fn project_chunk(
+        cs: &[(f32, u32)],
+        bx: &mut [Option<Projected>],
+        templates: &[Template],
+        bins: &NmsBins,
+        c: &RankCtx<'_>,
+    ) {
+        let (ns, nz) = (c.slots.len(), c.nz);
+        for (b, &(_, id)) in bx.iter_mut().zip(cs) {
+            let id = id as usize;
+            let r = id / nz;
+            let (ix, iz) = (r / ns, id % nz);
+            *b = c.slots.get(r % ns).and_then(|sl| {
+                let (sh, t) = (sl.shape?, templates.get(sl.template)?);
+                let cb = decode(c.spec, c.plane, t, sl.template, sl.orient, &sh, ix, iz);
+                let b2 = project_box(&cb, &c.cam)?;
+                Some((cb, b2, bins.query(&b2)))
+            });
+        }
+    }
 }
 
 /// Offers sorted candidates to NMS in order: each batch decoded and projected in parallel first, then

@@ -224,6 +224,7 @@ fn cut<'a>(r: &[&'a [u32]; 4], start: usize, len: usize) -> [&'a [u32]; 4] {
 /// branch-free loop over `z` that reads the 24 accumulator rows and computes the energy directly (it
 /// vectorises); the few edge positions take the clamped scalar path. Both give the same bits: the box sums
 /// are exact integers either way and the energy is one shared expression.
+#[inline(always)]
 pub fn sweep_row(job: &RowJob<'_>, out: &mut [f32]) -> (f32, f32) {
     let g = job.grids;
     let d = g.dims();
@@ -304,7 +305,7 @@ pub fn sweep_row(job: &RowJob<'_>, out: &mut [f32]) -> (f32, f32) {
 
 /// `(first, end)`: the finite values of `v` all lie in `v[first..end]` (`(0, 0)` if there are none), so
 /// that the ranking passes read only that span of a row. Found 16 values (one cache line) at a time.
-#[inline]
+#[inline(always)]
 pub fn finite_span(v: &[f32]) -> (usize, usize) {
     const L: usize = 16;
     let any = |c: &[f32]| c.iter().fold(f32::INFINITY, |a, &e| a.min(e)) < f32::INFINITY;
@@ -326,7 +327,7 @@ pub fn finite_span(v: &[f32]) -> (usize, usize) {
 
 /// Minimum and maximum of the finite values (`(inf, -inf)` if none), in 8 independent lanes so that it
 /// vectorises (min and max are exact, so the lane order does not matter).
-#[inline]
+#[inline(always)]
 pub fn min_max_finite(v: &[f32]) -> (f32, f32) {
     const L: usize = 8;
     let mut lo = [f32::INFINITY; L];
@@ -362,6 +363,7 @@ pub fn min_max_finite(v: &[f32]) -> (f32, f32) {
 
 /// The first `iz` whose candidate centre is farther than `FAR_SAMPLING_M` from the camera, for a row at
 /// lateral voxel `ix` (the far-only planes start there).
+#[inline(always)]
 pub fn far_start(grids: &VoxelGrids, sh: &BoxShape, ix: usize) -> usize {
     let spec = grids.spec();
     let s = spec.voxel_m;
@@ -384,6 +386,7 @@ pub const VIEW_MARGIN_M: f32 = 0.5;
 /// Before it the box lies entirely beside the view, where no in-image point can fall (the clouds are
 /// cropped to the image), so it is empty and is not evaluated. Uses the rectified `P2` (`u = fx x/z +
 /// cx`).
+#[inline(always)]
 pub fn view_start(
     grids: &VoxelGrids,
     sh: &BoxShape,

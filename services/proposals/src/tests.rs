@@ -470,8 +470,8 @@ fn fast_2d_projection_matches_the_eight_corners_and_the_geometry_crate() {
 /// The ranking (block histograms, first band gathered from the blocks' regions, later bands collected
 /// per group) equals the plain definition: every candidate of a group sorted by `(energy, id)`, projected,
 /// and greedy NMS to `k`; with small and large bands, so that later bands are exercised too.
-#[test]
-fn ranking_equals_sorting_every_candidate_then_greedy_nms() {
+/// Three cars on the plane, clutter, and a car and a pedestrian group.
+fn cluttered_scene_and_model() -> (Vec<[f32; 4]>, ProposalModel) {
     let mut rng = Rng(11);
     let plane = RoadPlane::new(PLANE).expect("plane");
     let mut pts = Vec::new();
@@ -504,6 +504,66 @@ fn ranking_equals_sorting_every_candidate_then_greedy_nms() {
     };
     ped.weights = [-0.5, -1.5, -1.0, -0.3];
     model.groups.push(ped);
+    (pts, model)
+}
+
+#[test]
+fn every_instruction_set_gives_the_same_bits() {
+    let (pts, model) = cluttered_scene_and_model();
+    let run = |simd: prop3d_simd::SimdChoice| {
+        let cfg = StageConfig {
+            k: 300,
+            simd,
+            ..StageConfig::default()
+        };
+        let mut stage = ProposalStage::new(cfg, &model, 1242, 375).expect("stage");
+        let mut out = vec![Proposal::default(); stage.max_output()];
+        let (n, _) = stage
+            .process(&pts, PLANE, camera(), &mut out)
+            .expect("process");
+        let d = stage.grids().dims();
+        let mut energies = Vec::new();
+        for s in 0..stage.slots().len() {
+            for ix in 0..d.nx {
+                for iz in 0..d.nz {
+                    energies.push(stage.energy_of(stage.candidate_id(s, ix, iz)).to_bits());
+                }
+            }
+        }
+        let mut sums = Vec::new();
+        for ix in (0..=d.nx).step_by(7) {
+            for l in 0..=d.nl {
+                for v in 0..stage.grids().volumes() {
+                    sums.extend_from_slice(stage.grids().row(v, ix, l));
+                }
+            }
+        }
+        let props: Vec<_> = out[..n]
+            .iter()
+            .map(|p| {
+                (
+                    p.energy.to_bits(),
+                    p.bbox2d.map(f32::to_bits),
+                    p.location.map(f32::to_bits),
+                )
+            })
+            .collect();
+        (props, energies, sums)
+    };
+    let want = run(prop3d_simd::SimdChoice::Portable);
+    assert!(want.0.len() > 100);
+    for simd in [prop3d_simd::SimdChoice::Avx2, prop3d_simd::SimdChoice::Auto] {
+        let got = run(simd);
+        let isa = prop3d_simd::Isa::detect(simd);
+        assert!(got.2 == want.2, "{isa:?}: accumulators differ");
+        assert!(got.1 == want.1, "{isa:?}: energies differ");
+        assert_eq!(got.0, want.0, "{isa:?}: proposals differ");
+    }
+}
+
+#[test]
+fn ranking_equals_sorting_every_candidate_then_greedy_nms() {
+    let (pts, model) = cluttered_scene_and_model();
     // Small bands (later bands run), mid ones, and ones over the projection batch (`PROJECT_BATCH`).
     for (k, select_factor) in [(300usize, 1usize), (120, 40), (200, 64)] {
         let cfg = StageConfig {

@@ -5,91 +5,10 @@
 // Lane loops index several fixed-size arrays at once; that is what LLVM vectorises.
 #![allow(clippy::needless_range_loop)]
 
-use super::{CENSUS_BITS, CENSUS_RX, CENSUS_RY, COST_OUT_OF_VIEW, SimdChoice, census_offsets};
+use super::{CENSUS_BITS, CENSUS_RX, CENSUS_RY, COST_OUT_OF_VIEW, census_offsets};
 
-/// Instruction set the fast kernels were dispatched to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Isa {
-    /// Target baseline only (SSE2 on x86_64, NEON on aarch64).
-    Portable,
-    /// x86_64 AVX2 + BMI2 + POPCNT.
-    Avx2,
-    /// x86_64 AVX-512 F/BW/VL + VPOPCNTDQ.
-    Avx512,
-}
-
-impl Isa {
-    /// The best instruction set this CPU supports, capped by `choice`.
-    pub fn detect(choice: SimdChoice) -> Isa {
-        if choice == SimdChoice::Portable {
-            return Isa::Portable;
-        }
-        #[cfg(target_arch = "x86_64")]
-        {
-            let avx2 = std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("bmi1")
-                && std::arch::is_x86_feature_detected!("bmi2")
-                && std::arch::is_x86_feature_detected!("popcnt")
-                && std::arch::is_x86_feature_detected!("lzcnt")
-                && std::arch::is_x86_feature_detected!("fma");
-            let avx512 = avx2
-                && std::arch::is_x86_feature_detected!("avx512f")
-                && std::arch::is_x86_feature_detected!("avx512bw")
-                && std::arch::is_x86_feature_detected!("avx512vl")
-                && std::arch::is_x86_feature_detected!("avx512dq")
-                && std::arch::is_x86_feature_detected!("avx512vpopcntdq");
-            if avx512 && choice == SimdChoice::Auto {
-                return Isa::Avx512;
-            }
-            if avx2 {
-                return Isa::Avx2;
-            }
-        }
-        Isa::Portable
-    }
-}
-
-/// Defines `fn name(isa: Isa, args..)` that runs `body` compiled for the instruction set `isa` names.
-/// The body and every `#[inline(always)]` helper it calls are compiled three times.
-macro_rules! multiversion {
-    ($(#[$m:meta])* $vis:vis fn $name:ident ( $($arg:ident : $ty:ty),* $(,)? ) $body:block) => {
-        $(#[$m])*
-        #[allow(clippy::too_many_arguments)]
-        $vis fn $name(isa: $crate::sgm::Isa, $($arg: $ty),*) {
-            #[inline(always)]
-            #[allow(clippy::too_many_arguments)]
-            fn generic($($arg: $ty),*) $body
-
-            #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx2,bmi1,bmi2,popcnt,lzcnt,fma")]
-            #[allow(clippy::too_many_arguments)]
-            fn avx2($($arg: $ty),*) {
-                generic($($arg),*)
-            }
-
-            #[cfg(target_arch = "x86_64")]
-            #[target_feature(
-                enable = "avx512f,avx512bw,avx512vl,avx512dq,avx512vpopcntdq,avx2,bmi1,bmi2,popcnt,lzcnt,fma"
-            )]
-            #[allow(clippy::too_many_arguments)]
-            fn avx512($($arg: $ty),*) {
-                generic($($arg),*)
-            }
-
-            match isa {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: `Isa::Avx2` is only produced by `Isa::detect` after runtime detection of
-                // every feature enabled above.
-                $crate::sgm::Isa::Avx2 => unsafe { avx2($($arg),*) },
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: as above, for `Isa::Avx512`.
-                $crate::sgm::Isa::Avx512 => unsafe { avx512($($arg),*) },
-                _ => generic($($arg),*),
-            }
-        }
-    };
-}
-pub(crate) use multiversion;
+pub use prop3d_simd::Isa;
+pub(crate) use prop3d_simd::multiversion;
 
 /// One census row: `out[x]` for `x in 0..w` from the border-replicated padded image (`pw` wide, the
 /// image at offset `(CENSUS_RX, CENSUS_RY)`).

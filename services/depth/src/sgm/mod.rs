@@ -60,16 +60,7 @@ pub enum Paths {
 }
 
 /// Which instruction set the fast kernels use.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum SimdChoice {
-    /// Best the CPU supports (AVX-512BW+VPOPCNTDQ, then AVX2, then portable).
-    Auto,
-    /// Portable code only (what aarch64 and other targets get; autovectorised for the target baseline).
-    Portable,
-    /// AVX2 at most.
-    Avx2,
-}
+pub use prop3d_simd::SimdChoice;
 
 /// SGM parameters. Defaults are tuned on the train-split frames of `stereo2015_to_object.txt`
 /// (see `docs/evaluation.md`).
