@@ -1,4 +1,5 @@
-//! Phase timings of the stage on one real frame, minimum over repetitions (robust on a busy machine):
+//! Phase timings of the stage on one real frame, minimum over repetitions (robust on a busy machine),
+//! and the p50 / max of the whole stage:
 //! `cargo run --release -p prop3d-proposals --example profile -- [ID] [REPS]`.
 
 use prop3d_frames::Proposal;
@@ -28,10 +29,12 @@ fn main() -> anyhow::Result<()> {
     let mut stage = ProposalStage::new(StageConfig::default(), &model, 1242, 376)?;
     let mut out = vec![Proposal::default(); stage.max_output()];
     let mut best = [f64::INFINITY; 9];
+    let mut totals = Vec::with_capacity(reps);
     for _ in 0..reps {
         let t = std::time::Instant::now();
         let (_, s) = stage.process(&points, plane, cam, &mut out)?;
         let total = t.elapsed().as_secs_f64();
+        totals.push(total);
         for (b, v) in best.iter_mut().zip([
             total,
             s.t_grids_s,
@@ -46,8 +49,11 @@ fn main() -> anyhow::Result<()> {
             *b = b.min(v);
         }
     }
+    totals.sort_by(f64::total_cmp);
+    let p50 = totals.get(totals.len() / 2).copied().unwrap_or(0.0);
+    let max = totals.last().copied().unwrap_or(0.0);
     println!(
-        "{id}: {} points, threads {}: min over {reps}: total {:.1} ms, grids {:.1}, scoring {:.1}, rank+nms {:.1} (hist {:.1}, collect {:.1}, sort {:.1}, offers {:.1} summed over groups; slowest group's offers {:.1})",
+        "{id}: {} points, threads {}: min over {reps}: total {:.1} ms, grids {:.1}, scoring {:.1}, rank+nms {:.1} (hist {:.1}, collect {:.1}, sort {:.1}, offers {:.1} summed over groups; slowest group's offers {:.1}); total p50 {:.1} max {:.1}",
         points.len(),
         rayon::current_num_threads(),
         best[0] * 1e3,
@@ -58,7 +64,9 @@ fn main() -> anyhow::Result<()> {
         best[5] * 1e3,
         best[6] * 1e3,
         best[7] * 1e3,
-        best[8] * 1e3
+        best[8] * 1e3,
+        p50 * 1e3,
+        max * 1e3
     );
     Ok(())
 }

@@ -244,10 +244,10 @@ impl ProposalStage {
             });
         }
         let rows = d.nx * slots.len();
-        if rows * d.nz > u32::MAX as usize {
+        if rows * d.nz > u32::MAX as usize || rows > 1 << (32 - RANK_ID_Z_BITS) {
             return Err(Error::BadConfig {
                 field: "grid",
-                reason: "more than 2^32 candidates",
+                reason: "more than 2^32 candidates or 2^21 rows (x voxels times slots)",
             });
         }
         let grow = sweep::grow_voxels(cfg.grid.voxel_m);
@@ -696,7 +696,7 @@ multiversion! {
                         if b < b1 {
                             let at = &mut o[b];
                             if let Some(slot) = reg.get_mut(*at as usize) {
-                                *slot = (e, (r * nz + a + i) as u32);
+                                *slot = (e, rank_id(r, a + i));
                             }
                             *at += 1;
                         }
@@ -734,6 +734,20 @@ struct RankCtx<'a> {
     nz: usize,
     k: usize,
     factor: usize,
+}
+
+/// Bits of `iz` in a ranking id (`row << RANK_ID_Z_BITS | iz`; `nz <= MAX_NZ`). The ranking sorts by
+/// `(energy, id)`, and this id orders candidates as the public one (`row * nz + iz`) does, so the
+/// proposals are the same; it is decoded with a shift instead of a division.
+const RANK_ID_Z_BITS: u32 = 11;
+const RANK_ID_Z_MASK: u32 = (1 << RANK_ID_Z_BITS) - 1;
+const _: () = assert!(sweep::MAX_NZ <= 1 << RANK_ID_Z_BITS);
+
+/// The ranking id of position `iz` of row `r` (see [`RANK_ID_Z_BITS`]; rows < 2^21, checked by
+/// [`ProposalStage::new`]).
+#[inline(always)]
+fn rank_id(r: usize, iz: usize) -> u32 {
+    ((r as u32) << RANK_ID_Z_BITS) | iz as u32
 }
 
 /// A row's span as a valid range of `0..nz` (empty if the stored span is not one).
@@ -889,8 +903,18 @@ struct FirstBands<'a> {
 /// that order too); returns the seconds it took.
 fn sort_bin(bin_c: &mut [(f32, u32)]) -> f64 {
     let ts = std::time::Instant::now();
-    bin_c.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    bin_c.sort_unstable_by_key(|&(e, id)| sort_key(e, id));
     ts.elapsed().as_secs_f64()
+}
+
+/// `(energy, id)` as one integer in the order of `energy.total_cmp` then `id`: IEEE total order of the
+/// bits (negative values flipped, positive ones above them), the id below. One integer compare per
+/// comparison instead of a float compare and a tie test.
+#[inline(always)]
+pub(crate) fn sort_key(e: f32, id: u32) -> u64 {
+    let b = e.to_bits();
+    let ord = if b >> 31 == 1 { !b } else { b | 0x8000_0000 };
+    (u64::from(ord) << 32) | u64::from(id)
 }
 
 /// Decodes and projects `batch` into `boxes` (same length), in parallel chunks.
@@ -916,12 +940,11 @@ multiversion! {
         bins: &NmsBins,
         c: &RankCtx<'_>,
     ) {
-        let (ns, nz) = (c.slots.len(), c.nz);
+        let ns = c.slots.len() as u32;
         for (b, &(_, id)) in bx.iter_mut().zip(cs) {
-            let id = id as usize;
-            let r = id / nz;
-            let (ix, iz) = (r / ns, id % nz);
-            *b = c.slots.get(r % ns).and_then(|sl| {
+            let (r, iz) = (id >> RANK_ID_Z_BITS, (id & RANK_ID_Z_MASK) as usize);
+            let ix = (r / ns) as usize;
+            *b = c.slots.get((r % ns) as usize).and_then(|sl| {
                 let (sh, t) = (sl.shape?, templates.get(sl.template)?);
                 let cb = decode(c.spec, c.plane, t, sl.template, sl.orient, &sh, ix, iz);
                 let b2 = project_box(&cb, &c.cam)?;
@@ -1141,7 +1164,7 @@ fn rank_and_suppress(
                     let b = bn.bin(e);
                     if b >= b0 && b < b1 {
                         let o = &mut g.offs[b];
-                        g.cand[*o as usize] = (e, (r * nz + a + i) as u32);
+                        g.cand[*o as usize] = (e, rank_id(r, a + i));
                         *o += 1;
                     }
                 }

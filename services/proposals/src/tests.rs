@@ -644,3 +644,27 @@ fn finite_span_holds_every_finite_value() {
         }
     }
 }
+
+#[test]
+fn sort_key_orders_as_total_cmp_then_id() {
+    let mut rng = Rng(5);
+    let mut v: Vec<(f32, u32)> = (0..5000)
+        .map(|i| {
+            let e = match i % 5 {
+                0 => -0.0,
+                1 => 0.0,
+                2 => (rng.f() - 0.5) * 1e-30,
+                _ => ((rng.f() - 0.5) * 8.0 * 64.0).round() / 64.0,
+            };
+            (e, (rng.f() * 1000.0) as u32)
+        })
+        .collect();
+    v.push((f32::NEG_INFINITY, 3));
+    v.push((f32::MIN, 3));
+    v.push((f32::MAX, 3));
+    let mut want = v.clone();
+    want.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    v.sort_by_key(|&(e, id)| crate::stage::sort_key(e, id));
+    let bits = |x: &[(f32, u32)]| x.iter().map(|p| (p.0.to_bits(), p.1)).collect::<Vec<_>>();
+    assert_eq!(bits(&v), bits(&want));
+}
