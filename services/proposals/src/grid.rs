@@ -781,22 +781,31 @@ multiversion! {
                         let p = &cam.p2;
                         let a = p[4] * xc;
                         let sentinel = (dw * dh) as u32;
-                        for iz in 0..nz {
-                            let yc = col_y[iz] - hl;
-                            let v = (a + p[5] * yc + p[6] * col_zc[iz] + p[7]) * col_iw[iz];
-                            let pu = col_pu[iz];
-                            let inside = pu != NOT_IN_VIEW && v >= 0.0 && v < img_h;
+                        let (dw32, dh1) = (dw as u32, (dh as i32 - 1).max(0));
+                        // Zipped slices and `&` instead of `&&` and `clamp`: no bounds checks,
+                        // branches or assertions, so both loops vectorise (the second as a gather).
+                        let cols = col_y[..nz]
+                            .iter()
+                            .zip(&col_zc[..nz])
+                            .zip(&col_iw[..nz])
+                            .zip(&col_pu[..nz]);
+                        for (px, (((&cy, &cz), &ciw), &pu)) in pix[..nz].iter_mut().zip(cols) {
+                            let yc = cy - hl;
+                            let v = (a + p[5] * yc + p[6] * cz + p[7]) * ciw;
+                            let inside = (pu != NOT_IN_VIEW) & (v >= 0.0) & (v < img_h);
                             // `v / ds` is in [0, 8192) where used, so i32 truncates as usize.
-                            let pv = ((v / ds) as i32).clamp(0, dh as i32 - 1) as u32;
-                            pix[iz] = if inside {
-                                pv * dw as u32 + pu
-                            } else {
-                                sentinel
-                            };
+                            let pv = ((v / ds) as i32).max(0).min(dh1) as u32;
+                            *px = if inside { pv * dw32 + pu } else { sentinel };
                         }
-                        for iz in 0..nz {
-                            let free = orow[iz] == 0 && col_w[iz] < depth[pix[iz] as usize];
-                            dst[iz] = orow[iz] as u32 | (((!free) as u32) << NF_SHIFT);
+                        let last = depth.len() - 1;
+                        for (((d, &o), &w), &px) in dst
+                            .iter_mut()
+                            .zip(orow)
+                            .zip(&col_w[..nz])
+                            .zip(&pix[..nz])
+                        {
+                            let free = (o == 0) & (w < depth[(px as usize).min(last)]);
+                            *d = o as u32 | (((!free) as u32) << NF_SHIFT);
                         }
                     }
                     VOL_OCC_NF => {

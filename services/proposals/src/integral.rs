@@ -135,14 +135,40 @@ impl IntegralVolume {
 pub fn build_slab_prefix(slab: &mut [u32], nl: usize, nz: usize) {
     let w = nz + 1;
     slab[..w].iter_mut().for_each(|v| *v = 0);
-    for l in 1..=nl {
-        let (above, row) = slab[(l - 1) * w..(l + 1) * w].split_at_mut(w);
+    // Prefix along z of every row, four rows at a time: four independent add chains instead of one
+    // (a row's chain is serial; the rows' are not).
+    let rows = &mut slab[w..(nl + 1) * w];
+    let mut quads = rows.chunks_exact_mut(4 * w);
+    for q in &mut quads {
+        let (r0, rest) = q.split_at_mut(w);
+        let (r1, rest) = rest.split_at_mut(w);
+        let (r2, r3) = rest.split_at_mut(w);
+        let (mut a, mut b, mut c, mut d) = (0u32, 0u32, 0u32, 0u32);
+        for (((x0, x1), x2), x3) in r0[1..]
+            .iter_mut()
+            .zip(r1[1..].iter_mut())
+            .zip(r2[1..].iter_mut())
+            .zip(r3[1..].iter_mut())
+        {
+            a = a.wrapping_add(*x0);
+            b = b.wrapping_add(*x1);
+            c = c.wrapping_add(*x2);
+            d = d.wrapping_add(*x3);
+            (*x0, *x1, *x2, *x3) = (a, b, c, d);
+        }
+        (r0[0], r1[0], r2[0], r3[0]) = (0, 0, 0, 0);
+    }
+    for row in quads.into_remainder().chunks_exact_mut(w) {
         row[0] = 0;
         let mut run = 0u32;
         for v in row[1..].iter_mut() {
             run = run.wrapping_add(*v);
             *v = run;
         }
+    }
+    // Then along l: each row plus the (finished) row above it.
+    for l in 2..=nl {
+        let (above, row) = slab[(l - 1) * w..(l + 1) * w].split_at_mut(w);
         for (v, a) in row.iter_mut().zip(above.iter()) {
             *v = v.wrapping_add(*a);
         }
