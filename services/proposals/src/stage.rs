@@ -944,12 +944,18 @@ multiversion! {
         for (b, &(_, id)) in bx.iter_mut().zip(cs) {
             let (r, iz) = (id >> RANK_ID_Z_BITS, (id & RANK_ID_Z_MASK) as usize);
             let ix = (r / ns) as usize;
-            *b = c.slots.get((r % ns) as usize).and_then(|sl| {
-                let (sh, t) = (sl.shape?, templates.get(sl.template)?);
-                let cb = decode(c.spec, c.plane, t, sl.template, sl.orient, &sh, ix, iz);
-                let b2 = project_box(&cb, &c.cam)?;
-                Some((cb, b2, bins.query(&b2)))
-            });
+            *b = None;
+            let Some(sl) = c.slots.get((r % ns) as usize) else {
+                continue;
+            };
+            let (Some(sh), Some(t)) = (sl.shape, templates.get(sl.template)) else {
+                continue;
+            };
+            let cb = decode(c.spec, c.plane, t, sl.template, sl.orient, &sh, ix, iz);
+            let Some(b2) = project_box(&cb, &c.cam) else {
+                continue;
+            };
+            *b = Some((cb, b2, bins.query(&b2)));
         }
     }
 }
