@@ -308,6 +308,7 @@ pub struct VoxelGrids {
 }
 
 /// What every build task reads (see [`VoxelGrids::build_accumulators`]).
+#[derive(Clone, Copy)]
 struct BuildCtx<'a> {
     spec: &'a GridSpec,
     dims: Dims,
@@ -501,7 +502,6 @@ impl VoxelGrids {
         self.camera = None;
         self.plane = None;
         let stats = self.bin_points(points, plane);
-        self.render_depth(plane, camera);
         self.build_accumulators(plane, camera);
         self.camera = Some(camera);
         self.plane = Some(plane);
@@ -546,17 +546,22 @@ impl VoxelGrids {
         stats
     }
 
-    /// Rasterises every occupied voxel into the z-buffer (see the module docs).
-    fn render_depth(&mut self, plane: RoadPlane, cam: Camera) {
-        let w = (cam.width as usize).div_ceil(self.spec.depth_downsample as usize);
-        let h = (cam.height as usize).div_ceil(self.spec.depth_downsample as usize);
-        self.depth[..w * h]
-            .iter_mut()
-            .for_each(|d| *d = f32::INFINITY);
-        self.depth[w * h] = f32::NEG_INFINITY;
-        for k in 0..self.occupied.len() {
+    /// Rasterises every occupied voxel into the z-buffer `depth` (see the module docs).
+    fn render_depth(
+        depth: &mut [f32],
+        occupied: &[u32],
+        spec: &GridSpec,
+        dims: Dims,
+        plane: RoadPlane,
+        cam: Camera,
+    ) {
+        let w = (cam.width as usize).div_ceil(spec.depth_downsample as usize);
+        let h = (cam.height as usize).div_ceil(spec.depth_downsample as usize);
+        depth[..w * h].iter_mut().for_each(|d| *d = f32::INFINITY);
+        depth[w * h] = f32::NEG_INFINITY;
+        for &idx in occupied {
             let Some((i0, i1, j0, j1, wmin)) =
-                self.voxel_footprint(plane, cam, self.occupied[k] as usize)
+                Self::voxel_footprint(spec, dims, plane, cam, idx as usize)
             else {
                 continue;
             };
@@ -567,7 +572,7 @@ impl VoxelGrids {
             }
             let (i0, i1, j0, j1) = (i0 as usize, i1 as usize, j0 as usize, j1 as usize);
             for j in j0..=j1 {
-                for d in &mut self.depth[j * w + i0..=j * w + i1] {
+                for d in &mut depth[j * w + i0..=j * w + i1] {
                     *d = d.min(wmin);
                 }
             }
@@ -579,21 +584,22 @@ impl VoxelGrids {
     /// along an axis where no pixel centre does, the pixel of the voxel centre. `None` for a voxel
     /// straddling the camera plane (only points within 0.1 m of the camera could create one).
     fn voxel_footprint(
-        &self,
+        spec: &GridSpec,
+        dims: Dims,
         plane: RoadPlane,
         cam: Camera,
         idx: usize,
     ) -> Option<(i64, i64, i64, i64, f32)> {
-        let Dims { nl, nz, .. } = self.dims;
-        let s = self.spec.voxel_m;
-        let ds = self.spec.depth_downsample as f32;
+        let Dims { nl, nz, .. } = dims;
+        let s = spec.voxel_m;
+        let ds = spec.depth_downsample as f32;
         let iz = idx % nz;
         let l = (idx / nz) % nl;
         let ix = idx / (nz * nl);
-        let x0 = self.spec.x_min + ix as f32 * s;
-        let z0 = self.spec.z_min + iz as f32 * s;
+        let x0 = spec.x_min + ix as f32 * s;
+        let z0 = spec.z_min + iz as f32 * s;
         let yr = plane.y_at(x0 + 0.5 * s, z0 + 0.5 * s);
-        let hl = self.spec.layer_center_height(l);
+        let hl = spec.layer_center_height(l);
         let (y_top, y_bot) = (yr - hl - 0.5 * s, yr - hl + 0.5 * s);
         let mut umin = f32::INFINITY;
         let mut umax = f32::NEG_INFINITY;
@@ -645,7 +651,6 @@ impl VoxelGrids {
         let prior_q = &self.prior_q;
         let dw = (cam.width as usize).div_ceil(spec.depth_downsample as usize);
         let dh = (cam.height as usize).div_ceil(spec.depth_downsample as usize);
-        let depth = &self.depth[..dw * dh + 1];
         let rectified = cam.p2[1] == 0.0 && cam.p2[8] == 0.0 && cam.p2[9] == 0.0;
         let per0 = nx.div_ceil(VOL0_PARTS.min(nx).max(1)).max(1);
         let mut tasks: [(usize, usize, &mut [u32]); MAX_BUILD_TASKS] = Default::default();
@@ -664,12 +669,17 @@ impl VoxelGrids {
                 x0 = x1;
             }
         }
+        // The occupancy / free-space tasks come first (VOL_OCC_NF = 0): they need the z-buffer,
+        // the height-prior ones do not. So the z-buffer (serial) is rendered on one core while the
+        // other starts on the priors, and then both take the free-space blocks.
+        let n_occ = tasks[..nt].iter().filter(|t| t.0 == VOL_OCC_NF).count();
+        let (occ_tasks, prior_tasks) = tasks[..nt].split_at_mut(n_occ);
         let ctx = BuildCtx {
             spec,
             dims: self.dims,
             occ,
             prior_q,
-            depth,
+            depth: &[],
             dw,
             dh,
             plane,
@@ -677,9 +687,24 @@ impl VoxelGrids {
             rectified,
         };
         let isa = self.isa;
-        tasks[..nt]
-            .par_iter_mut()
-            .for_each(|(vol, x0, region)| build_task(isa, *vol, *x0, region, &ctx));
+        let (depth, occupied, dims) = (&mut self.depth, &self.occupied, self.dims);
+        rayon::join(
+            || {
+                Self::render_depth(depth, occupied, spec, dims, plane, cam);
+                let ctx = BuildCtx {
+                    depth: &depth[..dw * dh + 1],
+                    ..ctx
+                };
+                occ_tasks
+                    .par_iter_mut()
+                    .for_each(|(vol, x0, region)| build_task(isa, *vol, *x0, region, &ctx));
+            },
+            || {
+                prior_tasks
+                    .par_iter_mut()
+                    .for_each(|(vol, x0, region)| build_task(isa, *vol, *x0, region, &ctx));
+            },
+        );
         if let Some(slabs) = self
             .integral
             .get_mut(VOL_OCC_NF * vol_len + vplane..vol_len)
@@ -704,7 +729,7 @@ impl VoxelGrids {
         let (pi, pj) = ((u / ds).floor() as i64, (v / ds).floor() as i64);
         let blocked = inside
             && self.occupied.iter().any(|&idx| {
-                self.voxel_footprint(plane, cam, idx as usize).is_some_and(
+                Self::voxel_footprint(&self.spec, self.dims, plane, cam, idx as usize).is_some_and(
                     |(i0, i1, j0, j1, wmin)| {
                         (i0..=i1).contains(&pi) && (j0..=j1).contains(&pj) && wmin <= w
                     },
