@@ -192,6 +192,10 @@ pub fn run_on(
     let mut stats = StatsReporter::new(bus, StageId::Proposals, instance)?;
     let mut join = Join2::<DepthFrame, GroundPlaneMsg>::new(JOIN_CAP, JOIN_TIMEOUT_NS);
     let mut rejected = 0u64;
+    // The stage's own time per frame (from both inputs in hand to published), for the p50 / p99 in the
+    // stop line: the sink's "stage proposals" runs from the depth frame's arrival, so it also holds
+    // the wait for the ground plane. A ring of the latest `BUSY_RING`, allocated here.
+    let mut busy = BusyRing::new();
     tracing::info!(?mode, k = section.k, variant = ?section.variant, "proposals ready");
     let listeners = [depth_sub.listener(), ground_sub.listener()];
     let exit = wait_loop(&listeners, Duration::from_millis(200), |wake| {
@@ -241,7 +245,9 @@ pub fn run_on(
                                 PublishError::Fill(never) => match never {},
                             }
                         }
-                        stats.record_busy(now_ns().saturating_sub(t0));
+                        let ns = now_ns().saturating_sub(t0);
+                        stats.record_busy(ns);
+                        busy.push(ns);
                     }
                     Err(e) => {
                         rejected += 1;
@@ -260,11 +266,73 @@ pub fn run_on(
         !stop()
     })?;
     stats.maybe_publish(true);
+    let (p50, p99, max) = busy.summary_ms();
     tracing::info!(
         ?exit,
         frames = publisher.sent(),
         rejected,
+        busy_p50_ms = format!("{p50:.1}"),
+        busy_p99_ms = format!("{p99:.1}"),
+        busy_max_ms = format!("{max:.1}"),
         "proposals stopped"
     );
     Ok(())
+}
+
+/// Busy times kept for the stop line's percentiles.
+const BUSY_RING: usize = 4096;
+
+/// The latest [`BUSY_RING`] busy times (ns), allocation-free after `new`.
+struct BusyRing {
+    v: Vec<u64>,
+    next: usize,
+}
+
+impl BusyRing {
+    fn new() -> Self {
+        Self {
+            v: Vec::with_capacity(BUSY_RING),
+            next: 0,
+        }
+    }
+
+    fn push(&mut self, ns: u64) {
+        if self.v.len() < BUSY_RING {
+            self.v.push(ns);
+        } else {
+            self.v[self.next] = ns;
+        }
+        self.next = (self.next + 1) % BUSY_RING;
+    }
+
+    /// `(p50, p99, max)` in ms (zeros when empty). Sorts a copy: called once, at the stop.
+    fn summary_ms(&self) -> (f64, f64, f64) {
+        let mut s = self.v.clone();
+        s.sort_unstable();
+        let at = |q: f64| {
+            s.get(((s.len() as f64 - 1.0) * q).round() as usize)
+                .map_or(0.0, |&v| v as f64 / 1e6)
+        };
+        (at(0.5), at(0.99), at(1.0))
+    }
+}
+
+#[cfg(test)]
+mod busy_tests {
+    use super::*;
+
+    #[test]
+    fn busy_ring_keeps_the_latest_and_gives_percentiles() {
+        let mut r = BusyRing::new();
+        assert_eq!(r.summary_ms(), (0.0, 0.0, 0.0));
+        // 1..=100 ms, then the ring wraps: the oldest values are overwritten by 1000 ms ones.
+        for ms in 1..=100u64 {
+            r.push(ms * 1_000_000);
+        }
+        assert_eq!(r.summary_ms(), (51.0, 99.0, 100.0));
+        for _ in 0..BUSY_RING {
+            r.push(1_000_000_000);
+        }
+        assert_eq!(r.summary_ms(), (1000.0, 1000.0, 1000.0));
+    }
 }
