@@ -507,6 +507,21 @@ fn cluttered_scene_and_model() -> (Vec<[f32; 4]>, ProposalModel) {
     (pts, model)
 }
 
+/// A stage for `cfg` and `model` that has processed `pts` on the test plane and camera: the stage,
+/// its output buffer and the number of proposals written.
+fn run_stage(
+    cfg: StageConfig,
+    model: &ProposalModel,
+    pts: &[[f32; 4]],
+) -> (ProposalStage, Vec<Proposal>, usize) {
+    let mut stage = ProposalStage::new(cfg, model, 1242, 375).expect("stage");
+    let mut out = vec![Proposal::default(); stage.max_output()];
+    let (n, _) = stage
+        .process(pts, PLANE, camera(), &mut out)
+        .expect("process");
+    (stage, out, n)
+}
+
 #[test]
 fn every_instruction_set_gives_the_same_bits() {
     let (pts, model) = cluttered_scene_and_model();
@@ -516,11 +531,7 @@ fn every_instruction_set_gives_the_same_bits() {
             simd,
             ..StageConfig::default()
         };
-        let mut stage = ProposalStage::new(cfg, &model, 1242, 375).expect("stage");
-        let mut out = vec![Proposal::default(); stage.max_output()];
-        let (n, _) = stage
-            .process(&pts, PLANE, camera(), &mut out)
-            .expect("process");
+        let (stage, out, n) = run_stage(cfg, &model, &pts);
         let d = stage.grids().dims();
         let mut energies = Vec::new();
         for s in 0..stage.slots().len() {
@@ -571,11 +582,7 @@ fn ranking_equals_sorting_every_candidate_then_greedy_nms() {
             select_factor,
             ..StageConfig::default()
         };
-        let mut stage = ProposalStage::new(cfg, &model, 1242, 375).expect("stage");
-        let mut out = vec![Proposal::default(); stage.max_output()];
-        let (n, _) = stage
-            .process(&pts, PLANE, camera(), &mut out)
-            .expect("process");
+        let (stage, out, n) = run_stage(cfg, &model, &pts);
         let mut at = 0;
         for g in 0..stage.groups() {
             // Every candidate of the group from the whole energy array (not the rows' finite spans).
