@@ -196,7 +196,13 @@ pub fn run_on(
     // stop line: the sink's "stage proposals" runs from the depth frame's arrival, so it also holds
     // the wait for the ground plane. A ring of the latest `BUSY_RING`, allocated here.
     let mut busy = BusyRing::new();
-    tracing::info!(?mode, k = section.k, variant = ?section.variant, "proposals ready");
+    tracing::info!(
+        ?mode,
+        k = section.k,
+        variant = ?section.variant,
+        isa = ?proc_.stage.isa(),
+        "proposals ready"
+    );
     let listeners = [depth_sub.listener(), ground_sub.listener()];
     let exit = wait_loop(&listeners, Duration::from_millis(200), |wake| {
         if wake == Wake::Data {

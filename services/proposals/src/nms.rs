@@ -99,6 +99,7 @@ fn ifloor(x: f32) -> i32 {
 }
 
 impl NmsBins {
+    /// The bins and grids of an [`Nms`] with threshold `delta` (the same as `Nms::new(delta, ..)`'s).
     pub fn new(delta: f32) -> Self {
         let log_step = if delta > 0.5 {
             (1.0 / delta).ln()

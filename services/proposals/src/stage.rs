@@ -274,6 +274,11 @@ impl ProposalStage {
         &self.cfg
     }
 
+    /// Instruction set of the hot loops (from `simd` in the config and the CPU).
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
     /// The grids of the last frame.
     pub fn grids(&self) -> &VoxelGrids {
         &self.grids
