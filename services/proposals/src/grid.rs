@@ -378,6 +378,11 @@ impl VoxelGrids {
         })
     }
 
+    /// Instruction set of the build's loops (and of the stage's, which reads it from here).
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
     /// Chooses the instruction set of the build's loops (every one gives the same bits).
     pub fn set_isa(&mut self, isa: Isa) {
         self.isa = isa;

@@ -35,6 +35,14 @@ pub fn iou2d(a: &[f32; 4], b: &[f32; 4]) -> f32 {
 #[derive(Debug)]
 pub struct Nms {
     bins: NmsBins,
+    lists: NmsLists,
+}
+
+/// The state of an [`Nms`]: its kept boxes and their bucket lists. Split from the bins
+/// ([`Nms::split`]) so that one thread can offer to the lists while another computes queries from
+/// the same bins.
+#[derive(Debug)]
+pub struct NmsLists {
     capacity: usize,
     /// Hash buckets, direct-mapped, no keys: bucket `hash(cell)` heads the list of the kept boxes
     /// inserted under every cell hashing there (`NONE` = empty). Cells that share a bucket only add
@@ -187,14 +195,48 @@ impl Nms {
         let n_heads = (capacity * 9).next_power_of_two().max(64);
         Self {
             bins: NmsBins::new(delta),
-            capacity,
-            heads: vec![NONE; n_heads],
-            shift: 64 - n_heads.trailing_zeros(),
-            nodes: Vec::with_capacity(capacity * 9),
-            boxes: Vec::with_capacity(capacity),
+            lists: NmsLists {
+                capacity,
+                heads: vec![NONE; n_heads],
+                shift: 64 - n_heads.trailing_zeros(),
+                nodes: Vec::with_capacity(capacity * 9),
+                boxes: Vec::with_capacity(capacity),
+            },
         }
     }
 
+    /// Forgets every kept box.
+    pub fn clear(&mut self) {
+        self.lists.clear();
+    }
+
+    /// Number of kept boxes.
+    pub fn kept(&self) -> usize {
+        self.lists.kept()
+    }
+
+    pub fn is_full(&self) -> bool {
+        self.lists.is_full()
+    }
+
+    /// The size bins and cell grids (for [`NmsBins::query`]).
+    pub fn bins(&self) -> &NmsBins {
+        &self.bins
+    }
+
+    /// The bins (shared) and the lists (to offer to), borrowed apart.
+    pub fn split(&mut self) -> (&NmsBins, &mut NmsLists) {
+        (&self.bins, &mut self.lists)
+    }
+
+    /// Offers the next-best box; returns whether it was kept.
+    pub fn offer(&mut self, b: [f32; 4]) -> bool {
+        let q = self.bins.query(&b);
+        self.lists.offer_query(&self.bins, b, q)
+    }
+}
+
+impl NmsLists {
     /// Forgets every kept box.
     pub fn clear(&mut self) {
         self.heads.fill(NONE);
@@ -236,24 +278,14 @@ impl Nms {
         self.heads[i] = node;
     }
 
-    /// The size bins and cell grids (for [`NmsBins::query`]).
-    pub fn bins(&self) -> &NmsBins {
-        &self.bins
-    }
-
-    /// Offers the next-best box; returns whether it was kept.
-    pub fn offer(&mut self, b: [f32; 4]) -> bool {
-        let q = self.bins.query(&b);
-        self.offer_query(b, q)
-    }
-
-    /// [`Nms::offer`] with the box's query computed beforehand (`q` must be `self.bins().query(&b)`).
-    pub fn offer_query(&mut self, b: [f32; 4], q: Query) -> bool {
+    /// [`Nms::offer`] with the box's query computed beforehand: `bins` are the ones [`Nms::split`]
+    /// returned with these lists, and `q` is `bins.query(&b)`.
+    pub fn offer_query(&mut self, bins: &NmsBins, b: [f32; 4], q: Query) -> bool {
         if self.is_full() || !(b[2] > b[0] && b[3] > b[1]) {
             return false;
         }
-        let delta = self.bins.delta;
-        if !self.bins.log_step.is_finite() {
+        let delta = bins.delta;
+        if !bins.log_step.is_finite() {
             if self.boxes.iter().any(|k| iou_at_least(k, &b, delta)) {
                 return false;
             }
@@ -296,9 +328,9 @@ impl Nms {
         let kept = self.boxes.len() as u32;
         self.boxes.push(b);
         for nbh in bh - 1..=bh + 1 {
-            let sy = self.bins.cell_size(nbh);
+            let sy = bins.cell_size(nbh);
             for nbw in bw - 1..=bw + 1 {
-                let sx = self.bins.cell_size(nbw);
+                let sx = bins.cell_size(nbw);
                 let key = Self::key(nbw, nbh, ifloor(mx / sx), ifloor(my / sy));
                 self.push(key, kept);
             }

@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use crate::Error;
 use crate::grid::{BuildStats, Camera, GridSpec, RoadPlane, VoxelGrids};
 use crate::model::{ProposalModel, Template, Variant, Weights};
-use crate::nms::{Nms, NmsBins, Query};
+use crate::nms::{Nms, NmsBins, NmsLists, Query};
 use crate::sweep::{self, BoxShape, ORIENTATIONS, PLANES, RowJob};
 
 /// Histogram bins of the ranking.
@@ -112,8 +112,6 @@ struct GroupState {
     batch: Vec<(f32, u32)>,
     batch2: Vec<(f32, u32)>,
     nms: Nms,
-    /// A copy of `nms`'s size bins, read by the parallel projection while `nms` takes offers.
-    bins: NmsBins,
 }
 
 /// A decoded candidate, its 2D box and that box's NMS query.
@@ -144,8 +142,6 @@ pub struct ProposalStage {
     block_hist: Vec<u32>,
     /// Per block of `x` and group: write cursors of the first band's counting sort, region-relative.
     block_offs: Vec<u32>,
-    /// Instruction set of the hot loops.
-    isa: Isa,
 }
 
 /// One decoded candidate.
@@ -229,7 +225,6 @@ impl ProposalStage {
                 batch: Vec::with_capacity(PROJECT_BATCH),
                 batch2: Vec::with_capacity(PROJECT_BATCH),
                 nms: Nms::new(cfg.nms_delta, cfg.k, max_width, max_height),
-                bins: NmsBins::new(cfg.nms_delta),
             });
         }
         if let Some(big) = slots
@@ -252,11 +247,9 @@ impl ProposalStage {
         }
         let grow = sweep::grow_voxels(cfg.grid.voxel_m);
         let block_bins = RANK_CHUNKS * groups.len() * BINS;
-        let isa = Isa::detect(cfg.simd);
         let mut grids = grids;
-        grids.set_isa(isa);
+        grids.set_isa(Isa::detect(cfg.simd));
         Ok(Self {
-            isa,
             block_hist: vec![0; block_bins],
             block_offs: vec![0; block_bins],
             energies: vec![f32::INFINITY; rows * d.nz],
@@ -276,7 +269,7 @@ impl ProposalStage {
 
     /// Instruction set of the hot loops (from `simd` in the config and the CPU).
     pub fn isa(&self) -> Isa {
-        self.isa
+        self.grids.isa()
     }
 
     /// The grids of the last frame.
@@ -403,7 +396,7 @@ impl ProposalStage {
         let groups = &self.groups;
         let slots = &self.slots;
         let grow = self.grow;
-        let isa = self.isa;
+        let isa = self.grids.isa();
         // One task per x: all slots of all groups, so the accumulator slabs a task reads are shared by
         // every slot and stay in cache.
         self.energies
@@ -448,7 +441,7 @@ impl ProposalStage {
         if chunk == 0 {
             return Ok((0, stats));
         }
-        let isa = self.isa;
+        let isa = self.grids.isa();
         let ctx = RankCtx {
             isa,
             energies: &self.energies,
@@ -977,9 +970,10 @@ fn offer_sorted(
 ) -> bool {
     for batch in cands.chunks(PROJECT_BATCH) {
         let boxes = &mut g.boxes[..batch.len()];
-        project_batch(batch, boxes, &g.templates, &g.bins, c);
+        let (bins, lists) = g.nms.split();
+        project_batch(batch, boxes, &g.templates, bins, c);
         let t_offer = std::time::Instant::now();
-        let full = offer_batch(&mut g.nms, batch, boxes, out, limit, counts);
+        let full = offer_batch(lists, bins, batch, boxes, out, limit, counts);
         counts.t_offer_s += t_offer.elapsed().as_secs_f64();
         if full {
             return true;
@@ -991,7 +985,8 @@ fn offer_sorted(
 /// The sequential half of NMS: one projected batch (`boxes[i]` of `batch[i]`) offered in order;
 /// true when `limit` proposals are written.
 fn offer_batch(
-    nms: &mut Nms,
+    lists: &mut NmsLists,
+    bins: &NmsBins,
     batch: &[(f32, u32)],
     boxes: &[Option<Projected>],
     out: &mut [Proposal],
@@ -1001,7 +996,7 @@ fn offer_batch(
     for (&(e, _), b) in batch.iter().zip(boxes) {
         let Some((cb, b2, q)) = *b else { continue };
         counts.offered += 1;
-        if nms.offer_query(b2, q) {
+        if lists.offer_query(bins, b2, q) {
             out[counts.written] = Proposal {
                 class: cb.class,
                 template: cb.template,
@@ -1118,14 +1113,23 @@ fn rank_and_suppress(
             cand: &g.cand,
             first,
         };
-        let (templates, bins, nms) = (&g.templates, &g.bins, &mut g.nms);
+        let templates = &g.templates;
+        let (bins, lists) = g.nms.split();
         counts.t_sort_s += feed.next_batch(&mut batch_a, &mut boxes_a, templates, bins, c);
         while !batch_a.is_empty() {
             let n = batch_a.len();
             let ((full, t_offer), t_sort) = rayon::join(
                 || {
                     let t = std::time::Instant::now();
-                    let full = offer_batch(nms, &batch_a, &boxes_a[..n], out, limit, &mut counts);
+                    let full = offer_batch(
+                        lists,
+                        bins,
+                        &batch_a,
+                        &boxes_a[..n],
+                        out,
+                        limit,
+                        &mut counts,
+                    );
                     (full, t.elapsed().as_secs_f64())
                 },
                 || feed.next_batch(&mut batch_b, &mut boxes_b, templates, bins, c),
