@@ -164,7 +164,10 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         };
         let scan = prop3d_kitti::read_velodyne(v)?;
         // Without images the field of view is the calibration's nominal KITTI image size.
-        let (w, h) = size.unwrap_or((cfg.width as usize, cfg.height as usize));
+        let (w, h) = size.unwrap_or((
+            cfg.width.min(crate::config::INITIAL_SIZE.0) as usize,
+            cfg.height.min(crate::config::INITIAL_SIZE.1) as usize,
+        ));
         let proj = LidarProjector::new(&calib);
         let mut pts = vec![[0f32; 4]; scan.len()];
         let n = proj.project(&scan, w, h, &cfg.cloud, &mut pts);

@@ -27,10 +27,15 @@ pub struct DepthConfig {
     pub mode: Option<Mode>,
     pub sgm: SgmConfig,
     pub cloud: CloudConfig,
-    /// Width and height the daemon accepts (frames of another size are rejected and counted).
+    /// The largest frame the daemon accepts: a frame of another size within these limits is adapted to
+    /// (the buffers are reallocated once, when the size changes), a larger one is refused and counted.
+    /// They bound the stage's memory whatever a publisher sends.
     pub width: u32,
     pub height: u32,
 }
+
+/// The size the depth stage allocates for at start when it fits the limits (KITTI's).
+pub const INITIAL_SIZE: (u32, u32) = (1242, 375);
 
 impl Default for DepthConfig {
     fn default() -> Self {
@@ -38,8 +43,8 @@ impl Default for DepthConfig {
             mode: None,
             sgm: SgmConfig::default(),
             cloud: CloudConfig::default(),
-            width: 1242,
-            height: 375,
+            width: 2048,
+            height: 1024,
         }
     }
 }

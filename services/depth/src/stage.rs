@@ -20,7 +20,7 @@ use std::mem::MaybeUninit;
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum FrameError {
     #[error(
-        "frame {frame_id}: {width}x{height} pair, this stage is configured for {expected_w}x{expected_h}"
+        "frame {frame_id}: {width}x{height} pair, larger than this stage's limit [depth] width x height = {expected_w}x{expected_h}"
     )]
     WrongSize {
         frame_id: u64,
@@ -68,9 +68,16 @@ pub struct DepthProcessor {
 }
 
 impl DepthProcessor {
-    /// Allocates everything for `cfg.width x cfg.height` frames in `mode`.
+    /// Allocates everything in `mode` for KITTI-sized frames, or for `cfg.width x cfg.height` if that
+    /// limit is smaller. A frame of another size within the limit reallocates once (see
+    /// [`DepthProcessor::ensure_size`]).
     pub fn new(cfg: DepthConfig, mode: Mode) -> Result<Self, DepthError> {
-        let (w, h) = (cfg.width as usize, cfg.height as usize);
+        let w = cfg.width.min(crate::config::INITIAL_SIZE.0) as usize;
+        let h = cfg.height.min(crate::config::INITIAL_SIZE.1) as usize;
+        Self::with_size(cfg, mode, w, h)
+    }
+
+    fn with_size(cfg: DepthConfig, mode: Mode, w: usize, h: usize) -> Result<Self, DepthError> {
         let stereo = mode != Mode::Lidar;
         let lidar = mode != Mode::Stereo;
         let n = if stereo { w * h } else { 0 };
@@ -102,6 +109,48 @@ impl DepthProcessor {
     /// The mode this processor runs in.
     pub fn mode(&self) -> Mode {
         self.mode
+    }
+
+    /// The frame size the buffers are allocated for.
+    pub fn size(&self) -> (usize, usize) {
+        (self.w, self.h)
+    }
+
+    /// Adapts to a frame of `width x height`: within the configured limit, the buffers are reallocated
+    /// when the size changes (once per change, logged; not on the per-frame path of a steady stream);
+    /// beyond it the frame is refused, so a publisher cannot make the stage allocate without bound.
+    pub fn ensure_size(
+        &mut self,
+        frame_id: u64,
+        width: u32,
+        height: u32,
+    ) -> Result<(), FrameError> {
+        if (width as usize, height as usize) == (self.w, self.h) {
+            return Ok(());
+        }
+        if width > self.cfg.width || height > self.cfg.height || width == 0 || height == 0 {
+            return Err(FrameError::WrongSize {
+                frame_id,
+                width,
+                height,
+                expected_w: self.cfg.width,
+                expected_h: self.cfg.height,
+            });
+        }
+        tracing::info!(
+            frame = frame_id,
+            from = format!("{}x{}", self.w, self.h),
+            to = format!("{width}x{height}"),
+            "frame size changed: reallocating the depth buffers"
+        );
+        let mut next =
+            Self::with_size(self.cfg.clone(), self.mode, width as usize, height as usize)
+                .map_err(|source| FrameError::Depth { frame_id, source })?;
+        next.n_lidar = self.n_lidar;
+        next.lidar_pts = std::mem::take(&mut self.lidar_pts);
+        next.lidar_in = std::mem::take(&mut self.lidar_in);
+        *self = next;
+        Ok(())
     }
 
     fn projectors(&mut self, frame_id: u64, c: &Calib) -> Result<&CalibCache, FrameError> {
@@ -139,15 +188,7 @@ impl DepthProcessor {
                 },
             });
         }
-        if (h.width as usize, h.height as usize) != (self.w, self.h) {
-            return Err(FrameError::WrongSize {
-                frame_id,
-                width: h.width,
-                height: h.height,
-                expected_w: self.w as u32,
-                expected_h: self.h as u32,
-            });
-        }
+        self.ensure_size(frame_id, h.width, h.height)?;
         let depth = |source| FrameError::Depth { frame_id, source };
         match PixelFormat::from_u32(h.format) {
             Some(PixelFormat::Rgb8) => {
@@ -207,8 +248,14 @@ impl DepthProcessor {
         Ok(())
     }
 
-    /// The header of the depth frame for `frame` (after the process calls of this frame).
-    pub fn header(&self, frame: FrameHeader, calib: Calib) -> DepthHeader {
+    /// The header of the depth frame for `frame` (after the process calls of this frame). `image`: the
+    /// stereo message whose left image the frame carries on (wire v2), if any.
+    pub fn header(
+        &self,
+        frame: FrameHeader,
+        calib: Calib,
+        image: Option<&StereoHeader>,
+    ) -> DepthHeader {
         let source = match self.mode {
             Mode::Stereo => DepthSource::Stereo,
             Mode::Lidar => DepthSource::Lidar,
@@ -224,7 +271,9 @@ impl DepthProcessor {
             height: if stereo { self.h as u32 } else { 0 },
             n_stereo_points: if stereo { self.n_stereo as u32 } else { 0 },
             n_lidar_points: if lidar { self.n_lidar as u32 } else { 0 },
-            _reserved: 0,
+            image_format: image.map_or(0, |i| i.format),
+            image_width: image.map_or(0, |i| i.width),
+            image_height: image.map_or(0, |i| i.height),
             focal_px: calib.focal_px(),
             baseline_m: if stereo {
                 calib.baseline_m()
@@ -239,10 +288,12 @@ impl DepthProcessor {
     pub fn payload_len(header: &DepthHeader) -> usize {
         header.width as usize * header.height as usize
             + 4 * (header.n_stereo_points as usize + header.n_lidar_points as usize)
+            + header.image_elems()
     }
 
-    /// Writes the payload `header` describes into `dst` (`payload_len(header)` elements).
-    pub fn fill(&self, header: &DepthHeader, dst: &mut [MaybeUninit<f32>]) {
+    /// Writes the payload `header` describes into `dst` (`payload_len(header)` elements); `image` is the
+    /// left image the header announces (`header.image_bytes()` bytes, empty without one).
+    pub fn fill(&self, header: &DepthHeader, image: &[u8], dst: &mut [MaybeUninit<f32>]) {
         let nd = header.width as usize * header.height as usize;
         let ns = header.n_stereo_points as usize;
         let nl = header.n_lidar_points as usize;
@@ -250,12 +301,24 @@ impl DepthProcessor {
         for (o, &v) in d_disp.iter_mut().zip(&self.disp) {
             o.write(v);
         }
-        let (d_st, d_li) = rest.split_at_mut((4 * ns).min(rest.len()));
+        let (d_st, rest) = rest.split_at_mut((4 * ns).min(rest.len()));
         for (o, v) in d_st.iter_mut().zip(self.stereo_pts[..ns].iter().flatten()) {
             o.write(*v);
         }
+        let (d_li, d_img) = rest.split_at_mut((4 * nl).min(rest.len()));
         for (o, v) in d_li.iter_mut().zip(self.lidar_pts[..nl].iter().flatten()) {
             o.write(*v);
+        }
+        let n_img = d_img.len() * 4;
+        // SAFETY: MaybeUninit<u8> has alignment 1 and the byte view covers exactly the element range.
+        let bytes: &mut [MaybeUninit<u8>] =
+            unsafe { core::slice::from_raw_parts_mut(d_img.as_mut_ptr().cast(), n_img) };
+        let n = image.len().min(n_img);
+        for (o, &b) in bytes[..n].iter_mut().zip(image) {
+            o.write(b);
+        }
+        for o in &mut bytes[n..] {
+            o.write(0);
         }
     }
 }
@@ -270,8 +333,16 @@ pub mod daemon {
     use prop3d_config::StageArgs;
     use std::time::Duration;
 
-    /// Rate limit for per-frame warnings: at most one per this many dropped frames.
-    const WARN_EVERY: u64 = 100;
+    /// The value of a receive, with its error logged.
+    fn received<T>(r: Result<Option<T>, prop3d_bus::BusError>) -> Option<T> {
+        r.unwrap_or_else(|e| {
+            tracing::error!("receive: {e}");
+            None
+        })
+    }
+
+    /// The left image a depth frame carries on: its stereo header and bytes.
+    type Image<'a> = Option<(&'a StereoHeader, &'a [u8])>;
 
     fn publish(
         p: &mut prop3d_bus::Pub<prop3d_frames::DepthFrame>,
@@ -279,11 +350,13 @@ pub mod daemon {
         frame: FrameHeader,
         calib: Calib,
         received_ns: u64,
+        image: Image<'_>,
     ) -> anyhow::Result<()> {
-        let header = proc_.header(frame, calib);
+        let header = proc_.header(frame, calib, image.map(|i| i.0));
         let len = DepthProcessor::payload_len(&header);
+        let bytes = image.map_or(&[][..], |(h, b)| &b[..h.image_bytes().min(b.len())]);
         p.publish(len, header, received_ns, |h, dst| {
-            proc_.fill(h, dst);
+            proc_.fill(h, bytes, dst);
             Ok::<(), std::convert::Infallible>(())
         })
         .map_err(|e| match e {
@@ -304,26 +377,33 @@ pub mod daemon {
             prop3d_config::InputMode::Hybrid => Mode::Hybrid,
         });
         let bus = Bus::with_prefix("prop3d-depth", &args.prefix())?;
+        // The source publishes a left image in LIDAR mode only for a pipeline with a scoring stage;
+        // depth carries it on in the depth frame.
+        let lidar_image = pipeline.stages.iter().any(|s| s == "scoring");
         run_on(
             &bus,
             cfg,
             mode,
+            lidar_image,
             args.instance.as_deref().unwrap_or("depth"),
             || false,
         )
     }
 
     /// The loop on an existing bus; `stop()` is polled after every wake-up (tests use it).
+    /// `lidar_image`: in LIDAR mode, also take the left image the source publishes and carry it on.
     pub fn run_on(
         bus: &Bus,
         cfg: DepthConfig,
         mode: Mode,
+        lidar_image: bool,
         instance: &str,
         stop: impl Fn() -> bool,
     ) -> anyhow::Result<()> {
-        let (w, h) = (cfg.width as usize, cfg.height as usize);
         let mut proc_ = DepthProcessor::new(cfg, mode).context("depth configuration")?;
-        let stereo_sub = if mode != Mode::Lidar {
+        // Sized for the initial frame size; the shared memory grows if larger frames come.
+        let (w, h) = proc_.size();
+        let stereo_sub = if mode != Mode::Lidar || lidar_image {
             Some(bus.subscriber(STEREO)?)
         } else {
             None
@@ -333,9 +413,9 @@ pub mod daemon {
         } else {
             None
         };
-        let mut publisher = bus.publisher(DEPTH, StageId::Depth, w * h * 5 + 4 * 120_000)?;
+        let mut publisher = bus.publisher(DEPTH, StageId::Depth, w * h * 6 + 4 * 120_000)?;
         let mut stats = StatsReporter::new(bus, StageId::Depth, instance)?;
-        let mut join = Join2::<StereoFrame, LidarScan>::new(4, 500_000_000);
+        let mut join = Join2::<StereoFrame, LidarScan>::new(3, 500_000_000);
         let mut rejected = 0u64;
         let mut listeners = Vec::new();
         if let Some(s) = &stereo_sub {
@@ -348,61 +428,87 @@ pub mod daemon {
         let exit = wait_loop(&listeners, Duration::from_millis(200), |wake| {
             if wake == Wake::Data {
                 let t0 = prop3d_frames::now_ns();
-                let res = match (mode, &stereo_sub, &lidar_sub) {
-                    (Mode::Hybrid, Some(s), Some(l)) => match join.poll(s, l) {
-                        Ok(Some((rs, rl))) => {
-                            let r = proc_
-                                .process_stereo(rs.header(), rs.payload())
-                                .and_then(|()| proc_.process_lidar(rl.header(), rl.payload()))
-                                .map(|()| (*rs.frame(), rs.header().calib, rs.received_ns));
-                            Some(r)
+                let mut finish = |proc_: &DepthProcessor,
+                                  stats: &mut StatsReporter,
+                                  res: Result<(), FrameError>,
+                                  frame: &FrameHeader,
+                                  calib: Calib,
+                                  received: u64,
+                                  image: Image<'_>| {
+                    match res {
+                        Ok(()) => {
+                            if let Err(e) =
+                                publish(&mut publisher, proc_, *frame, calib, received, image)
+                            {
+                                prop3d_bus::ledger::report_rejected(frame);
+                                tracing::error!(frame = frame.frame_id, "publish failed: {e:#}");
+                            }
+                            stats.record_busy(prop3d_frames::now_ns().saturating_sub(t0));
                         }
-                        Ok(None) => None,
                         Err(e) => {
-                            tracing::error!("receive: {e}");
-                            None
+                            rejected += 1;
+                            prop3d_bus::ledger::report_rejected(frame);
+                            if rejected % prop3d_bus::WARN_EVERY == 1 {
+                                tracing::warn!(rejected, "dropped: {e}");
+                            }
                         }
-                    },
-                    (_, Some(s), None) => match s.receive_newest() {
-                        Ok(Some(r)) => Some(
-                            proc_
-                                .process_stereo(r.header(), r.payload())
-                                .map(|()| (*r.frame(), r.header().calib, r.received_ns)),
-                        ),
-                        Ok(None) => None,
-                        Err(e) => {
-                            tracing::error!("receive: {e}");
-                            None
-                        }
-                    },
-                    (_, None, Some(l)) => match l.receive_newest() {
-                        Ok(Some(r)) => Some(
-                            proc_
-                                .process_lidar(r.header(), r.payload())
-                                .map(|()| (*r.frame(), r.header().calib, r.received_ns)),
-                        ),
-                        Ok(None) => None,
-                        Err(e) => {
-                            tracing::error!("receive: {e}");
-                            None
-                        }
-                    },
-                    _ => None,
+                    }
                 };
-                match res {
-                    Some(Ok((frame, calib, received))) => {
-                        if let Err(e) = publish(&mut publisher, &proc_, frame, calib, received) {
-                            tracing::error!(frame = frame.frame_id, "publish failed: {e:#}");
+                match (mode, &stereo_sub, &lidar_sub) {
+                    (Mode::Hybrid | Mode::Lidar, Some(s), Some(l)) => {
+                        if let Some((rs, rl)) = received(join.poll(s, l)) {
+                            // What the receive dropped goes to the ledger before the frame's work.
+                            stats.flush_ledger();
+                            let res = if mode == Mode::Hybrid {
+                                proc_.process_stereo(rs.header(), rs.payload())
+                            } else {
+                                Ok(())
+                            }
+                            .and_then(|()| proc_.process_lidar(rl.header(), rl.payload()));
+                            let image = Some((rs.header(), rs.payload()));
+                            finish(
+                                &proc_,
+                                &mut stats,
+                                res,
+                                rs.frame(),
+                                rs.header().calib,
+                                rs.received_ns,
+                                image,
+                            );
                         }
-                        stats.record_busy(prop3d_frames::now_ns().saturating_sub(t0));
                     }
-                    Some(Err(e)) => {
-                        rejected += 1;
-                        if rejected % WARN_EVERY == 1 {
-                            tracing::warn!(rejected, "dropped: {e}");
+                    (_, Some(s), None) => {
+                        if let Some(r) = received(s.receive_newest()) {
+                            stats.flush_ledger();
+                            let res = proc_.process_stereo(r.header(), r.payload());
+                            let image = Some((r.header(), r.payload()));
+                            finish(
+                                &proc_,
+                                &mut stats,
+                                res,
+                                r.frame(),
+                                r.header().calib,
+                                r.received_ns,
+                                image,
+                            );
                         }
                     }
-                    None => {}
+                    (_, None, Some(l)) => {
+                        if let Some(r) = received(l.receive_newest()) {
+                            stats.flush_ledger();
+                            let res = proc_.process_lidar(r.header(), r.payload());
+                            finish(
+                                &proc_,
+                                &mut stats,
+                                res,
+                                r.frame(),
+                                r.header().calib,
+                                r.received_ns,
+                                None,
+                            );
+                        }
+                    }
+                    _ => {}
                 }
             }
             let counts = [
@@ -450,25 +556,31 @@ mod tests {
         let mut p = processor(Mode::Hybrid);
         let h = StereoHeader {
             frame: FrameHeader::new(7, 0),
-            width: 48,
+            width: 80,
             height: 32,
             format: PixelFormat::Gray8 as u32,
             views: 2,
             calib: calib(),
         };
         let err = p
-            .process_stereo(&h, &vec![0u8; 2 * 48 * 32])
-            .expect_err("wrong size");
+            .process_stereo(&h, &vec![0u8; 2 * 80 * 32])
+            .expect_err("over the limit");
         assert!(matches!(
             err,
             FrameError::WrongSize {
                 frame_id: 7,
-                width: 48,
+                width: 80,
                 expected_w: 64,
                 ..
             }
         ));
         assert!(err.to_string().contains("frame 7"), "{err}");
+        assert_eq!(p.size(), (64, 32), "a refused frame changes nothing");
+        // A smaller frame within the limit is adapted to.
+        let small = StereoHeader { width: 48, ..h };
+        p.process_stereo(&small, &vec![0u8; 2 * 48 * 32])
+            .expect("adapted");
+        assert_eq!(p.size(), (48, 32));
         // A payload shorter than the header says is caught by the wire validation.
         let h = StereoHeader { width: 64, ..h };
         let err = p.process_stereo(&h, &[0u8; 10]).expect_err("short payload");
@@ -527,15 +639,19 @@ mod tests {
         };
         let img: Vec<u8> = (0..2 * 64 * 32).map(|i| ((i * 7919) % 251) as u8).collect();
         p.process_stereo(&h, &img).expect("stereo");
-        let hdr = p.header(h.frame, h.calib);
+        // The frame carries the left image on (wire v2).
+        let left = &img[..h.image_bytes()];
+        let hdr = p.header(h.frame, h.calib, Some(&h));
         assert_eq!(hdr.source, DepthSource::Hybrid as u32);
         assert_eq!((hdr.width, hdr.height, hdr.n_lidar_points), (64, 32, 1));
+        assert_eq!((hdr.image_width, hdr.image_height), (64, 32));
         let mut buf = vec![MaybeUninit::new(0f32); DepthProcessor::payload_len(&hdr)];
-        p.fill(&hdr, &mut buf);
+        p.fill(&hdr, left, &mut buf);
         // SAFETY: every element was initialised above.
         let data: Vec<f32> = buf.iter().map(|v| unsafe { v.assume_init() }).collect();
         let view = prop3d_frames::DepthFrame::view(&hdr, &data).expect("valid depth frame");
         assert_eq!(view.lidar_points, &[0.0, 0.0, 10.0, 0.5]);
         assert_eq!(view.stereo_points.len(), 4 * hdr.n_stereo_points as usize);
+        assert_eq!(view.image, left, "the image comes back byte for byte");
     }
 }

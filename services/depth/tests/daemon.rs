@@ -1,5 +1,6 @@
-//! The depth daemon loop over real iceoryx2 services (unique prefix per test): a pair of the wrong size
-//! is rejected and counted, a good pair comes out as a DepthFrame with its disparity and stereo cloud.
+//! The depth daemon loop over real iceoryx2 services (unique prefix per test): a pair over the size limit
+//! is rejected and counted, a good pair comes out as a DepthFrame with its disparity, stereo cloud and
+//! left image, and a pair of another size within the limit is adapted to.
 
 use prop3d_bus::{Bus, DEPTH, STEREO, TELEMETRY};
 use prop3d_depth::config::{DepthConfig, Mode};
@@ -46,7 +47,7 @@ fn pair(w: usize, h: usize) -> Vec<u8> {
 }
 
 #[test]
-fn daemon_rejects_wrong_size_and_publishes_depth_frames() {
+fn daemon_rejects_oversize_adapts_to_size_changes_and_publishes_depth_frames() {
     let prefix = format!("depth-test-{}", std::process::id());
     let stop = Arc::new(AtomicBool::new(false));
     let daemon = {
@@ -61,7 +62,7 @@ fn daemon_rejects_wrong_size_and_publishes_depth_frames() {
                     ..DepthConfig::default()
                 };
                 cfg.sgm.num_disparities = 32;
-                run_on(&bus, cfg, Mode::Stereo, "depth-test", || {
+                run_on(&bus, cfg, Mode::Stereo, false, "depth-test", || {
                     stop.load(Ordering::Relaxed)
                 })
             })
@@ -74,7 +75,9 @@ fn daemon_rejects_wrong_size_and_publishes_depth_frames() {
     let depth = bus.subscriber(DEPTH).expect("depth subscriber");
     let telemetry = bus.subscriber(TELEMETRY).expect("telemetry subscriber");
     let good = pair(W as usize, H as usize);
-    let bad = pair(64, 32);
+    // Over the limit [depth] width x height = W x H.
+    let (bw, bh) = (W + 40, H + 16);
+    let bad = pair(bw as usize, bh as usize);
 
     let send = |p: &mut prop3d_bus::Pub<prop3d_frames::StereoFrame>,
                 id: u64,
@@ -98,7 +101,7 @@ fn daemon_rejects_wrong_size_and_publishes_depth_frames() {
     let mut id = 0u64;
     while got.is_none() && t0.elapsed() < Duration::from_secs(20) {
         id += 2;
-        send(&mut stereo, id - 1, 64, 32, &bad);
+        send(&mut stereo, id - 1, bw, bh, &bad);
         send(&mut stereo, id, W, H, &good);
         let t1 = Instant::now();
         while t1.elapsed() < Duration::from_millis(300) {
@@ -110,6 +113,11 @@ fn daemon_rejects_wrong_size_and_publishes_depth_frames() {
                     .map(|i| v.disparity[i])
                     .collect();
                 let ok = interior.iter().filter(|&&d| (d - 8.0).abs() < 0.5).count();
+                assert_eq!(
+                    v.image,
+                    &good[..(W * H) as usize],
+                    "the left image travels on"
+                );
                 got = Some((
                     r.frame().frame_id,
                     n_disp,
@@ -124,7 +132,7 @@ fn daemon_rejects_wrong_size_and_publishes_depth_frames() {
         }
     }
     let (frame_id, n_disp, ok, n, n_pts, z0) = got.expect("a depth frame within 20 s");
-    assert_eq!(frame_id % 2, 0, "only the right-sized pairs come out");
+    assert_eq!(frame_id % 2, 0, "only the pairs within the limit come out");
     assert_eq!(n_disp, (W * H) as usize);
     assert!(
         ok * 10 >= n * 9,
@@ -140,7 +148,7 @@ fn daemon_rejects_wrong_size_and_publishes_depth_frames() {
     let t0 = Instant::now();
     let mut rejected = 0;
     while rejected == 0 && t0.elapsed() < Duration::from_secs(5) {
-        send(&mut stereo, id + 1, 64, 32, &bad);
+        send(&mut stereo, id + 1, bw, bh, &bad);
         id += 2;
         while let Some(r) = telemetry.receive().expect("telemetry") {
             let s = r.payload()[0];
@@ -150,7 +158,31 @@ fn daemon_rejects_wrong_size_and_publishes_depth_frames() {
         }
         std::thread::sleep(Duration::from_millis(100));
     }
-    assert!(rejected >= 1, "wrong-size frames are counted as rejected");
+    assert!(rejected >= 1, "oversize frames are counted as rejected");
+
+    // A smaller frame: the stage reallocates and serves it at its own size.
+    let small = pair(64, 32);
+    let t0 = Instant::now();
+    let mut adapted = None;
+    while adapted.is_none() && t0.elapsed() < Duration::from_secs(20) {
+        id += 2;
+        send(&mut stereo, id, 64, 32, &small);
+        let t1 = Instant::now();
+        while adapted.is_none() && t1.elapsed() < Duration::from_millis(300) {
+            while let Some(r) = depth.receive().expect("receive") {
+                if r.frame().frame_id == id {
+                    let v = DepthFrame::view(r.header(), r.payload()).expect("valid");
+                    adapted = Some((v.header.width, v.header.height, v.image.len()));
+                }
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+    assert_eq!(
+        adapted,
+        Some((64, 32, 64 * 32)),
+        "a size change is adapted to"
+    );
     stop.store(true, Ordering::Relaxed);
     daemon
         .join()

@@ -14,11 +14,10 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use prop3d_bus::{Bus, DEPTH, GROUND, Join2, STEREO, StatsReporter, Wake, wait_loop};
+use prop3d_bus::{Bus, DEPTH, GROUND, StatsReporter, WARN_EVERY, Wake, wait_loop};
 use prop3d_config::{InputMode, StageArgs};
 use prop3d_frames::{
-    DepthFrame, DepthHeader, FrameHeader, GroundHeader, GroundPlane, PixelFormat, StageId,
-    StereoFrame, StereoHeader, now_ns,
+    DepthFrame, DepthHeader, GroundHeader, GroundPlane, PixelFormat, StageId, now_ns,
 };
 use serde::Deserialize;
 
@@ -26,12 +25,6 @@ use crate::estimator::{
     GroundConfig, GroundEstimator, GroundOutput, Mode, StereoCamera, StereoInput,
 };
 use crate::mlp::Mlp;
-
-/// At most one warning per this many dropped frames.
-const WARN_EVERY: u64 = 100;
-/// Frames waiting for their partner message, and how long (ns).
-const JOIN_CAP: usize = 4;
-const JOIN_TIMEOUT_NS: u64 = 500_000_000;
 
 /// `[ground]` of a pipeline TOML.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -61,12 +54,10 @@ impl Default for GroundSection {
 /// Why a frame was dropped.
 #[derive(Debug, thiserror::Error)]
 pub enum Drop {
-    #[error("stereo frame: {0}")]
-    Stereo(prop3d_frames::WireError),
     #[error("depth frame: {0}")]
     Depth(prop3d_frames::WireError),
-    #[error("stereo frame is {iw}x{ih} but the disparity map is {dw}x{dh}")]
-    SizeMismatch { iw: u32, ih: u32, dw: u32, dh: u32 },
+    #[error("{mode:?} mode needs the left image; the depth frame carries none")]
+    NoImage { mode: Mode },
     #[error("{mode:?} mode needs a disparity map; the depth frame has none")]
     NoDisparity { mode: Mode },
     #[error("calibration: {0}")]
@@ -137,32 +128,24 @@ impl Processor {
         Ok(self.est.process_lidar(depth.frame.frame_id, points))
     }
 
-    /// Stereo and hybrid modes: image + depth frame of the same frame id.
-    pub fn process_pair(
-        &mut self,
-        stereo: &StereoHeader,
-        image: &[u8],
-        depth: &DepthHeader,
-        payload: &[f32],
-    ) -> Result<GroundOutput, Drop> {
-        let sv = StereoFrame::view(stereo, image).map_err(Drop::Stereo)?;
+    /// Any mode: the depth frame, which carries the left image in stereo and hybrid modes (wire v2).
+    pub fn process(&mut self, depth: &DepthHeader, payload: &[f32]) -> Result<GroundOutput, Drop> {
+        if self.mode == Mode::Lidar {
+            return self.process_lidar(depth, payload);
+        }
         let dv = DepthFrame::view(depth, payload).map_err(Drop::Depth)?;
         if depth.width == 0 || depth.height == 0 {
             return Err(Drop::NoDisparity { mode: self.mode });
         }
-        if (stereo.width, stereo.height) != (depth.width, depth.height) {
-            return Err(Drop::SizeMismatch {
-                iw: stereo.width,
-                ih: stereo.height,
-                dw: depth.width,
-                dh: depth.height,
-            });
+        if dv.image.is_empty() {
+            return Err(Drop::NoImage { mode: self.mode });
         }
-        self.ensure_size(stereo.width as usize, stereo.height as usize)?;
-        let channels = PixelFormat::from_u32(stereo.format).map_or(3, PixelFormat::channels);
+        // The wire guarantees the image has the disparity map's size.
+        self.ensure_size(depth.width as usize, depth.height as usize)?;
+        let channels = PixelFormat::from_u32(depth.image_format).map_or(3, PixelFormat::channels);
         let cam = StereoCamera::from_projections(&depth.calib.p2, &depth.calib.p3)?;
         let input = StereoInput {
-            image: sv.left,
+            image: dv.image,
             channels,
             disparity: Some(dv.disparity),
         };
@@ -215,40 +198,16 @@ pub fn run_on(
     let mode = mode_of(mode);
     let mut proc_ = Processor::new(section, mode)?;
     let depth_sub = bus.subscriber(DEPTH)?;
-    let stereo_sub = if mode == Mode::Lidar {
-        None
-    } else {
-        Some(bus.subscriber(STEREO)?)
-    };
     let mut publisher = bus.publisher(GROUND, StageId::Ground, 1)?;
     let mut stats = StatsReporter::new(bus, StageId::Ground, instance)?;
-    let mut join = Join2::<StereoFrame, DepthFrame>::new(JOIN_CAP, JOIN_TIMEOUT_NS);
     let (mut rejected, mut fallbacks) = (0u64, 0u64);
     tracing::info!(?mode, "ground ready");
-    let mut listeners = vec![depth_sub.listener()];
-    if let Some(s) = &stereo_sub {
-        listeners.push(s.listener());
-    }
-    let mut publish = |frame: &FrameHeader,
-                       received_ns: u64,
-                       out: &GroundOutput,
-                       stats: &mut StatsReporter| {
-        if out.flags & crate::FLAG_FALLBACK != 0 {
-            fallbacks += 1;
-            if fallbacks % WARN_EVERY == 1 {
-                tracing::warn!(frame = frame.frame_id, fallbacks, reason = ?out.reject, "ground fit rejected; fallback plane");
-            }
-        }
-        let header = GroundHeader { frame: *frame };
-        if let Err(e) = publisher.publish_copy(header, received_ns, &[to_wire(out)]) {
-            tracing::error!(frame = frame.frame_id, "publish failed: {e}");
-        }
-        stats.stats_mut().frames_out = publisher.sent();
-    };
-    let exit = wait_loop(&listeners, Duration::from_millis(200), |wake| {
-        if wake == Wake::Data {
-            match &stereo_sub {
-                None => loop {
+    let exit = wait_loop(
+        &[depth_sub.listener()],
+        Duration::from_millis(200),
+        |wake| {
+            if wake == Wake::Data {
+                loop {
                     let rd = match depth_sub.receive_newest() {
                         Ok(Some(r)) => r,
                         Ok(None) => break,
@@ -257,67 +216,41 @@ pub fn run_on(
                             break;
                         }
                     };
+                    // What the receive dropped goes to the ledger before the frame's work.
+                    stats.flush_ledger();
                     let t0 = now_ns();
-                    match proc_.process_lidar(rd.header(), rd.payload()) {
+                    let frame = rd.frame();
+                    match proc_.process(rd.header(), rd.payload()) {
                         Ok(out) => {
-                            publish(rd.frame(), rd.received_ns, &out, &mut stats);
+                            if out.flags & crate::FLAG_FALLBACK != 0 {
+                                fallbacks += 1;
+                                if fallbacks % WARN_EVERY == 1 {
+                                    tracing::warn!(frame = frame.frame_id, fallbacks, reason = ?out.reject, "ground fit rejected; fallback plane");
+                                }
+                            }
+                            let header = GroundHeader { frame: *frame };
+                            if let Err(e) =
+                                publisher.publish_copy(header, rd.received_ns, &[to_wire(&out)])
+                            {
+                                depth_sub.reject(frame);
+                                tracing::error!(frame = frame.frame_id, "publish failed: {e}");
+                            }
                             stats.record_busy(now_ns().saturating_sub(t0));
                         }
                         Err(e) => {
                             rejected += 1;
+                            depth_sub.reject(frame);
                             if rejected % WARN_EVERY == 1 {
-                                tracing::warn!(
-                                    rejected,
-                                    frame = rd.frame().frame_id,
-                                    "dropped: {e}"
-                                );
+                                tracing::warn!(rejected, frame = frame.frame_id, "dropped: {e}");
                             }
                         }
                     }
-                },
-                Some(ss) => loop {
-                    let (rs, rd) = match join.poll(ss, &depth_sub) {
-                        Ok(Some(p)) => p,
-                        Ok(None) => break,
-                        Err(e) => {
-                            tracing::error!("receive: {e}");
-                            break;
-                        }
-                    };
-                    let t0 = now_ns();
-                    match proc_.process_pair(rs.header(), rs.payload(), rd.header(), rd.payload()) {
-                        Ok(out) => {
-                            publish(
-                                rd.frame(),
-                                rd.received_ns.min(rs.received_ns),
-                                &out,
-                                &mut stats,
-                            );
-                            stats.record_busy(now_ns().saturating_sub(t0));
-                        }
-                        Err(e) => {
-                            rejected += 1;
-                            if rejected % WARN_EVERY == 1 {
-                                tracing::warn!(
-                                    rejected,
-                                    frame = rd.frame().frame_id,
-                                    "dropped: {e}"
-                                );
-                            }
-                        }
-                    }
-                },
+                }
             }
-        }
-        let counts = [
-            depth_sub.counts(),
-            stereo_sub.as_ref().map(|s| s.counts()).unwrap_or_default(),
-        ];
-        // `publish` keeps frames_out (it holds the publisher).
-        let frames_out = stats.stats().frames_out;
-        stats.update(&counts, rejected, frames_out);
-        !stop()
-    })?;
+            stats.update(&[depth_sub.counts()], rejected, publisher.sent());
+            !stop()
+        },
+    )?;
     stats.maybe_publish(true);
     tracing::info!(
         ?exit,

@@ -4,11 +4,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use prop3d_bus::{Bus, DEPTH, GROUND, STEREO};
+use prop3d_bus::{Bus, DEPTH, GROUND};
 use prop3d_config::InputMode;
-use prop3d_frames::{
-    Calib, DepthHeader, FrameHeader, GroundPlane, PixelFormat, StageId, StereoHeader,
-};
+use prop3d_frames::{Calib, DepthHeader, FrameHeader, GroundPlane, PixelFormat, StageId};
 use prop3d_ground::daemon::{GroundSection, run_on};
 use prop3d_ground::plane::SplitMix64;
 
@@ -153,43 +151,30 @@ fn stereo_mode_pairs_image_and_depth_of_a_real_frame() {
     let stop = Arc::new(AtomicBool::new(false));
     let daemon = spawn(&prefix, InputMode::Stereo, stop.clone());
     let bus = Bus::with_prefix("ground-test-driver", &prefix).expect("bus");
-    let n_img = (w * h * 3) as usize;
-    let mut stereo = bus
-        .publisher(STEREO, StageId::Source, 2 * n_img)
-        .expect("publisher");
     let mut depth = bus
-        .publisher(DEPTH, StageId::Depth, (w * h) as usize)
+        .publisher(DEPTH, StageId::Depth, (w * h * 2) as usize)
         .expect("publisher");
     let ground = bus.subscriber(GROUND).expect("subscriber");
-    let mut payload = frame.left_rgb.clone();
-    payload.extend_from_slice(frame.right_rgb.as_deref().expect("right image"));
-    let mut id = 10;
+    // Wire v2: the depth frame carries the left image the ground stage classifies.
+    let mut payload = disp.clone();
+    prop3d_frames::DepthFrame::append_image(&mut payload, &frame.left_rgb);
     let p = plane_of(&ground, 10, || {
-        let sh = StereoHeader {
-            frame: FrameHeader::new(id, id * 100),
-            width: w,
-            height: h,
-            format: PixelFormat::Rgb8 as u32,
-            views: 2,
-            calib,
-        };
-        stereo
-            .publish_copy(sh, prop3d_frames::now_ns(), &payload)
-            .expect("publish");
         let dh = DepthHeader {
-            frame: FrameHeader::new(id, id * 100),
+            frame: FrameHeader::new(10, 1000),
             source: 1,
             width: w,
             height: h,
+            image_format: PixelFormat::Rgb8 as u32,
+            image_width: w,
+            image_height: h,
             focal_px: p2[0],
             baseline_m: 0.54,
             calib,
             ..DepthHeader::default()
         };
         depth
-            .publish_copy(dh, prop3d_frames::now_ns(), &disp)
+            .publish_copy(dh, prop3d_frames::now_ns(), &payload)
             .expect("publish");
-        id = 10;
     });
     assert_eq!(p.flags, GroundPlane::VALID, "{p:?}");
     // Against the LIDAR fit of the same frame.

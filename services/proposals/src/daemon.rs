@@ -25,7 +25,7 @@ use crate::stage::{ProposalStage, StageConfig};
 /// At most one warning per this many dropped frames.
 const WARN_EVERY: u64 = 100;
 /// Frames waiting for their partner message, and how long (ns).
-const JOIN_CAP: usize = 4;
+const JOIN_CAP: usize = prop3d_bus::qos::JOIN_MAX_PENDING;
 const JOIN_TIMEOUT_NS: u64 = 500_000_000;
 
 /// `[proposals]` of a pipeline TOML.
@@ -216,6 +216,8 @@ pub fn run_on(
                     }
                 };
                 let (rd, rg) = pair;
+                // What the join dropped goes to the ledger before the frame's work.
+                stats.flush_ledger();
                 let t0 = now_ns();
                 match proc_.process(rd.header(), rd.payload(), rg.payload()) {
                     Ok(n) => {
@@ -225,8 +227,11 @@ pub fn run_on(
                         } else {
                             proc_.image
                         };
+                        // The ground branch's stamps travel on, so the sink shows the ground stage.
+                        let mut frame = *rd.frame();
+                        frame.merge_stamps(rg.frame());
                         let header = ProposalHeader {
-                            frame: *rd.frame(),
+                            frame,
                             count: n as u32,
                             _reserved: 0,
                             image_width: w,
@@ -241,6 +246,7 @@ pub fn run_on(
                             Ok::<(), std::convert::Infallible>(())
                         });
                         if let Err(e) = res {
+                            depth_sub.reject(rd.frame());
                             match e {
                                 PublishError::Bus(b) => {
                                     tracing::error!(
@@ -257,6 +263,7 @@ pub fn run_on(
                     }
                     Err(e) => {
                         rejected += 1;
+                        depth_sub.reject(rd.frame());
                         if rejected % WARN_EVERY == 1 {
                             tracing::warn!(rejected, frame = rd.frame().frame_id, "dropped: {e}");
                         }

@@ -17,13 +17,13 @@ use std::time::Duration;
 
 use anyhow::Context;
 use prop3d_bus::{
-    Bus, DEPTH, DETECTIONS, GROUND, PROPOSALS, SCORING_CONTROL, SCORING_CONTROL_REPLY, STEREO,
+    Bus, DEPTH, DETECTIONS, GROUND, Join2, PROPOSALS, SCORING_CONTROL, SCORING_CONTROL_REPLY,
     StatsReporter, Wake, wait_loop,
 };
 use prop3d_config::StageArgs;
 use prop3d_frames::{
-    Calib, ControlHeader, ControlMsg, DepthFrame, Detection, DetectionHeader, FrameHeader,
-    PixelFormat, StageId, now_ns,
+    ControlHeader, ControlMsg, DepthFrame, Detection, DetectionHeader, FrameHeader, PixelFormat,
+    ProposalSet, StageId, now_ns,
 };
 use serde::Deserialize;
 
@@ -31,7 +31,9 @@ use crate::contract::Channels;
 use crate::scorer::{FrameInput, Scorer, ScoringError, ScoringParams};
 
 /// At most one warning per this many dropped frames.
-const WARN_EVERY: u64 = 100;
+use prop3d_bus::WARN_EVERY;
+/// How long a proposal set waits for its depth frame (or the reverse) when the other topic is silent.
+const JOIN_TIMEOUT_NS: u64 = 1_000_000_000;
 /// The shipped model file, under deploy/models.
 pub const DEFAULT_MODEL: &str = "scoring-rgb-v1.onnx";
 
@@ -115,26 +117,6 @@ pub fn default_model_dir() -> PathBuf {
 }
 
 /// One frame's left image, copied out of shared memory.
-#[derive(Debug, Default)]
-struct ImageSlot {
-    frame_id: Option<u64>,
-    width: u32,
-    height: u32,
-    channels: usize,
-    calib: Calib,
-    pixels: Vec<u8>,
-}
-
-/// One frame's disparity and plane (RGB-HHA models).
-#[derive(Debug, Default)]
-struct DepthSlot {
-    frame_id: Option<u64>,
-    width: u32,
-    height: u32,
-    disparity: Vec<f32>,
-}
-
-/// A ring of slots keyed by frame id: `put` overwrites the oldest, `find` looks a frame up.
 #[derive(Debug)]
 struct Ring<T> {
     slots: Vec<T>,
@@ -222,7 +204,10 @@ pub fn run_on(
     )
     .with_context(|| format!("loading the scoring model {}", model.display()))?;
     let mut section = section.clone();
-    let stereo_sub = bus.subscriber(STEREO)?;
+    // The depth frame carries the left image and the disparity map (wire v2), so scoring pairs each
+    // proposal set with the depth frame of its frame id: whatever rate the source runs at, the image is
+    // the one depth chose. Depth frames come at most one depth-stage period ahead of their proposals, so
+    // the join's few pending depth frames always hold it.
     let proposals_sub = bus.subscriber(PROPOSALS)?;
     let depth_sub = bus.subscriber(DEPTH)?;
     let ground_sub = bus.subscriber(GROUND)?;
@@ -232,14 +217,8 @@ pub fn run_on(
     let mut publisher = bus.publisher(DETECTIONS, StageId::Scoring, max_out)?;
     let mut stats = StatsReporter::new(bus, StageId::Scoring, instance)?;
     let ring = section.ring.max(2);
-    let mut images = Ring::new(ring, || ImageSlot {
-        pixels: Vec::with_capacity(1242 * 376 * 3),
-        ..Default::default()
-    });
-    let mut depths = Ring::new(ring, || DepthSlot {
-        disparity: Vec::with_capacity(1242 * 376),
-        ..Default::default()
-    });
+    let mut join =
+        Join2::<DepthFrame, ProposalSet>::new(prop3d_bus::qos::JOIN_MAX_PENDING, JOIN_TIMEOUT_NS);
     let mut planes: Ring<(Option<u64>, [f32; 4])> = Ring::new(ring, Default::default);
     let mut dets: Vec<Detection> = Vec::with_capacity(16384);
     let mut pending: Option<PendingLoad> = None;
@@ -255,7 +234,6 @@ pub fn run_on(
         "scoring ready"
     );
     let listeners = [
-        stereo_sub.listener(),
         proposals_sub.listener(),
         depth_sub.listener(),
         ground_sub.listener(),
@@ -337,37 +315,6 @@ pub fn run_on(
                 pending = Some(start_load(new, Some(id)));
             }
             // Left images: copy into the ring, release the sample.
-            while let Ok(Some(r)) = stereo_sub.receive() {
-                let h = r.header();
-                let channels = PixelFormat::from_u32(h.format).map_or(0, PixelFormat::channels);
-                let n = h.image_bytes();
-                let slot = images.put();
-                slot.frame_id = Some(r.frame().frame_id);
-                slot.width = h.width;
-                slot.height = h.height;
-                slot.channels = channels;
-                slot.calib = h.calib;
-                slot.pixels.clear();
-                slot.pixels
-                    .extend_from_slice(&r.payload()[..n.min(r.payload().len())]);
-            }
-            let hha = scorer.info().channels == Channels::RgbHha;
-            while let Ok(Some(r)) = depth_sub.receive() {
-                if !hha {
-                    continue;
-                }
-                match DepthFrame::view(r.header(), r.payload()) {
-                    Ok(v) if !v.disparity.is_empty() => {
-                        let slot = depths.put();
-                        slot.frame_id = Some(r.frame().frame_id);
-                        slot.width = v.header.width;
-                        slot.height = v.header.height;
-                        slot.disparity.clear();
-                        slot.disparity.extend_from_slice(v.disparity);
-                    }
-                    _ => {}
-                }
-            }
             while let Ok(Some(r)) = ground_sub.receive() {
                 if let Some(g) = r.payload().first() {
                     *planes.put() = (
@@ -377,40 +324,55 @@ pub fn run_on(
                 }
             }
             loop {
-                let r = match proposals_sub.receive_newest() {
-                    Ok(Some(r)) => r,
+                let (rd, r) = match join.poll(&depth_sub, &proposals_sub) {
+                    Ok(Some(pair)) => pair,
                     Ok(None) => break,
                     Err(e) => {
                         tracing::error!("receive: {e}");
                         break;
                     }
                 };
+                // What the join dropped goes to the ledger before the frame's work.
+                stats.flush_ledger();
                 let t0 = now_ns();
-                let frame = *r.frame();
+                let mut frame = *r.frame();
                 let id = frame.frame_id;
-                let Some(img) = images.slots.iter().find(|s| s.frame_id == Some(id)) else {
-                    rejected += 1;
-                    if rejected % WARN_EVERY == 1 {
-                        tracing::warn!(
-                            rejected,
-                            frame = id,
-                            "dropped: no left image for this frame"
-                        );
+                let depth = match DepthFrame::view(rd.header(), rd.payload()) {
+                    Ok(v) if !v.image.is_empty() => v,
+                    Ok(_) => {
+                        rejected += 1;
+                        proposals_sub.reject(&frame);
+                        if rejected % WARN_EVERY == 1 {
+                            tracing::warn!(
+                                rejected,
+                                frame = id,
+                                "dropped: the depth frame carries no left image (LIDAR mode needs \
+                                 a pipeline whose source publishes it)"
+                            );
+                        }
+                        continue;
                     }
-                    continue;
+                    Err(e) => {
+                        rejected += 1;
+                        proposals_sub.reject(&frame);
+                        if rejected % WARN_EVERY == 1 {
+                            tracing::warn!(rejected, frame = id, "dropped: {e}");
+                        }
+                        continue;
+                    }
                 };
-                let depth = depths.slots.iter().find(|s| s.frame_id == Some(id));
-                let disparity = depth
-                    .filter(|d| d.width == img.width && d.height == img.height)
-                    .map(|d| &d.disparity[..]);
+                let hha = scorer.info().channels == Channels::RgbHha;
+                let h = depth.header;
+                let channels =
+                    PixelFormat::from_u32(h.image_format).map_or(0, PixelFormat::channels);
                 let plane = planes.slots.iter().find(|p| p.0 == Some(id)).map(|p| p.1);
                 let input = FrameInput {
-                    pixels: &img.pixels,
-                    width: img.width,
-                    height: img.height,
-                    channels: img.channels,
-                    calib: &img.calib,
-                    disparity,
+                    pixels: depth.image,
+                    width: h.image_width,
+                    height: h.image_height,
+                    channels,
+                    calib: &h.calib,
+                    disparity: (hha && !depth.disparity.is_empty()).then_some(depth.disparity),
                     plane,
                 };
                 match scorer.score(&input, r.payload(), &mut dets) {
@@ -424,11 +386,13 @@ pub fn run_on(
                             decode_ms = s.decode_ms,
                             "scored"
                         );
+                        frame.merge_stamps(rd.frame());
                         publish(&mut publisher, frame, r.received_ns, &dets);
                         stats.record_busy(now_ns().saturating_sub(t0));
                     }
                     Err(e) => {
                         rejected += 1;
+                        proposals_sub.reject(&frame);
                         if rejected % WARN_EVERY == 1 {
                             tracing::warn!(rejected, frame = id, "dropped: {e}");
                         }
@@ -437,7 +401,6 @@ pub fn run_on(
             }
         }
         let counts = [
-            stereo_sub.counts(),
             proposals_sub.counts(),
             depth_sub.counts(),
             ground_sub.counts(),
@@ -477,6 +440,7 @@ fn publish(
     };
     // One copy, from the scorer's buffer into the loaned shared memory.
     if let Err(e) = publisher.publish_copy(header, received_ns, dets) {
+        prop3d_bus::ledger::report_rejected(&frame);
         tracing::error!(frame = frame.frame_id, "publish failed: {e}");
     }
 }

@@ -9,9 +9,10 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use prop3d_bus::{Bus, DETECTIONS, PROPOSALS, STEREO, Sub, TELEMETRY};
+use prop3d_bus::{Bus, DEPTH, DETECTIONS, PROPOSALS, Sub, TELEMETRY};
 use prop3d_frames::{
-    DetectionSet, FrameHeader, PixelFormat, ProposalHeader, StageId, StatsMsg, StereoHeader,
+    DepthFrame, DepthHeader, DetectionSet, FrameHeader, PixelFormat, ProposalHeader, StageId,
+    StatsMsg,
 };
 use prop3d_scoring::daemon::{ScoringSection, request_model_swap, run_on};
 
@@ -78,34 +79,40 @@ fn daemon_scores_frames_and_swaps_models_at_runtime() {
     let f = common::frame();
     let bytes = f.pixels.len();
     let mut stereo = bus
-        .publisher(STEREO, StageId::Source, 2 * bytes)
-        .expect("stereo publisher");
+        .publisher(DEPTH, StageId::Depth, bytes)
+        .expect("depth publisher");
     let mut proposals = bus
         .publisher(PROPOSALS, StageId::Proposals, 64)
         .expect("proposal publisher");
     let detections = bus.subscriber(DETECTIONS).expect("detections");
     let telemetry = bus.subscriber(TELEMETRY).expect("telemetry");
-    let pair = [f.pixels.clone(), f.pixels.clone()].concat();
+    // Wire v2: the left image comes with the depth frame.
+    let mut image = Vec::new();
+    DepthFrame::append_image(&mut image, &f.pixels);
 
-    let send = |stereo: &mut prop3d_bus::Pub<prop3d_frames::StereoFrame>,
+    let send = |stereo: &mut prop3d_bus::Pub<DepthFrame>,
                 proposals: &mut prop3d_bus::Pub<prop3d_frames::ProposalSet>,
                 id: u64,
                 with_image: bool| {
-        if with_image {
-            let h = StereoHeader {
-                frame: FrameHeader::new(id, id * 1000),
-                width: f.width,
-                height: f.height,
-                format: PixelFormat::Rgb8 as u32,
-                views: 2,
-                calib: f.calib,
-            };
-            stereo
-                .publish_copy(h, prop3d_frames::now_ns(), &pair)
-                .expect("publish stereo");
-            // The image travels while proposals are computed upstream.
-            std::thread::sleep(Duration::from_millis(50));
-        }
+        let h = DepthHeader {
+            frame: FrameHeader::new(id, id * 1000),
+            source: 1,
+            image_format: if with_image {
+                PixelFormat::Rgb8 as u32
+            } else {
+                0
+            },
+            image_width: if with_image { f.width } else { 0 },
+            image_height: if with_image { f.height } else { 0 },
+            calib: f.calib,
+            ..DepthHeader::default()
+        };
+        let payload: &[f32] = if with_image { &image } else { &[] };
+        stereo
+            .publish_copy(h, prop3d_frames::now_ns(), payload)
+            .expect("publish depth");
+        // The depth frame travels while proposals are computed upstream.
+        std::thread::sleep(Duration::from_millis(50));
         let h = ProposalHeader {
             frame: FrameHeader::new(id, id * 1000),
             count: f.proposals.len() as u32,

@@ -22,7 +22,11 @@ use prop3d_frames::{
     Detection, DetectionSet, FrameHeader, Message, ObjectClass, Proposal, ProposalSet, StageId,
     StageStats, StatsMsg, now_ns,
 };
+use prop3d_frames::{LedgerCounts, LedgerEntry, LedgerKind, LedgerMsg};
 use prop3d_telemetry::{LatencyRecorder, Summary};
+
+pub mod ledger;
+pub use ledger::Ledger;
 
 /// `[sink]` of a pipeline file.
 #[derive(Debug, Clone, PartialEq, serde::Deserialize)]
@@ -115,6 +119,8 @@ pub struct Report {
     telemetry: [Option<StageStats>; SLOTS],
     received: u64,
     line: String,
+    /// Every source frame's fate.
+    pub ledger: Ledger,
 }
 
 impl Default for Report {
@@ -133,6 +139,7 @@ impl Report {
             telemetry: [None; SLOTS],
             received: 0,
             line: String::with_capacity(512),
+            ledger: Ledger::in_memory(),
         }
     }
 
@@ -195,17 +202,9 @@ impl Report {
         }
     }
 
-    fn sum_telemetry(&self, f: impl Fn(&StageStats) -> u64, stage: Option<StageId>) -> u64 {
-        self.telemetry
-            .iter()
-            .flatten()
-            .filter(|t| stage.is_none_or(|s| t.stage == s as u32))
-            .map(f)
-            .sum()
-    }
-
-    /// The summary table.
-    pub fn summary(&self, own: &prop3d_bus::SubCounts) -> String {
+    /// The summary table, ending in the ledger's line
+    /// `frames: published P, received R, skipped S, lost L, rejected J` (scripts read it).
+    pub fn summary(&self, ledger: &LedgerCounts) -> String {
         let mut out = String::with_capacity(2048);
         let row = |out: &mut String, name: &str, s: Summary| {
             let _ = writeln!(
@@ -228,15 +227,16 @@ impl Report {
             }
         }
         row(&mut out, "ipc hops (sum)", self.hops.summary());
-        let published = self.sum_telemetry(|t| t.frames_out, Some(StageId::Source));
-        let skipped = self.sum_telemetry(|t| t.skipped, None) + own.skipped;
-        let lost = self.sum_telemetry(|t| t.lost, None) + own.lost;
-        let rejected = self.sum_telemetry(|t| t.rejected, None) + own.rejected;
-        let _ = writeln!(
+        let l = ledger;
+        let _ = write!(
             out,
-            "frames: published {published}, received {}, skipped {skipped}, lost {lost}, rejected {rejected} (skipped/lost/rejected: summed over stages)",
-            self.received
+            "frames: published {}, received {}, skipped {}, lost {}, rejected {}",
+            l.published, l.received, l.skipped, l.lost, l.rejected
         );
+        if l.in_flight > 0 {
+            let _ = write!(out, ", in flight {}", l.in_flight);
+        }
+        let _ = writeln!(out, " (by source frame, across restarts)");
         out
     }
 }
@@ -334,6 +334,7 @@ fn handle<M: Message>(
     rows: Option<RowWriter<M>>,
     text: &mut String,
 ) {
+    report.ledger.delivered(r.frame().source_seq, r.received_ns);
     let line = report.record(r.frame(), r.received_ns);
     if cfg.per_frame {
         let mut out = std::io::stdout().lock();
@@ -364,6 +365,20 @@ fn absorb_all(telemetry: &Sub<StatsMsg>, report: &mut Report) {
     }
 }
 
+/// Takes in every ledger report waiting; returns whether the source ended its stream.
+fn absorb_ledger(sub: &Sub<LedgerMsg>, ledger: &mut Ledger) -> bool {
+    let mut ended = false;
+    while let Ok(Some(r)) = sub.receive() {
+        if r.header().stage == StageId::Sink as u32 {
+            continue;
+        }
+        let eos = r.frame().is_end_of_stream() && r.header().stage == StageId::Source as u32;
+        ledger.report(r.payload(), eos, now_ns());
+        ended |= eos;
+    }
+    ended
+}
+
 fn run_typed<M: Message>(
     bus: &Bus,
     topic: Topic<M>,
@@ -374,23 +389,33 @@ fn run_typed<M: Message>(
 ) -> anyhow::Result<()> {
     let sub = bus.subscriber(topic)?;
     let telemetry = bus.subscriber(prop3d_bus::TELEMETRY)?;
+    let ledger_sub = bus.subscriber(prop3d_bus::LEDGER)?;
     let mut stats = StatsReporter::new(bus, StageId::Sink, instance)?;
     let mut report = Report::new();
+    let dir = prop3d_config::run_dir(bus.prefix());
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let ledger_path = dir.join("ledger.state");
+    report.ledger = Ledger::open(&ledger_path)
+        .with_context(|| format!("opening the ledger {}", ledger_path.display()))?;
+    let mut accounted = 0u64;
     let mut text = String::with_capacity(1 << 18);
     if let Some(dir) = &cfg.output {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("creating the output directory {}", dir.display()))?;
     }
+    // The first telemetry (readiness) already carries the ledger a restarted sink carries on.
+    stats.stats_mut().ledger = report.ledger.counts();
     stats.maybe_publish(true);
     tracing::info!(topic = sub.topic(), "sink ready");
     let every_ns = (cfg.summary_every_s * 1e9) as u64;
     let mut last_summary = now_ns();
     let mut done = false;
     prop3d_bus::wait_loop(
-        &[sub.listener(), telemetry.listener()],
+        &[sub.listener(), telemetry.listener(), ledger_sub.listener()],
         Duration::from_millis(200),
         |_| {
             absorb_all(&telemetry, &mut report);
+            absorb_ledger(&ledger_sub, &mut report.ledger);
             loop {
                 match sub.receive() {
                     Ok(Some(r)) => handle(&r, cfg, &mut report, &mut stats, rows, &mut text),
@@ -405,25 +430,49 @@ fn run_typed<M: Message>(
                     break;
                 }
             }
+            absorb_ledger(&ledger_sub, &mut report.ledger);
+            report.ledger.settle(now_ns());
+            let end = report.ledger.accounted_end();
+            if end > accounted {
+                accounted = end;
+                stats.send_ledger(
+                    &[LedgerEntry {
+                        first_seq: 0,
+                        end_seq: end,
+                        kind: LedgerKind::Accounted as u32,
+                        stage: StageId::Sink as u32,
+                    }],
+                    0,
+                );
+            }
             stats.absorb(&[sub.counts()]);
             stats.stats_mut().frames_out = report.received();
-            stats.maybe_publish(done);
+            let counts = report.ledger.counts();
+            // Tell the supervisor at once when the last frame in flight is accounted for (it waits for
+            // that before it stops the stages at the end of a run).
+            let drained = counts.in_flight == 0 && stats.stats().ledger.in_flight > 0;
+            stats.stats_mut().ledger = counts;
+            stats.maybe_publish(done || drained);
             if every_ns > 0 && now_ns() - last_summary >= every_ns {
                 last_summary = now_ns();
                 let mut out = std::io::stdout().lock();
-                let _ = write!(out, "{}", report.summary(&sub.counts()));
+                let _ = write!(out, "{}", report.summary(&report.ledger.counts()));
             }
             !done
         },
     )?;
-    // Let the last telemetry arrive, so the counters in the summary are final.
+    // Let the last reports arrive, so the counters in the summary are final.
     std::thread::sleep(Duration::from_millis(50));
     absorb_all(&telemetry, &mut report);
+    absorb_ledger(&ledger_sub, &mut report.ledger);
+    // The run ends with the sink: whatever is still in flight now is lost.
+    report.ledger.finish(now_ns());
     stats.absorb(&[sub.counts()]);
     stats.stats_mut().frames_out = report.received();
+    stats.stats_mut().ledger = report.ledger.counts();
     stats.maybe_publish(true);
     let mut out = std::io::stdout().lock();
-    let _ = write!(out, "{}", report.summary(&sub.counts()));
+    let _ = write!(out, "{}", report.summary(&report.ledger.counts()));
     let _ = out.flush();
     tracing::info!(received = report.received(), "sink finished");
     Ok(())
@@ -515,7 +564,8 @@ mod tests {
         assert_eq!(r.stages[0].summary().max_ms, 2.0);
         assert_eq!(r.stages[1].summary().max_ms, 5.0);
         assert!((r.hops.summary().max_ms - 0.3).abs() < 1e-9);
-        let s = r.summary(&prop3d_bus::SubCounts::default());
+        r.ledger.delivered(0, 8_300_000);
+        let s = r.summary(&r.ledger.counts());
         assert!(s.contains("stage depth") && s.contains("received 1"), "{s}");
     }
 

@@ -23,8 +23,8 @@ use anyhow::Context;
 use prop3d_bus::{Bus, Pub, PublishError, StatsReporter};
 use prop3d_config::{ConfigFile, InputMode, PipelineSection, StageArgs};
 use prop3d_frames::{
-    Calib, FrameHeader, LidarHeader, LidarPoint, LidarScan, PixelFormat, StageId, StereoFrame,
-    StereoHeader, now_ns,
+    Calib, FrameHeader, LedgerEntry, LedgerKind, LidarHeader, LidarPoint, LidarScan, PixelFormat,
+    StageId, StereoFrame, StereoHeader, now_ns,
 };
 use prop3d_kitti::KittiError;
 
@@ -60,6 +60,11 @@ pub struct SourceConfig {
     pub looping: bool,
     /// Stop after this many frames (0 = no limit).
     pub max_frames: u64,
+    /// Publish the next frame only once the sink has the previous one or has accounted for it (nothing
+    /// is skipped: frame-by-frame comparisons, evaluation through the pipeline, record and replay).
+    pub lockstep: bool,
+    /// Lockstep: the longest wait for the sink before the source goes on (a frame lost in a crash).
+    pub lockstep_timeout_s: f64,
 }
 
 impl Default for SourceConfig {
@@ -73,6 +78,8 @@ impl Default for SourceConfig {
             rate: "10".into(),
             looping: false,
             max_frames: 0,
+            lockstep: false,
+            lockstep_timeout_s: 30.0,
         }
     }
 }
@@ -103,6 +110,9 @@ pub struct Overrides {
     /// Input mode (overrides `[pipeline] mode`).
     #[arg(long, value_enum)]
     pub mode: Option<InputMode>,
+    /// Publish a frame only once the sink accounted for the previous one.
+    #[arg(long)]
+    pub lockstep: bool,
 }
 
 /// Replay rate.
@@ -230,6 +240,10 @@ pub struct Source {
     stats: StatsReporter,
     scratch: Vec<u8>,
     next_frame_id: u64,
+    /// Where the replay stands, kept across restarts of the source.
+    pos: Position,
+    /// Lockstep: the sink's answers.
+    ledger_sub: Option<prop3d_bus::Sub<prop3d_frames::LedgerMsg>>,
     /// Calibration cache for the odometry layout (one file for the whole sequence).
     calib_cache: Option<(PathBuf, Calib)>,
 }
@@ -258,6 +272,12 @@ impl Source {
             InputMode::Stereo => None,
         };
         let stats = StatsReporter::new(bus, StageId::Source, instance)?;
+        let pos = Position::open(&prop3d_config::run_dir(bus.prefix()))?;
+        let ledger_sub = if cfg.lockstep {
+            Some(bus.subscriber(prop3d_bus::LEDGER)?)
+        } else {
+            None
+        };
         Ok(Self {
             cfg,
             mode,
@@ -269,6 +289,8 @@ impl Source {
             scratch: Vec::with_capacity(130_000 * 16),
             next_frame_id: now_ns() / 1000,
             calib_cache: None,
+            pos,
+            ledger_sub,
         })
     }
 
@@ -290,12 +312,15 @@ impl Source {
         &self.frames
     }
 
-    /// Publishes one frame. On error nothing of it is published on the failing topic.
-    pub fn publish_frame(&mut self, index: usize) -> Result<(), FrameError> {
+    /// Publishes one frame as source frame `source_seq`. On error nothing of it is published on the
+    /// failing topic.
+    pub fn publish_frame(&mut self, index: usize, source_seq: u64) -> Result<(), FrameError> {
         let f = &self.frames[index];
         let captured = now_ns();
         let calib = cached_calib(&mut self.calib_cache, self.cfg.layout, f)?;
         let mut frame = FrameHeader::new(self.next_frame_id, captured);
+        frame.capture_realtime_ns = prop3d_frames::realtime_ns();
+        frame.source_seq = source_seq;
         frame.sample_id = f.id.parse().unwrap_or(FrameHeader::LIVE);
         // Read and check every file before publishing anything, so a bad frame is skipped whole.
         let lidar_points = match self.lidar {
@@ -415,50 +440,173 @@ impl Source {
             Rate::Hz(hz) => (1e9 / hz) as u64,
             Rate::Max => 0,
         };
+        if self.pos.index > 0 {
+            tracing::info!(
+                next_seq = self.pos.seq,
+                next_sample = self.pos.index,
+                "continuing the replay where the previous source process stopped"
+            );
+        }
         let mut published = 0u64;
         let mut next_ns = now_ns();
-        'outer: loop {
-            for i in 0..self.frames.len() {
-                if self.cfg.max_frames > 0 && published >= self.cfg.max_frames {
-                    break 'outer;
-                }
-                if period_ns > 0 {
-                    let now = now_ns();
-                    if next_ns > now
-                        && !prop3d_bus::sleep_unless_shutdown(Duration::from_nanos(next_ns - now))
-                    {
-                        break 'outer;
-                    }
-                    // Never burst to catch up: schedule from now when we fell behind.
-                    next_ns = next_ns.max(now) + period_ns;
-                } else if prop3d_bus::shutdown_requested() {
-                    break 'outer;
-                }
-                let started = now_ns();
-                match self.publish_frame(i) {
-                    Ok(()) => {
-                        published += 1;
-                        let s = self.stats.stats_mut();
-                        s.frames_out = published;
-                        self.stats.record_busy(now_ns() - started);
-                    }
-                    Err(e) => {
-                        self.stats.stats_mut().rejected += 1;
-                        tracing::warn!(frame = %self.frames[i].id, "skipped: {e}");
-                    }
-                }
-                self.stats.maybe_publish(false);
-            }
-            if !self.cfg.looping {
+        let n = self.frames.len() as u64;
+        let mut finished = false;
+        loop {
+            if (!self.cfg.looping && self.pos.index >= n)
+                || (self.cfg.max_frames > 0 && self.pos.index >= self.cfg.max_frames)
+            {
+                finished = true;
                 break;
             }
+            if period_ns > 0 {
+                let now = now_ns();
+                if next_ns > now
+                    && !prop3d_bus::sleep_unless_shutdown(Duration::from_nanos(next_ns - now))
+                {
+                    break;
+                }
+                // Never burst to catch up: schedule from now when we fell behind.
+                next_ns = next_ns.max(now) + period_ns;
+            } else if prop3d_bus::shutdown_requested() {
+                break;
+            }
+            let i = (self.pos.index % n) as usize;
+            let seq = self.pos.seq;
+            // Saved before the frame goes out: a kill in between loses this number (the sink counts it
+            // lost) but never publishes one twice.
+            self.pos.advance();
+            let started = now_ns();
+            let result = self.publish_frame(i, seq);
+            let mut entries = [LedgerEntry {
+                first_seq: seq,
+                end_seq: seq + 1,
+                kind: LedgerKind::Published as u32,
+                stage: StageId::Source as u32,
+            }; 2];
+            let ok = result.is_ok();
+            let n_entries = match result {
+                Ok(()) => {
+                    published += 1;
+                    let s = self.stats.stats_mut();
+                    s.frames_out = published;
+                    self.stats.record_busy(now_ns() - started);
+                    1
+                }
+                Err(e) => {
+                    self.stats.stats_mut().rejected += 1;
+                    tracing::warn!(frame = %self.frames[i].id, "skipped: {e}");
+                    entries[1].kind = LedgerKind::Rejected as u32;
+                    2
+                }
+            };
+            self.stats.send_ledger(&entries[..n_entries], 0);
+            self.stats.maybe_publish(false);
+            if ok && !self.wait_for_sink(seq) {
+                break;
+            }
+        }
+        if finished {
+            // End of stream: the sink then knows the final published count.
+            self.stats.send_ledger(&[], FrameHeader::END_OF_STREAM);
         }
         self.stats.maybe_publish(true);
         let s = self.stats.stats();
         tracing::info!(published, rejected = s.rejected, "source finished");
         Ok(published)
     }
+
+    /// Lockstep: waits until the sink has accounted for source frame `seq` (delivered or dropped), up to
+    /// `lockstep_timeout_s`. Returns `false` on shutdown. Without lockstep: returns at once.
+    fn wait_for_sink(&mut self, seq: u64) -> bool {
+        let Some(sub) = &self.ledger_sub else {
+            return true;
+        };
+        let deadline = now_ns() + (self.cfg.lockstep_timeout_s * 1e9) as u64;
+        loop {
+            while let Ok(Some(r)) = sub.receive() {
+                if r.header().stage != StageId::Sink as u32 {
+                    continue;
+                }
+                let done = r
+                    .payload()
+                    .iter()
+                    .any(|e| e.kind == LedgerKind::Accounted as u32 && e.end_seq > seq);
+                if done {
+                    return true;
+                }
+            }
+            if prop3d_bus::shutdown_requested() {
+                return false;
+            }
+            if now_ns() >= deadline {
+                tracing::warn!(
+                    seq,
+                    "lockstep: the sink did not account for the frame in time; going on"
+                );
+                return true;
+            }
+            // A blocking wait on the ledger's event (no busy polling), woken by every report.
+            let _ = sub
+                .listener()
+                .timed_wait(|_| {}, Duration::from_millis(100));
+        }
+    }
 }
+
+/// The replay's place: the next source sequence number and the next sample (counting loops), kept in
+/// `<run dir>/source.state` so that a restarted source continues with the next sample and numbers its
+/// frames on without a gap.
+#[derive(Debug)]
+struct Position {
+    seq: u64,
+    index: u64,
+    file: std::fs::File,
+}
+
+impl Position {
+    fn open(dir: &Path) -> anyhow::Result<Self> {
+        use std::os::unix::fs::FileExt;
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let path = dir.join("source.state");
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .with_context(|| format!("opening {}", path.display()))?;
+        let mut buf = [0u8; 24];
+        let (mut seq, mut index) = (0, 0);
+        if file.read_exact_at(&mut buf, 0).is_ok() {
+            let word = |i: usize| {
+                let mut b = [0u8; 8];
+                b.copy_from_slice(&buf[i * 8..i * 8 + 8]);
+                u64::from_le_bytes(b)
+            };
+            if word(0) == POSITION_MAGIC {
+                (seq, index) = (word(1), word(2));
+            } else {
+                tracing::warn!(path = %path.display(), "not a source state file; starting at 0");
+            }
+        }
+        Ok(Self { seq, index, file })
+    }
+
+    fn advance(&mut self) {
+        use std::os::unix::fs::FileExt;
+        self.seq += 1;
+        self.index += 1;
+        let mut buf = [0u8; 24];
+        for (i, w) in [POSITION_MAGIC, self.seq, self.index].iter().enumerate() {
+            buf[i * 8..i * 8 + 8].copy_from_slice(&w.to_le_bytes());
+        }
+        if let Err(e) = self.file.write_all_at(&buf, 0) {
+            tracing::warn!("cannot save the replay position: {e}");
+        }
+    }
+}
+
+const POSITION_MAGIC: u64 = 0x7072_6f70_3364_5332; // "prop3dS2"
 
 /// The calibration of a frame. The odometry layout has one file for the whole sequence: it is read once
 /// and cached (no per-frame I/O or allocation); object frames each have their own file.
@@ -529,6 +677,14 @@ pub fn resolve_config(
     }
     if let Some(m) = o.max_frames {
         cfg.max_frames = m;
+    }
+    if o.lockstep {
+        cfg.lockstep = true;
+    }
+    if !(cfg.lockstep_timeout_s > 0.0 && cfg.lockstep_timeout_s.is_finite()) {
+        return Err(file
+            .bad_value("source", "lockstep_timeout_s", "expected seconds > 0")
+            .into());
     }
     if Rate::parse(&cfg.rate).is_none() {
         return Err(file

@@ -94,6 +94,10 @@ pub struct RunArgs {
     /// Write KITTI result files here (overrides `[sink] output`).
     #[arg(long)]
     pub output: Option<PathBuf>,
+    /// The source publishes a frame only once the sink has the previous one or accounted for it:
+    /// nothing is skipped (frame-by-frame comparisons, evaluation through the pipeline).
+    #[arg(long)]
+    pub lockstep: bool,
 }
 
 #[derive(Debug, Args)]

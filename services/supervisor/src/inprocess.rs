@@ -162,10 +162,11 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                     d.process_lidar(h, &lidar_pts)
                         .map_err(|e| anyhow::anyhow!("depth: {e}"))?;
                 }
-                let header = d.header(frame, calib);
+                let header = d.header(frame, calib, stereo.as_ref());
                 let len = prop3d_depth::stage::DepthProcessor::payload_len(&header);
                 depth_payload.resize(len, std::mem::MaybeUninit::new(0.0));
-                d.fill(&header, &mut depth_payload);
+                let left = &pair[..header.image_bytes().min(pair.len())];
+                d.fill(&header, left, &mut depth_payload);
                 t_depth = t.elapsed().as_nanos() as u64;
                 // SAFETY: `fill` initialised every element (its contract, as for the loaned sample).
                 let payload: &[f32] = unsafe {
@@ -173,13 +174,9 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                 };
                 if let Some(g) = ground.as_mut() {
                     let t = Instant::now();
-                    let out = match &stereo {
-                        Some(sh) if mode != InputMode::Lidar => {
-                            g.process_pair(sh, &pair, &header, payload)
-                        }
-                        _ => g.process_lidar(&header, payload),
-                    }
-                    .map_err(|e| anyhow::anyhow!("ground: {e}"))?;
+                    let out = g
+                        .process(&header, payload)
+                        .map_err(|e| anyhow::anyhow!("ground: {e}"))?;
                     let plane = prop3d_ground::daemon::to_wire(&out);
                     t_ground = t.elapsed().as_nanos() as u64;
                     if let Some(p) = proposals.as_mut() {
@@ -188,17 +185,17 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                             .process(&header, payload, &[plane])
                             .map_err(|e| anyhow::anyhow!("proposals: {e}"))?;
                         t_proposals = t.elapsed().as_nanos() as u64;
-                        if let (Some(sc), Some(sh)) = (scoring.as_mut(), &stereo) {
+                        if let Some(sc) = scoring.as_mut() {
                             let t = Instant::now();
+                            // The image as the scoring daemon gets it: carried by the depth frame.
                             let view = prop3d_frames::DepthFrame::view(&header, payload)?;
-                            let c = if sh.format == 3 { 3 } else { 1 };
-                            let bytes = sh.width as usize * sh.height as usize * c;
+                            let c = if header.image_format == 3 { 3 } else { 1 };
                             let input = prop3d_scoring::FrameInput {
-                                pixels: &pair[..bytes],
-                                width: sh.width,
-                                height: sh.height,
+                                pixels: view.image,
+                                width: header.image_width,
+                                height: header.image_height,
                                 channels: c,
-                                calib: &sh.calib,
+                                calib: &header.calib,
                                 disparity: (!view.disparity.is_empty()).then_some(view.disparity),
                                 plane: Some([
                                     plane.normal[0],

@@ -5,6 +5,7 @@ use std::process::ExitCode;
 use clap::Parser;
 
 mod cli;
+mod compat;
 mod detect;
 mod inprocess;
 mod status;

@@ -1,6 +1,7 @@
 //! The status file the supervisor writes every second, and `prop3d status`, which reads it.
 
-use std::path::{Path, PathBuf};
+use std::io::Write;
+use std::path::Path;
 use std::process::ExitCode;
 use std::time::Duration;
 
@@ -9,28 +10,7 @@ use prop3d_frames::StageStats;
 
 use crate::cli::StatusArgs;
 
-/// Where a pipeline with this bus prefix keeps its effective config and status
-/// (`$PROP3D_RUN_DIR`, else `/tmp/prop3d`, then the prefix or `default`).
-pub fn run_dir(prefix: &str) -> PathBuf {
-    let root = std::env::var_os("PROP3D_RUN_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("/tmp/prop3d"));
-    let name: String = prefix
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '-' {
-                c
-            } else {
-                '_'
-            }
-        })
-        .collect();
-    root.join(if name.is_empty() {
-        "default".into()
-    } else {
-        name
-    })
-}
+pub use prop3d_config::run_dir;
 
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct StageStatus {
@@ -98,6 +78,34 @@ pub struct Status {
     pub bus_prefix: String,
     pub mode: String,
     pub stages: Vec<StageStatus>,
+    /// The sink's ledger: every source frame as received, skipped, lost, rejected or in flight (the same
+    /// counts as the sink's `frames:` line). Absent in status files of older versions.
+    #[serde(default)]
+    pub ledger: Option<Ledger>,
+}
+
+/// The counts of `frames: published P, received R, skipped S, lost L, rejected J`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Ledger {
+    pub published: u64,
+    pub received: u64,
+    pub skipped: u64,
+    pub lost: u64,
+    pub rejected: u64,
+    pub in_flight: u64,
+}
+
+impl From<prop3d_frames::LedgerCounts> for Ledger {
+    fn from(c: prop3d_frames::LedgerCounts) -> Self {
+        Self {
+            published: c.published,
+            received: c.received,
+            skipped: c.skipped,
+            lost: c.lost,
+            rejected: c.rejected,
+            in_flight: c.in_flight,
+        }
+    }
 }
 
 impl Status {
@@ -159,10 +167,35 @@ pub fn render(s: &Status) -> String {
             st.busy_mean_ms
         );
     }
+    if let Some(l) = &s.ledger {
+        let _ = writeln!(
+            out,
+            "frames: published {}, received {}, skipped {}, lost {}, rejected {}, in flight {}",
+            l.published, l.received, l.skipped, l.lost, l.rejected, l.in_flight
+        );
+    }
     out
 }
 
 pub fn run(a: &StatusArgs) -> anyhow::Result<ExitCode> {
+    ended_by_reader(show(a, &mut std::io::stdout().lock()))
+}
+
+/// A reader that closed stdout early (`prop3d status --json | head -1`) ends the command normally.
+fn ended_by_reader(r: anyhow::Result<ExitCode>) -> anyhow::Result<ExitCode> {
+    match r {
+        Err(e) if is_broken_pipe(&e) => Ok(ExitCode::SUCCESS),
+        r => r,
+    }
+}
+
+fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.downcast_ref::<std::io::Error>()
+        .is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe)
+}
+
+/// One look at the status file, written to `out` (flushed, so a closed reader shows up here).
+fn show(a: &StatusArgs, out: &mut impl Write) -> anyhow::Result<ExitCode> {
     let prefix = a
         .bus_prefix
         .clone()
@@ -172,35 +205,46 @@ pub fn run(a: &StatusArgs) -> anyhow::Result<ExitCode> {
     let text = match std::fs::read_to_string(&path) {
         Ok(t) => t,
         Err(_) => {
-            println!("no pipeline running (no {})", path.display());
+            writeln!(out, "no pipeline running (no {})", path.display())?;
+            out.flush()?;
             return Ok(ExitCode::from(3));
         }
     };
     let status: Status =
         serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
     if !alive(status.supervisor_pid) {
-        println!(
+        writeln!(
+            out,
             "no pipeline running (the supervisor {} of {} is gone)",
             status.supervisor_pid,
             path.display()
-        );
+        )?;
+        out.flush()?;
         return Ok(ExitCode::from(3));
     }
     if a.json {
-        println!("{text}");
+        writeln!(out, "{text}")?;
     } else {
-        print!("{}", render(&status));
+        write!(out, "{}", render(&status))?;
     }
+    out.flush()?;
     Ok(ExitCode::SUCCESS)
 }
 
-/// `prop3d top`: the status table, refreshed every second, until SIGINT/SIGTERM or the pipeline stops.
+/// `prop3d top`: the status table, refreshed every second, until SIGINT/SIGTERM, the pipeline stops or
+/// the reader of stdout goes away.
 pub fn top(a: &StatusArgs) -> anyhow::Result<ExitCode> {
     prop3d_bus::install_signal_handlers();
+    let mut out = std::io::stdout().lock();
     loop {
         // Clear the screen and home the cursor, then draw.
-        print!("\x1b[2J\x1b[H");
-        let code = run(a)?;
+        let drawn = write!(out, "\x1b[2J\x1b[H")
+            .map_err(anyhow::Error::from)
+            .and_then(|()| show(a, &mut out));
+        let code = match drawn {
+            Err(e) if is_broken_pipe(&e) => return Ok(ExitCode::SUCCESS),
+            r => r?,
+        };
         if code != ExitCode::SUCCESS {
             return Ok(code);
         }

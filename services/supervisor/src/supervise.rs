@@ -23,7 +23,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use prop3d_bus::{Bus, Sub, TELEMETRY};
 use prop3d_config::{ConfigFile, PipelineSection};
-use prop3d_frames::{StageStats, StatsMsg};
+use prop3d_frames::{StageId, StageStats, StatsMsg};
 
 use crate::cli::{RunArgs, STAGES};
 use crate::status::{StageStatus, Status, run_dir};
@@ -123,6 +123,9 @@ pub fn effective_config(a: &RunArgs) -> anyhow::Result<(toml::Table, PathBuf)> {
     if let Some(n) = a.max_frames {
         source.insert("max_frames".into(), toml::Value::Integer(n as i64));
     }
+    if a.lockstep {
+        source.insert("lockstep".into(), toml::Value::Boolean(true));
+    }
     if let Some(o) = &a.output {
         sink.insert("output".into(), path_value(o));
     }
@@ -160,6 +163,7 @@ fn validate(file: &ConfigFile) -> anyhow::Result<PipelineSection> {
                 .into());
         }
     }
+    crate::compat::check(file, &pipeline)?;
     prop3d_source::resolve_config(file, &prop3d_source::Overrides::default())?;
     prop3d_sink::resolve_config(file, &prop3d_sink::Overrides::default())?;
     if pipeline.stages.iter().any(|s| s == "scoring") {
@@ -215,6 +219,38 @@ fn absorb(telemetry: &Sub<StatsMsg>, latest: &mut BTreeMap<u32, StageStats>) {
             latest.insert(s.pid, *s);
         }
     }
+}
+
+/// After the source stopped: waits until the sink's ledger has nothing in flight (every frame the source
+/// numbered is delivered or reported dropped), so that stopping the other stages loses nothing. Bounded by
+/// `timeout` and 10 s; without a running sink, returns at once.
+fn drain_in_flight(
+    telemetry: &Sub<StatsMsg>,
+    latest: &mut BTreeMap<u32, StageStats>,
+    stages: &[Stage],
+    timeout: Duration,
+) {
+    let Some(sink_pid) = stages
+        .iter()
+        .find(|s| s.name == "sink")
+        .and_then(|s| s.child.as_ref())
+        .map(Child::id)
+    else {
+        return;
+    };
+    let since = prop3d_frames::now_ns();
+    let end = Instant::now() + timeout.min(Duration::from_secs(10));
+    while Instant::now() < end {
+        absorb(telemetry, latest);
+        if latest
+            .get(&sink_pid)
+            .is_some_and(|t| t.updated_ns > since && t.ledger.in_flight == 0)
+        {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    tracing::warn!("stopping with frames still in flight");
 }
 
 fn signal(child: &Child, sig: libc::c_int) {
@@ -314,6 +350,12 @@ fn write_status(
                 )
             })
             .collect(),
+        // The newest word of the sink (across its restarts).
+        ledger: latest
+            .values()
+            .filter(|t| t.stage == StageId::Sink as u32)
+            .max_by_key(|t| t.updated_ns)
+            .map(|t| t.ledger.into()),
     };
     if let Err(e) = status.write(dir) {
         tracing::debug!("cannot write the status file: {e}");
@@ -344,8 +386,10 @@ fn take_swap_request(dir: &Path) -> Option<SwapRequest> {
 /// Starts the replacement, waits until it is ready, then stops the old process (SIGTERM: it finishes
 /// its in-flight frame first). Both run on the same topics meanwhile; downstream drops the duplicate
 /// frame ids, so no frame is lost or delivered twice.
+#[allow(clippy::too_many_arguments)] // the supervisor loop's state, borrowed
 fn swap(
     req: &SwapRequest,
+    running: &PipelineSection,
     stages: &mut [Stage],
     config_path: &Path,
     prefix: &str,
@@ -359,29 +403,79 @@ fn swap(
     let config = req.config.as_deref().unwrap_or(config_path);
     if let Some(c) = &req.config {
         // Check the new file before touching the running stage.
-        ConfigFile::read(c)?;
+        crate::compat::check_stage(&ConfigFile::read(c)?, running, &req.stage)?;
     }
-    let mut new = Stage {
-        name: req.stage.clone(),
-        child: Some(spawn(&req.stage, config, prefix)?),
-        started: Instant::now(),
-        restarts: stages[k].restarts,
-        backoff: stages[k].backoff,
-        restart_at: None,
-        finished: false,
-        last_exit: None,
-        stats: None,
+    let fresh = |config: &Path, stage: &Stage| -> anyhow::Result<Stage> {
+        Ok(Stage {
+            name: req.stage.clone(),
+            child: Some(spawn(&req.stage, config, prefix)?),
+            started: Instant::now(),
+            restarts: stage.restarts,
+            backoff: stage.backoff,
+            restart_at: None,
+            finished: false,
+            last_exit: None,
+            stats: None,
+        })
     };
+    if req.stage == "source" {
+        // Two sources would number the same frames twice: the old one stops first (after its frame,
+        // saving its place), then the new one continues with the next sample and number. Nothing is lost;
+        // the stream pauses for the start-up.
+        let old_pid = stages[k].child.as_ref().map_or(0, Child::id);
+        stop(&mut stages[k], Duration::from_secs(10));
+        let mut new = fresh(config, &stages[k])?;
+        if let Err(e) = wait_ready(&mut new, telemetry, latest, ready_timeout) {
+            stop(&mut new, Duration::from_secs(2));
+            // Back to the running pipeline's source.
+            let mut again = fresh(config_path, &stages[k])?;
+            wait_ready(&mut again, telemetry, latest, ready_timeout)?;
+            stages[k] = again;
+            return Err(
+                e.context("the replacement did not start; the old source config serves again")
+            );
+        }
+        let new_pid = new.child.as_ref().map_or(0, Child::id);
+        stages[k] = new;
+        tracing::info!(stage = %req.stage, old_pid, new_pid, "swapped");
+        return Ok(format!("{} {old_pid} -> {new_pid}", req.stage));
+    }
+    let mut new = fresh(config, &stages[k])?;
     if let Err(e) = wait_ready(&mut new, telemetry, latest, ready_timeout) {
         stop(&mut new, Duration::from_secs(2));
         return Err(e.context("the replacement did not start; the old process keeps serving"));
     }
+    // Both run on the same topics until the new one has published: from then on it handles every frame
+    // the old one would (or reports it skipped), so stopping the old one loses nothing. A pipeline with
+    // nothing flowing does not hold the swap up past the ready timeout.
+    wait_output(&new, telemetry, latest, ready_timeout);
     let new_pid = new.child.as_ref().map_or(0, Child::id);
     let mut old = std::mem::replace(&mut stages[k], new);
     let old_pid = old.child.as_ref().map_or(0, Child::id);
     stop(&mut old, Duration::from_secs(10));
     tracing::info!(stage = %req.stage, old_pid, new_pid, "swapped");
     Ok(format!("{} {old_pid} -> {new_pid}", req.stage))
+}
+
+/// Waits until `stage`'s process reports a published message in its telemetry, up to `timeout`.
+fn wait_output(
+    stage: &Stage,
+    telemetry: &Sub<StatsMsg>,
+    latest: &mut BTreeMap<u32, StageStats>,
+    timeout: Duration,
+) {
+    let Some(pid) = stage.child.as_ref().map(Child::id) else {
+        return;
+    };
+    let end = Instant::now() + timeout;
+    while Instant::now() < end && !prop3d_bus::shutdown_requested() {
+        absorb(telemetry, latest);
+        if latest.get(&pid).is_some_and(|t| t.frames_out > 0) {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    tracing::warn!(stage = %stage.name, pid, "the replacement published nothing yet; swapping anyway");
 }
 
 /// `prop3d swap`: hands the request to the running supervisor through its run directory and waits.
@@ -448,6 +542,15 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         .unwrap_or_default();
     let dir = run_dir(&prefix);
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    // A new run: the source starts at its first sample and the ledger is empty. (Restarts of stages
+    // within this run keep these files, so nothing is replayed twice or counted twice.)
+    for f in prop3d_config::RUN_STATE_FILES {
+        match std::fs::remove_file(dir.join(f)) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => bail!("{}: cannot reset the run state: {e}", dir.join(f).display()),
+        }
+    }
     let config_path = dir.join("pipeline.toml");
     let text = toml::to_string(&table).context("writing the effective config")?;
     let shown = a
@@ -581,6 +684,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         if let Some(req) = take_swap_request(&dir) {
             let result = swap(
                 &req,
+                &pipeline,
                 &mut stages,
                 &config_path,
                 &prefix,
@@ -601,19 +705,26 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
             write_status(&dir, &pipeline, &prefix, &stages, &latest);
         }
         if let Some(since) = draining_since {
-            // Done when the sink has everything the source published, or when nothing moved for a
-            // while: several stages can each skip the same frame (ground and proposals both consume
-            // depth), so drop counts cannot be summed against the published count.
-            let published = stages
-                .iter()
-                .find(|s| s.name == "source")
-                .and_then(|s| s.stats)
-                .map_or(0, |t| t.frames_out);
-            let received = stages
+            // Done when the sink's ledger has accounted for every frame the source numbered (delivered
+            // or reported dropped), or when nothing moved for a while (a frame lost in a crash is only
+            // known lost when the sink stops).
+            let ledger = stages
                 .iter()
                 .find(|s| s.name == "sink")
                 .and_then(|s| s.stats)
-                .map_or(0, |t| t.frames_in);
+                .map(|t| t.ledger)
+                .unwrap_or_default();
+            let attempted = stages
+                .iter()
+                .find(|s| s.name == "source")
+                .and_then(|s| s.stats)
+                .map_or(0, |t| t.frames_out + t.rejected);
+            let published = attempted.max(ledger.published);
+            let received = if ledger.in_flight == 0 && ledger.published >= attempted {
+                published
+            } else {
+                ledger.published - ledger.in_flight
+            };
             let progress: u64 = stages
                 .iter()
                 .filter_map(|s| s.stats)
@@ -648,7 +759,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     if let Some(src) = stages.iter_mut().find(|s| s.name == "source") {
         stop(src, Duration::from_secs(5));
     }
-    std::thread::sleep(Duration::from_millis(300));
+    drain_in_flight(&telemetry, &mut latest, &stages, drain_timeout);
     for s in stages.iter_mut().filter(|s| s.name != "source") {
         stop(s, Duration::from_secs(5));
     }
@@ -657,5 +768,40 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     bus.cleanup_dead_nodes();
     tracing::info!("pipeline stopped");
     crate::status::remove(&dir);
-    Ok(ExitCode::SUCCESS)
+    if !stages.iter().any(|s| s.name == "sink") {
+        return Ok(ExitCode::SUCCESS);
+    }
+    // The sink's last word (after its final accounting at stop), across its restarts.
+    let ledger = latest
+        .values()
+        .filter(|t| t.stage == StageId::Sink as u32)
+        .max_by_key(|t| t.updated_ns)
+        .map(|t| t.ledger)
+        .unwrap_or_default();
+    Ok(run_exit_code(&ledger, exit == prop3d_bus::LoopExit::Signal))
+}
+
+/// `prop3d run` fails when the run delivered nothing, or rejected every frame: a pipeline that cannot
+/// work must not look like one that did.
+fn run_exit_code(ledger: &prop3d_frames::LedgerCounts, interrupted: bool) -> ExitCode {
+    if ledger.published > 0 && ledger.received == 0 {
+        let why = if ledger.rejected == ledger.published {
+            "every frame was rejected"
+        } else {
+            "no frame reached the sink"
+        };
+        tracing::error!(
+            published = ledger.published,
+            rejected = ledger.rejected,
+            lost = ledger.lost,
+            skipped = ledger.skipped,
+            "{why}"
+        );
+        return ExitCode::FAILURE;
+    }
+    if ledger.published == 0 && !interrupted {
+        tracing::error!("the source published no frame");
+        return ExitCode::FAILURE;
+    }
+    ExitCode::SUCCESS
 }

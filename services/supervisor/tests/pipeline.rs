@@ -157,7 +157,8 @@ fn corrupt_input_files_are_named_skipped_and_counted_while_the_source_goes_on() 
     );
     assert!(stderr.contains("velodyne/000004.bin"), "{stderr}");
     let (published, received, _, lost) = summary_counts(&stdout);
-    assert_eq!((published, received, lost), (2, 2, 0), "{stdout}");
+    // Every frame the source numbered is published, the bad ones as rejected: 5 = 2 + 3.
+    assert_eq!((published, received, lost), (5, 2, 0), "{stdout}");
     assert!(stdout.contains("rejected 3"), "{stdout}");
 }
 

@@ -14,7 +14,10 @@ pub type Pair<A, B> = (Received<A>, Received<B>);
 /// Frame ids increase on each topic, so a pending message is dropped (counted as skipped on its
 /// subscriber) as soon as its partner can no longer come:
 /// - the other topic has already delivered a newer frame id (the partner was skipped upstream);
-/// - more than `cap` messages wait on its side (the oldest goes);
+/// - `cap` messages wait on its side and another one comes (the oldest goes, *before* the new one is
+///   received: a join never holds as many samples as its subscriber may borrow, so receiving never fails
+///   and the join cannot stall, whatever the input rate; `cap` is at most
+///   [`crate::qos::JOIN_MAX_PENDING`]);
 /// - a pair completes: every older pending message on either side goes (the newest frame wins);
 /// - it waited `timeout_ns` and nothing at all arrived on the other topic meanwhile (the partner stage
 ///   is stalled or dead). A partner stage that is slow but alive is waited for: the timeout does not have
@@ -34,7 +37,7 @@ pub struct Join2<A: Message, B: Message> {
 
 impl<A: Message, B: Message> Join2<A, B> {
     pub fn new(cap: usize, timeout_ns: u64) -> Self {
-        let cap = cap.max(1);
+        let cap = cap.clamp(1, crate::qos::JOIN_MAX_PENDING);
         Self {
             a: VecDeque::with_capacity(cap + 1),
             b: VecDeque::with_capacity(cap + 1),
@@ -51,15 +54,12 @@ impl<A: Message, B: Message> Join2<A, B> {
     }
 
     /// Pulls everything available from both subscribers and returns the newest complete pair, if any.
+    ///
+    /// The caller must drop the pair it got before it polls again (the pair counts against the borrow
+    /// limit too: `cap + 1` samples per side at most).
     pub fn poll(&mut self, sa: &Sub<A>, sb: &Sub<B>) -> Result<Option<Pair<A, B>>, BusError> {
-        while let Some(r) = sa.receive()? {
-            self.a_newest = Some((r.frame().frame_id, r.received_ns));
-            push_capped(&mut self.a, r, self.cap, sa);
-        }
-        while let Some(r) = sb.receive()? {
-            self.b_newest = Some((r.frame().frame_id, r.received_ns));
-            push_capped(&mut self.b, r, self.cap, sb);
-        }
+        pull(&mut self.a, &mut self.a_newest, self.cap, sa)?;
+        pull(&mut self.b, &mut self.b_newest, self.cap, sb)?;
 
         // The newest frame id present on both sides.
         let mut best: Option<(usize, usize)> = None;
@@ -72,10 +72,12 @@ impl<A: Message, B: Message> Join2<A, B> {
         }
         if let Some((ia, ib)) = best {
             // Drop everything older than the pair.
-            sa.count_skipped(ia as u64);
-            sb.count_skipped(ib as u64);
-            self.a.drain(..ia);
-            self.b.drain(..ib);
+            for r in self.a.drain(..ia) {
+                sa.skip(r);
+            }
+            for r in self.b.drain(..ib) {
+                sb.skip(r);
+            }
             return match (self.a.pop_front(), self.b.pop_front()) {
                 (Some(ra), Some(rb)) => Ok(Some((ra, rb))),
                 _ => Ok(None),
@@ -88,17 +90,26 @@ impl<A: Message, B: Message> Join2<A, B> {
     }
 }
 
-fn push_capped<M: Message>(
+/// Receives everything available on one side, releasing the oldest pending sample before each receive
+/// once `cap` wait.
+fn pull<M: Message>(
     q: &mut VecDeque<Received<M>>,
-    r: Received<M>,
+    newest: &mut Option<(u64, u64)>,
     cap: usize,
     sub: &Sub<M>,
-) {
-    if q.len() >= cap {
-        q.pop_front();
-        sub.count_skipped(1);
+) -> Result<(), BusError> {
+    loop {
+        if q.len() >= cap
+            && let Some(old) = q.pop_front()
+        {
+            sub.skip(old);
+        }
+        let Some(r) = sub.receive()? else {
+            return Ok(());
+        };
+        *newest = Some((r.frame().frame_id, r.received_ns));
+        q.push_back(r);
     }
-    q.push_back(r);
 }
 
 /// Drops pending messages (oldest first) whose partner can no longer come. Runs only when no pair is
@@ -116,8 +127,9 @@ fn expire<M: Message>(
         let stalled = now.saturating_sub(front.received_ns) > timeout_ns
             && other_newest.is_none_or(|(_, at)| at < front.received_ns);
         if overtaken || stalled {
-            q.pop_front();
-            sub.count_skipped(1);
+            if let Some(old) = q.pop_front() {
+                sub.skip(old);
+            }
         } else {
             break;
         }

@@ -33,11 +33,13 @@ use iceoryx2::sample::Sample;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use iceoryx2::waitset::WaitSetRunResult;
 use prop3d_frames::{
-    ControlMsg, DepthFrame, DetectionSet, FrameHeader, GroundPlaneMsg, LidarScan, Message,
-    ProposalSet, StageId, StageStats, StatsMsg, StereoFrame, now_ns,
+    ControlMsg, DepthFrame, DetectionSet, FrameHeader, GroundPlaneMsg, LedgerEntry, LedgerHeader,
+    LedgerKind, LedgerMsg, LidarScan, MAX_LEDGER_ENTRIES, Message, ProposalSet, StageId,
+    StageStats, StatsMsg, StereoFrame, now_ns,
 };
 
 mod join;
+pub mod ledger;
 pub use join::{Join2, Pair};
 
 /// The iceoryx2 service flavour prop3d uses: inter-process.
@@ -84,6 +86,9 @@ pub const SCORING_CONTROL: Topic<ControlMsg> = Topic::new("prop3d/v1/scoring/con
 pub const SCORING_CONTROL_REPLY: Topic<ControlMsg> = Topic::new("prop3d/v1/scoring/control-reply");
 /// Per-stage counters, about once a second from every stage.
 pub const TELEMETRY: Topic<StatsMsg> = Topic::new("prop3d/v1/telemetry/stats");
+/// Drop reports of every stage and the source's published runs, for the sink's ledger; the sink's
+/// `Accounted` answers, for lockstep sources.
+pub const LEDGER: Topic<LedgerMsg> = Topic::new("prop3d/v1/ledger/reports");
 
 /// Environment variable holding the service-name prefix.
 pub const PREFIX_ENV: &str = "PROP3D_BUS_PREFIX";
@@ -104,6 +109,13 @@ pub mod qos {
     pub const MAX_NODES: usize = 24;
     /// Loans a publisher holds at once.
     pub const PUBLISHER_LOANS: usize = 2;
+    /// The ledger topic queues more (reports are small and must not be overwritten while the sink writes
+    /// a frame) and keeps a history, so that a restarted sink gets the reports sent while it was down.
+    pub const LEDGER_BUFFER: usize = 64;
+    pub const LEDGER_HISTORY: usize = 32;
+    /// Samples a [`crate::Join2`] holds per side: one fewer than a subscriber may borrow, so that the
+    /// receive that makes room never fails (the stall of wire v1).
+    pub const JOIN_MAX_PENDING: usize = SUBSCRIBER_BORROWED - 1;
 }
 
 /// Errors of the bus. Each names the topic.
@@ -206,10 +218,16 @@ impl Bus {
             topic: full.clone(),
             reason: format!("{e:?}"),
         })?;
-        let max_publishers = if topic.name == TELEMETRY.name {
+        let many = topic.name == TELEMETRY.name || topic.name == LEDGER.name;
+        let max_publishers = if many {
             qos::MAX_TELEMETRY_PUBLISHERS
         } else {
             qos::MAX_PUBLISHERS
+        };
+        let (history, buffer) = if topic.name == LEDGER.name {
+            (qos::LEDGER_HISTORY, qos::LEDGER_BUFFER)
+        } else {
+            (0, qos::SUBSCRIBER_BUFFER)
         };
         let service = self
             .node
@@ -217,8 +235,8 @@ impl Bus {
             .publish_subscribe::<[M::Elem]>()
             .user_header::<M::Header>()
             .enable_safe_overflow(true)
-            .history_size(0)
-            .subscriber_max_buffer_size(qos::SUBSCRIBER_BUFFER)
+            .history_size(history)
+            .subscriber_max_buffer_size(buffer)
             .subscriber_max_borrowed_samples(qos::SUBSCRIBER_BORROWED)
             .max_publishers(max_publishers)
             .max_subscribers(qos::MAX_SUBSCRIBERS)
@@ -303,10 +321,11 @@ impl Bus {
             listener,
             topic: full,
             counts: Counts::default(),
-            last_seq: Cell::new([(0, u64::MAX); SEQ_SLOTS]),
+            last_seq: Cell::new([SeqSlot::EMPTY; SEQ_SLOTS]),
             last_frame: Cell::new(None),
-            // Telemetry has one publisher per stage, each with its own ids: no frame-id ordering.
-            dedupe: topic.name != TELEMETRY.name,
+            // Telemetry and the ledger have one publisher per stage, each with its own ids: no frame-id
+            // ordering.
+            dedupe: topic.name != TELEMETRY.name && topic.name != LEDGER.name,
         })
     }
 
@@ -473,6 +492,27 @@ fn bump(c: &Cell<u64>, by: u64) {
 
 const SEQ_SLOTS: usize = 4;
 
+/// Rate limit for warnings about dropped messages: at most one per this many.
+pub const WARN_EVERY: u64 = 100;
+
+/// The last sample seen from one publisher.
+#[derive(Debug, Clone, Copy)]
+struct SeqSlot {
+    /// Hash of the publisher id.
+    publisher: u64,
+    /// Its topic sequence number (`u64::MAX`: empty).
+    seq: u64,
+    source_seq: u64,
+}
+
+impl SeqSlot {
+    const EMPTY: Self = Self {
+        publisher: 0,
+        seq: u64::MAX,
+        source_seq: 0,
+    };
+}
+
 /// A typed subscriber. Its methods take `&self` so a [`wait_loop`] can hold its listener meanwhile.
 #[derive(Debug)]
 pub struct Sub<M: Message> {
@@ -480,8 +520,8 @@ pub struct Sub<M: Message> {
     listener: Listener<Svc>,
     topic: String,
     counts: Counts,
-    /// (publisher id hash, last seq) per recent publisher, to count gaps.
-    last_seq: Cell<[(u64, u64); SEQ_SLOTS]>,
+    /// The last sample per recent publisher, to count gaps.
+    last_seq: Cell<[SeqSlot; SEQ_SLOTS]>,
     /// Newest frame id handed out.
     last_frame: Cell<Option<u64>>,
     /// Drop frame ids not newer than the last one handed out.
@@ -511,8 +551,9 @@ impl<M: Message> Received<M> {
     pub fn frame(&self) -> &FrameHeader {
         M::frame(self.sample.user_header())
     }
+    /// The payload the header describes (for [`Message::LOAN_AT_MAX`] types the loan may be longer).
     pub fn payload(&self) -> &[M::Elem] {
-        self.sample.payload()
+        M::used(self.sample.user_header(), self.sample.payload())
     }
 }
 
@@ -542,29 +583,52 @@ impl<M: Message> Sub<M> {
         }
     }
 
-    /// Counts `n` accepted frames as skipped (used by joins that discard them).
-    pub fn count_skipped(&self, n: u64) {
-        bump(&self.counts.skipped, n);
+    /// Drops an accepted message by policy: counted as skipped here and reported to the sink's ledger.
+    pub fn skip(&self, r: Received<M>) {
+        bump(&self.counts.skipped, 1);
+        ledger::report_skipped(r.frame());
     }
 
-    fn track_seq(&self, publisher: u64, seq: u64) {
+    /// Drops an accepted message as bad input (the stage could not process it): reported to the ledger.
+    /// The caller counts it in its own `rejected`.
+    pub fn reject(&self, frame: &FrameHeader) {
+        ledger::report_rejected(frame);
+    }
+
+    fn track_seq(&self, publisher: u64, frame: &FrameHeader) {
         let mut slots = self.last_seq.get();
         let slot = slots
             .iter()
-            .position(|(p, s)| *p == publisher && *s != u64::MAX);
+            .position(|s| s.publisher == publisher && s.seq != u64::MAX);
         match slot {
             Some(i) => {
-                let last = slots[i].1;
-                if seq > last + 1 {
-                    bump(&self.counts.lost, seq - last - 1);
+                let last = slots[i];
+                if frame.seq > last.seq + 1 {
+                    bump(&self.counts.lost, frame.seq - last.seq - 1);
+                    // Overwritten in our buffer while we were busy: newest-wins by design in a stage
+                    // (the sink's reporter discards this, since there it is a loss). Every source frame
+                    // between the two we saw from this publisher went that way, or was dropped upstream
+                    // (reported there; a rejection outranks a skip at the sink).
+                    if self.dedupe && frame.source_seq > last.source_seq + 1 {
+                        ledger::report_run(
+                            last.source_seq + 1,
+                            frame.source_seq,
+                            LedgerKind::Skipped,
+                        );
+                    }
                 }
-                slots[i].1 = seq;
+                slots[i].seq = frame.seq;
+                slots[i].source_seq = frame.source_seq;
             }
             None => {
                 // A publisher we have not seen (start, restart or swap): its first sample starts the
                 // count. Evict the oldest slot.
                 slots.rotate_right(1);
-                slots[0] = (publisher, seq);
+                slots[0] = SeqSlot {
+                    publisher,
+                    seq: frame.seq,
+                    source_seq: frame.source_seq,
+                };
             }
         }
         self.last_seq.set(slots);
@@ -584,13 +648,21 @@ impl<M: Message> Sub<M> {
             let received_ns = now_ns();
             if let Err(e) = M::validate(sample.user_header(), sample.payload()) {
                 bump(&self.counts.rejected, 1);
-                tracing::warn!(topic = %self.topic, "dropped a malformed message: {e}");
+                let frame = M::frame(sample.user_header());
+                // Attribute it to its source frame when at least the frame header is sound.
+                if self.dedupe && frame.validate(M::NAME).is_ok() {
+                    ledger::report_rejected(frame);
+                }
+                let n = self.counts.rejected.get();
+                if n % WARN_EVERY == 1 {
+                    tracing::warn!(topic = %self.topic, rejected = n, "dropped a malformed message: {e}");
+                }
                 continue;
             }
             let frame = *M::frame(sample.user_header());
             self.track_seq(
                 publisher_key(sample.header().publisher_id().value()),
-                frame.seq,
+                &frame,
             );
             if self.dedupe
                 && let Some(last) = self.last_frame.get()
@@ -613,8 +685,8 @@ impl<M: Message> Sub<M> {
     pub fn receive_newest(&self) -> Result<Option<Received<M>>, BusError> {
         let mut newest = None;
         while let Some(r) = self.receive()? {
-            if newest.replace(r).is_some() {
-                bump(&self.counts.skipped, 1);
+            if let Some(old) = newest.replace(r) {
+                self.skip(old);
             }
         }
         Ok(newest)
@@ -774,10 +846,12 @@ pub fn sleep_unless_shutdown(d: Duration) -> bool {
     }
 }
 
-/// Publishes a stage's [`StageStats`] on the telemetry topic about once a second.
+/// Publishes a stage's [`StageStats`] on the telemetry topic about once a second, and at every call the
+/// drop reports its process accumulated (see [`ledger`]) on the ledger topic.
 #[derive(Debug)]
 pub struct StatsReporter {
     publisher: Pub<StatsMsg>,
+    ledger: Pub<LedgerMsg>,
     stats: StageStats,
     last_ns: u64,
     period_ns: u64,
@@ -786,6 +860,11 @@ pub struct StatsReporter {
 impl StatsReporter {
     pub fn new(bus: &Bus, stage: StageId, instance: &str) -> Result<Self, BusError> {
         let publisher = bus.publisher(TELEMETRY, stage, 1)?;
+        let ledger = bus.publisher(LEDGER, stage, MAX_LEDGER_ENTRIES as usize)?;
+        if stage == StageId::Sink {
+            // The sink's own drops are losses: never report them.
+            ledger::discard();
+        }
         let mut stats = StageStats {
             stage: stage as u32,
             pid: std::process::id(),
@@ -795,10 +874,78 @@ impl StatsReporter {
         stats.set_instance_name(instance);
         Ok(Self {
             publisher,
+            ledger,
             stats,
             last_ns: 0,
             period_ns: 1_000_000_000,
         })
+    }
+
+    /// Sends the drop reports that accumulated in this process (none for the sink).
+    pub fn flush_ledger(&mut self) {
+        let stage = self.stats.stage;
+        if stage == StageId::Sink as u32 {
+            ledger::discard();
+            return;
+        }
+        loop {
+            let n = ledger::pending().min(MAX_LEDGER_ENTRIES as usize);
+            if n == 0 {
+                return;
+            }
+            let now = now_ns();
+            let header = LedgerHeader {
+                frame: FrameHeader::new(now, now),
+                stage,
+                count: n as u32,
+            };
+            let result =
+                self.ledger
+                    .publish(n, header, now, |h, dst: &mut [MaybeUninit<LedgerEntry>]| {
+                        let mut buf = [LedgerEntry::default(); 64];
+                        let mut filled = 0;
+                        while filled < n {
+                            let k = ledger::take(&mut buf[..(n - filled).min(64)]);
+                            if k == 0 {
+                                break;
+                            }
+                            for (d, e) in dst[filled..filled + k].iter_mut().zip(&buf[..k]) {
+                                d.write(LedgerEntry { stage, ..*e });
+                            }
+                            filled += k;
+                        }
+                        // Only this reporter takes from the log, so `filled == n`; stay sound regardless.
+                        for d in &mut dst[filled..] {
+                            d.write(LedgerEntry {
+                                kind: LedgerKind::Skipped as u32,
+                                stage,
+                                ..LedgerEntry::default()
+                            });
+                        }
+                        h.count = n as u32;
+                        Ok::<(), core::convert::Infallible>(())
+                    });
+            if let Err(PublishError::Bus(e)) = result {
+                tracing::warn!("ledger report not sent: {e}");
+                return;
+            }
+        }
+    }
+
+    /// Sends one ledger message as given (the source's published runs and end of stream; the sink's
+    /// answers).
+    pub fn send_ledger(&mut self, entries: &[LedgerEntry], flags: u32) {
+        let now = now_ns();
+        let mut frame = FrameHeader::new(now, now);
+        frame.flags = flags;
+        let header = LedgerHeader {
+            frame,
+            stage: self.stats.stage,
+            count: entries.len() as u32,
+        };
+        if let Err(e) = self.ledger.publish_copy(header, now, entries) {
+            tracing::warn!("ledger report not sent: {e}");
+        }
     }
 
     /// The counters, to update in place.
@@ -848,8 +995,9 @@ impl StatsReporter {
         self.maybe_publish(false);
     }
 
-    /// Publishes if a period has passed (or `force`).
+    /// Sends pending drop reports, and the counters if a period has passed (or `force`).
     pub fn maybe_publish(&mut self, force: bool) {
+        self.flush_ledger();
         let now = now_ns();
         if !force && now.saturating_sub(self.last_ns) < self.period_ns {
             return;

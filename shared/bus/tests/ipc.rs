@@ -140,10 +140,10 @@ fn depth_msg(i: u64) -> (DepthHeader, Vec<f32>) {
         height: hh,
         n_stereo_points: ns,
         n_lidar_points: nl,
-        _reserved: 0,
         focal_px: 721.5377,
         baseline_m: 0.532,
         calib: calib(),
+        ..DepthHeader::default()
     };
     let n = (w * hh + 4 * (ns + nl)) as usize;
     (h, (0..n).map(|k| float(k, i)).collect())
@@ -450,7 +450,7 @@ fn malformed_messages_are_rejected_and_counted() {
     // A buggy publisher that skips validation: the subscriber rejects the message with a reason and
     // counts it, and keeps receiving.
     let (mut bad, d) = proposal_msg(0);
-    bad.count = 1999;
+    bad.count = 2001; // more boxes than the loan holds (fewer is the in-place rule: len >= count)
     p.publish_unvalidated(bad, &d).expect("send raw");
     let (mut bad, mut d) = proposal_msg(0);
     d[5].class = 9;
@@ -496,4 +496,118 @@ fn telemetry_from_several_stages_is_not_mistaken_for_duplicates() {
     }
     assert_eq!(stages, vec![StageId::Ground as u32, StageId::Depth as u32]);
     assert_eq!(sub.counts().duplicates, 0);
+}
+
+/// The ledger's drop log is per process: the tests that read it run one at a time.
+static LEDGER_TESTS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn depth_of(id: u64) -> (DepthHeader, Vec<f32>) {
+    let h = DepthHeader {
+        frame: FrameHeader {
+            source_seq: id,
+            ..FrameHeader::new(id, id)
+        },
+        source: DepthSource::Lidar as u32,
+        n_lidar_points: 1,
+        calib: calib(),
+        ..DepthHeader::default()
+    };
+    (h, vec![0.0, 0.0, 5.0, 0.5])
+}
+
+fn ground_of(id: u64) -> (GroundHeader, Vec<GroundPlane>) {
+    let (mut h, d) = ground_msg(0);
+    h.frame = FrameHeader {
+        source_seq: id,
+        ..FrameHeader::new(id, id)
+    };
+    (h, d)
+}
+
+/// Wire v1 stalled here: with one side's partner late, the join held as many samples as the subscriber
+/// may borrow, the next receive failed with ExceedsMaxBorrows, and nothing drained again.
+#[test]
+fn a_join_never_holds_what_its_subscriber_may_borrow_and_keeps_pairing() {
+    let _one = LEDGER_TESTS.lock().unwrap_or_else(|e| e.into_inner());
+    let prefix = unique_prefix("join");
+    let bus = Bus::with_prefix("test-join", &prefix).expect("bus");
+    let sd = bus.subscriber(DEPTH).expect("s");
+    let sg = bus.subscriber(GROUND).expect("s");
+    let mut pd = bus.publisher(DEPTH, StageId::Depth, 4).expect("p");
+    let mut pg = bus.publisher(GROUND, StageId::Ground, 1).expect("p");
+    let mut join = Join2::<DepthFrame, GroundPlaneMsg>::new(16, 60_000_000_000);
+    let mut paired = Vec::new();
+    // Depth runs ahead; ground answers every third frame, late. Poll after every message, as a stage
+    // woken by each would.
+    for id in 1..=60u64 {
+        let (h, d) = depth_of(id);
+        pd.publish_copy(h, now_ns(), &d).expect("depth");
+        let pair = join.poll(&sd, &sg).expect("poll never fails");
+        assert!(pair.is_none());
+        let (a, b) = join.pending();
+        assert!(a <= qos::JOIN_MAX_PENDING && b <= qos::JOIN_MAX_PENDING);
+        if id % 3 == 0 {
+            let (h, d) = ground_of(id - 1);
+            pg.publish_copy(h, now_ns(), &d).expect("ground");
+            if let Some((rd, rg)) = join.poll(&sd, &sg).expect("poll never fails") {
+                assert_eq!(rd.frame().frame_id, rg.frame().frame_id);
+                paired.push(rd.frame().frame_id);
+            }
+        }
+    }
+    // Every ground plane found its depth frame (one behind the newest), to the end: no stall.
+    assert_eq!(paired.len(), 20, "{paired:?}");
+    assert_eq!(paired.last(), Some(&59));
+    // What the join dropped is counted as skipped and reported to the ledger, by source frame.
+    assert!(sd.counts().skipped >= 39, "{:?}", sd.counts());
+    assert!(ledger::pending() > 0);
+}
+
+/// A stage's drops reach the sink's ledger topic, stamped with the stage, coalesced into runs.
+#[test]
+fn drops_are_reported_on_the_ledger_topic() {
+    let _one = LEDGER_TESTS.lock().unwrap_or_else(|e| e.into_inner());
+    let prefix = unique_prefix("ledger");
+    let bus = Bus::with_prefix("test-ledger", &prefix).expect("bus");
+    let reports = bus.subscriber(LEDGER).expect("s");
+    let sd = bus.subscriber(DEPTH).expect("s");
+    let mut pd = bus.publisher(DEPTH, StageId::Depth, 4).expect("p");
+    let mut stats = StatsReporter::new(&bus, StageId::Proposals, "test").expect("reporter");
+    let (h, d) = depth_of(9);
+    pd.publish_copy(h, now_ns(), &d).expect("depth");
+    assert!(sd.receive().expect("rx").is_some());
+    ledger::discard();
+    for id in 10..15u64 {
+        let (h, d) = depth_of(id);
+        pd.publish_copy(h, now_ns(), &d).expect("depth");
+    }
+    // The buffer holds the newest two (13, 14): 10..13 were overwritten (a gap) or skipped by
+    // newest-wins; 14 is taken.
+    let newest = sd.receive_newest().expect("rx").expect("newest");
+    assert_eq!(newest.frame().source_seq, 14);
+    let mut frame = *newest.frame();
+    frame.source_seq = 20;
+    sd.reject(&frame);
+    stats.flush_ledger();
+    let mut runs = Vec::new();
+    while let Some(r) = reports.receive().expect("rx") {
+        assert_eq!(r.header().stage, StageId::Proposals as u32);
+        runs.extend(
+            r.payload()
+                .iter()
+                .map(|e| (e.first_seq, e.end_seq, e.kind, e.stage)),
+        );
+    }
+    let skipped: u64 = runs
+        .iter()
+        .filter(|r| r.2 == LedgerKind::Skipped as u32)
+        .map(|r| r.1 - r.0)
+        .sum();
+    assert_eq!(skipped, 4, "{runs:?}");
+    assert!(runs.contains(&(
+        20,
+        21,
+        LedgerKind::Rejected as u32,
+        StageId::Proposals as u32
+    )));
 }

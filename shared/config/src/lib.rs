@@ -146,6 +146,34 @@ impl ConfigFile {
     }
 }
 
+/// Where a pipeline with this bus prefix keeps its effective config, status and the state that outlives
+/// a process (the source's position, the sink's ledger): `$PROP3D_RUN_DIR`, else `/tmp/prop3d`, then the
+/// prefix or `default`.
+pub fn run_dir(prefix: &str) -> PathBuf {
+    let root = std::env::var_os("PROP3D_RUN_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("/tmp/prop3d"));
+    let name: String = prefix
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    root.join(if name.is_empty() {
+        "default".into()
+    } else {
+        name
+    })
+}
+
+/// Files in the run directory that carry a run's state across restarts of its processes. A new run
+/// (`prop3d run`) removes them first.
+pub const RUN_STATE_FILES: &[&str] = &["source.state", "ledger.state"];
+
 /// Arguments every stage process takes.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct StageArgs {

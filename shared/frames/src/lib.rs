@@ -20,9 +20,9 @@ use iceoryx2::prelude::ZeroCopySend;
 mod types;
 pub use types::*;
 
-/// Maximum number of stage stamps one message carries (source, depth, ground, proposals, scoring, sink and
-/// spares for swapped-in stages).
-pub const MAX_STAMPS: usize = 8;
+/// Maximum number of stage stamps one message carries: source, depth, ground (merged in by the join at
+/// proposals), proposals, scoring, sink, a bridge's two halves, and spares for stages from outside the repo.
+pub const MAX_STAMPS: usize = 16;
 /// Largest image side any stage accepts.
 pub const MAX_IMAGE_SIDE: u32 = 8192;
 /// Largest LIDAR scan (an HDL-64E sweep has ~120k points).
@@ -104,7 +104,7 @@ impl StageId {
 
 /// When one stage received a frame and when it published its result (CLOCK_MONOTONIC, ns).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("prop3d.StageStamp.v1")]
+#[type_name("prop3d.StageStamp.v2")]
 #[repr(C)]
 pub struct StageStamp {
     pub stage: u32,
@@ -113,9 +113,13 @@ pub struct StageStamp {
     pub published_ns: u64,
 }
 
-/// The header every message starts with.
+/// The header every message starts with (wire v2).
+///
+/// v2 over v1: the source's sequence number travels end to end (`source_seq`, so the sink's ledger can
+/// account for every frame), a `CLOCK_REALTIME` capture stamp sits beside the monotonic one, `flags`
+/// carries the end-of-stream marker, and there is room for 16 stamps.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("prop3d.FrameHeader.v1")]
+#[type_name("prop3d.FrameHeader.v2")]
 #[repr(C)]
 pub struct FrameHeader {
     /// Identity of the sensor frame, strictly increasing per source, also across source restarts (the
@@ -127,17 +131,29 @@ pub struct FrameHeader {
     pub sample_id: u64,
     /// When the sensor captured the frame (CLOCK_MONOTONIC ns; the source's publish time on replay).
     pub sensor_ts_ns: u64,
+    /// The same instant on CLOCK_REALTIME (ns since the Unix epoch), for hosts whose clocks are
+    /// disciplined by PTP or chrony; 0 when unknown.
+    pub capture_realtime_ns: u64,
+    /// The source's frame sequence number: consecutive over every frame the source attempted (published
+    /// or rejected), kept across source restarts, and copied unchanged by every stage. The sink's ledger
+    /// is keyed by it.
+    pub source_seq: u64,
     /// Sequence number of this message on its topic, per publisher, consecutive: a gap is a lost sample.
     pub seq: u64,
+    /// [`FrameHeader::END_OF_STREAM`] and future bits; unknown bits are rejected.
+    pub flags: u32,
     /// Number of valid entries in `stamps`.
     pub n_stamps: u32,
-    pub _reserved: u32,
     pub stamps: [StageStamp; MAX_STAMPS],
 }
 
 impl FrameHeader {
     /// `sample_id` of a frame that does not come from a dataset.
     pub const LIVE: u64 = u64::MAX;
+    /// `flags` bit: the publisher's stream ends with this message (the source's last ledger report).
+    pub const END_OF_STREAM: u32 = 1;
+    /// Every `flags` bit this version knows.
+    pub const KNOWN_FLAGS: u32 = Self::END_OF_STREAM;
 
     /// A fresh header as a source creates it.
     pub fn new(frame_id: u64, sensor_ts_ns: u64) -> Self {
@@ -147,6 +163,11 @@ impl FrameHeader {
             sensor_ts_ns,
             ..Self::default()
         }
+    }
+
+    /// Whether this message ends its publisher's stream.
+    pub fn is_end_of_stream(&self) -> bool {
+        self.flags & Self::END_OF_STREAM != 0
     }
 
     /// The valid stamps.
@@ -166,6 +187,19 @@ impl FrameHeader {
             published_ns,
         };
         self.n_stamps = (i + 1) as u32;
+    }
+
+    /// Appends the stamps of `other` (the same frame, seen on another branch of a join) that this header
+    /// does not have yet, so that the sink's latency table shows both branches.
+    pub fn merge_stamps(&mut self, other: &FrameHeader) {
+        for s in other.stamps() {
+            if !self.stamps().iter().any(|t| t.stage == s.stage)
+                && (self.n_stamps as usize) < MAX_STAMPS
+            {
+                self.stamps[self.n_stamps as usize] = *s;
+                self.n_stamps += 1;
+            }
+        }
     }
 
     /// The stamp of a stage, if present.
@@ -189,7 +223,15 @@ impl FrameHeader {
                 message,
                 field: "frame.n_stamps",
                 value: self.n_stamps.into(),
-                expected: "<= 8",
+                expected: "<= 16",
+            });
+        }
+        if self.flags & !Self::KNOWN_FLAGS != 0 {
+            return Err(WireError::OutOfRange {
+                message,
+                field: "frame.flags",
+                value: self.flags.into(),
+                expected: "only bit 0 (end of stream)",
             });
         }
         for (i, s) in self.stamps().iter().enumerate() {
@@ -214,13 +256,23 @@ impl FrameHeader {
 
 /// The current CLOCK_MONOTONIC time in nanoseconds (the clock of every stamp).
 pub fn now_ns() -> u64 {
+    clock_ns(libc::CLOCK_MONOTONIC)
+}
+
+/// The current CLOCK_REALTIME time in nanoseconds since the Unix epoch (for
+/// [`FrameHeader::capture_realtime_ns`]).
+pub fn realtime_ns() -> u64 {
+    clock_ns(libc::CLOCK_REALTIME)
+}
+
+fn clock_ns(clock: libc::clockid_t) -> u64 {
     let mut ts = libc::timespec {
         tv_sec: 0,
         tv_nsec: 0,
     };
     // SAFETY: clock_gettime only writes into the valid, exclusively borrowed timespec.
     unsafe {
-        libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts);
+        libc::clock_gettime(clock, &mut ts);
     }
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
@@ -245,18 +297,38 @@ pub trait Message: 'static {
         Ok(())
     }
 
+    /// Whether a writer may loan the payload at its maximum and say in the header how much of it is used
+    /// (wire v2: box sets are written in place, the count known only at the end). Then a payload longer
+    /// than [`Message::expected_len`] is valid and readers use [`Message::used`].
+    const LOAN_AT_MAX: bool = false;
+
+    /// The part of a validated payload the header describes.
+    fn used<'a>(h: &Self::Header, payload: &'a [Self::Elem]) -> &'a [Self::Elem] {
+        if Self::LOAN_AT_MAX {
+            let n = Self::expected_len(h).unwrap_or(0).min(payload.len());
+            &payload[..n]
+        } else {
+            payload
+        }
+    }
+
     /// Checks the whole message against the actual payload slice. Call before reading the payload.
     fn validate(h: &Self::Header, payload: &[Self::Elem]) -> Result<(), WireError> {
         Self::frame(h).validate(Self::NAME)?;
         let expected = Self::expected_len(h)?;
-        if expected != payload.len() {
+        let fits = if Self::LOAN_AT_MAX {
+            expected <= payload.len()
+        } else {
+            expected == payload.len()
+        };
+        if !fits {
             return Err(WireError::LengthMismatch {
                 message: Self::NAME,
                 expected,
                 actual: payload.len(),
             });
         }
-        Self::validate_elements(h, payload)
+        Self::validate_elements(h, &payload[..expected])
     }
 }
 

@@ -36,7 +36,7 @@ fn stamps_append_and_derive() {
 #[test]
 fn malformed_frame_headers_are_rejected() {
     let mut h = FrameHeader::new(1, 1);
-    h.n_stamps = 9;
+    h.n_stamps = 17;
     assert!(matches!(
         h.validate("x"),
         Err(WireError::OutOfRange {
@@ -119,10 +119,10 @@ fn lidar_and_depth_validation() {
         height: 2,
         n_stereo_points: 1,
         n_lidar_points: 2,
-        _reserved: 0,
         focal_px: 721.5,
         baseline_m: 0.54,
         calib: calib(),
+        ..DepthHeader::default()
     };
     let payload = vec![0.5f32; 6 + 4 + 8];
     let v = DepthFrame::view(&d, &payload).expect("valid");
@@ -138,6 +138,134 @@ fn lidar_and_depth_validation() {
     let mut bad = d;
     bad.source = 0;
     assert!(DepthFrame::validate(&bad, &payload).is_err());
+
+    // Wire v2: the left image travels with the frame, packed four bytes to an element.
+    let mut with_image = d;
+    with_image.image_format = PixelFormat::Rgb8 as u32;
+    with_image.image_width = 3;
+    with_image.image_height = 2;
+    let image: Vec<u8> = (0..18).collect();
+    let mut payload_img = payload.clone();
+    DepthFrame::append_image(&mut payload_img, &image);
+    assert_eq!(payload_img.len(), 18 + 5, "18 bytes in 5 elements");
+    let v = DepthFrame::view(&with_image, &payload_img).expect("valid");
+    assert_eq!(v.image, &image[..]);
+    assert_eq!(v.lidar_points.len(), 8);
+    assert!(
+        DepthFrame::validate(&with_image, &payload).is_err(),
+        "image missing"
+    );
+    let mut bad = with_image;
+    bad.image_width = 4; // not the disparity map's size
+    assert!(DepthFrame::validate(&bad, &payload_img).is_err());
+    let mut bad = with_image;
+    bad.image_format = 7;
+    assert!(DepthFrame::validate(&bad, &payload_img).is_err());
+    let mut bad = d;
+    bad.image_width = 3; // a size without a format
+    assert!(DepthFrame::validate(&bad, &payload).is_err());
+}
+
+#[test]
+fn frame_header_v2_flags_and_merged_stamps() {
+    let mut h = FrameHeader::new(1, 1);
+    assert!(!h.is_end_of_stream());
+    h.flags = FrameHeader::END_OF_STREAM;
+    assert!(h.is_end_of_stream() && h.validate("x").is_ok());
+    h.flags = 2;
+    assert!(matches!(
+        h.validate("x"),
+        Err(WireError::OutOfRange {
+            field: "frame.flags",
+            ..
+        })
+    ));
+    // A join merges the other branch's stamps once.
+    let mut depth = FrameHeader::new(5, 1);
+    depth.push_stamp(StageId::Source, 1, 2);
+    depth.push_stamp(StageId::Depth, 3, 4);
+    let mut ground = depth;
+    ground.push_stamp(StageId::Ground, 5, 6);
+    depth.merge_stamps(&ground);
+    depth.merge_stamps(&ground);
+    let stages: Vec<u32> = depth.stamps().iter().map(|s| s.stage).collect();
+    assert_eq!(stages, [1, 2, 3]);
+    assert!(realtime_ns() > 1_500_000_000_000_000_000, "after 2017");
+}
+
+#[test]
+fn box_sets_may_be_loaned_at_their_maximum() {
+    let h = DetectionHeader {
+        frame: FrameHeader::new(1, 1),
+        count: 1,
+        _reserved: 0,
+    };
+    let good = Detection {
+        class: 0,
+        score: 0.5,
+        size: [1.5, 1.6, 3.9],
+        location: [0.0, 1.6, 10.0],
+        bbox2d: [1.0, 2.0, 3.0, 4.0],
+        ..Detection::default()
+    };
+    // Loaned for 4, one used: valid, and readers see only the used part.
+    let payload = [
+        good,
+        Detection::default(),
+        Detection::default(),
+        Detection::default(),
+    ];
+    assert!(
+        DetectionSet::validate(&h, &payload).is_ok(),
+        "unused tail is not checked"
+    );
+    assert_eq!(DetectionSet::used(&h, &payload).len(), 1);
+    let mut over = h;
+    over.count = 5;
+    assert!(DetectionSet::validate(&over, &payload).is_err());
+    // Other messages keep the exact length.
+    const { assert!(!StereoFrame::LOAN_AT_MAX && !DepthFrame::LOAN_AT_MAX) };
+}
+
+#[test]
+fn ledger_messages_are_validated() {
+    let h = LedgerHeader {
+        frame: FrameHeader::new(1, 1),
+        stage: StageId::Depth as u32,
+        count: 1,
+    };
+    let e = LedgerEntry {
+        first_seq: 3,
+        end_seq: 5,
+        kind: LedgerKind::Skipped as u32,
+        stage: StageId::Depth as u32,
+    };
+    assert!(LedgerMsg::validate(&h, &[e]).is_ok());
+    assert!(LedgerMsg::validate(&h, &[]).is_err());
+    for bad in [
+        LedgerEntry { kind: 9, ..e },
+        LedgerEntry { stage: 0, ..e },
+        LedgerEntry { end_seq: 2, ..e },
+        LedgerEntry {
+            end_seq: u64::MAX,
+            ..e
+        },
+    ] {
+        assert!(LedgerMsg::validate(&h, &[bad]).is_err(), "{bad:?}");
+    }
+    let mut bad = h;
+    bad.stage = 42;
+    assert!(LedgerMsg::validate(&bad, &[e]).is_err());
+    let c = LedgerCounts {
+        published: 10,
+        received: 5,
+        skipped: 2,
+        lost: 1,
+        rejected: 1,
+        in_flight: 1,
+    };
+    assert!(c.balanced());
+    assert!(!LedgerCounts { lost: 0, ..c }.balanced());
 }
 
 #[test]
@@ -208,7 +336,7 @@ fn type_names_carry_versions() {
         ]
     };
     for n in names {
-        assert!(n.starts_with("prop3d.") && n.ends_with(".v1"), "{n}");
+        assert!(n.starts_with("prop3d.") && n.ends_with(".v2"), "{n}");
     }
 }
 

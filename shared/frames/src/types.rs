@@ -12,7 +12,7 @@ use iceoryx2::prelude::ZeroCopySend;
 /// The calibration a frame was taken with (KITTI conventions, row-major, f64), carried in every sensor
 /// message so that no stage needs the dataset on disk.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("prop3d.Calib.v1")]
+#[type_name("prop3d.Calib.v2")]
 #[repr(C)]
 pub struct Calib {
     /// Left colour camera projection (3x4), rectified.
@@ -149,7 +149,7 @@ impl PixelFormat {
 /// Header of a rectified stereo pair. Payload: `[u8]`, the left image then the right image, row-major,
 /// `width * height * channels` bytes each.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("prop3d.StereoFrame.v1")]
+#[type_name("prop3d.StereoFrame.v2")]
 #[repr(C)]
 pub struct StereoHeader {
     pub frame: FrameHeader,
@@ -248,7 +248,7 @@ impl Message for StereoFrame {
 
 /// One Velodyne return, in the Velodyne frame (x forward, y left, z up; metres).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("prop3d.LidarPoint.v1")]
+#[type_name("prop3d.LidarPoint.v2")]
 #[repr(C)]
 pub struct LidarPoint {
     pub x: f32,
@@ -259,7 +259,7 @@ pub struct LidarPoint {
 
 /// Header of a LIDAR sweep. Payload: `[LidarPoint]`, `n_points` long.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("prop3d.LidarScan.v1")]
+#[type_name("prop3d.LidarScan.v2")]
 #[repr(C)]
 pub struct LidarHeader {
     pub frame: FrameHeader,
@@ -322,9 +322,15 @@ impl DepthSource {
 
 /// Header of a depth frame. Payload: `[f32]` = the disparity map (`width * height`, <= 0 means invalid),
 /// then `n_stereo_points` points, then `n_lidar_points` points, each `x, y, z, intensity` in rectified
-/// camera coordinates (x right, y down, z forward, metres).
+/// camera coordinates (x right, y down, z forward, metres), then the left image of the frame
+/// (`image_width * image_height * channels` bytes, row-major, packed four to an element and zero-padded
+/// to a whole element; absent when `image_format` is 0).
+///
+/// The image travels with the frame (wire v2) so that the stages after depth (ground, scoring) never
+/// have to find a frame's image on another topic: at any input rate, the frame that depth chose is the
+/// frame whose image they get.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("prop3d.DepthFrame.v1")]
+#[type_name("prop3d.DepthFrame.v2")]
 #[repr(C)]
 pub struct DepthHeader {
     pub frame: FrameHeader,
@@ -335,10 +341,26 @@ pub struct DepthHeader {
     pub height: u32,
     pub n_stereo_points: u32,
     pub n_lidar_points: u32,
-    pub _reserved: u32,
+    /// The left image's [`PixelFormat`], or 0 when the frame carries no image.
+    pub image_format: u32,
+    pub image_width: u32,
+    pub image_height: u32,
     pub focal_px: f64,
     pub baseline_m: f64,
     pub calib: Calib,
+}
+
+impl DepthHeader {
+    /// Bytes of the left image (0 when there is none).
+    pub fn image_bytes(&self) -> usize {
+        let c = PixelFormat::from_u32(self.image_format).map_or(0, PixelFormat::channels);
+        self.image_width as usize * self.image_height as usize * c
+    }
+
+    /// Payload elements the image occupies.
+    pub fn image_elems(&self) -> usize {
+        self.image_bytes().div_ceil(4)
+    }
 }
 
 /// Marker for the depth topic.
@@ -355,6 +377,8 @@ pub struct DepthView<'a> {
     pub stereo_points: &'a [f32],
     /// LIDAR points, 4 floats each.
     pub lidar_points: &'a [f32],
+    /// The left image (`image_width * image_height * channels` bytes), empty when absent.
+    pub image: &'a [u8],
 }
 
 impl DepthFrame {
@@ -362,14 +386,32 @@ impl DepthFrame {
         Self::validate(h, payload)?;
         let n_disp = h.width as usize * h.height as usize;
         let (disparity, rest) = payload.split_at(n_disp);
-        let (stereo_points, lidar_points) = rest.split_at(4 * h.n_stereo_points as usize);
+        let (stereo_points, rest) = rest.split_at(4 * h.n_stereo_points as usize);
+        let (lidar_points, image) = rest.split_at(4 * h.n_lidar_points as usize);
+        // SAFETY: any f32 memory is valid as bytes, u8 has alignment 1, and the byte length is within the
+        // validated element range.
+        let image =
+            unsafe { core::slice::from_raw_parts(image.as_ptr().cast::<u8>(), h.image_bytes()) };
         Ok(DepthView {
             header: h,
             source: DepthSource::from_u32(h.source).unwrap_or(DepthSource::Stereo),
             disparity,
             stereo_points,
             lidar_points,
+            image,
         })
+    }
+}
+
+impl DepthFrame {
+    /// Appends `image` to a payload as its image section (packed four bytes to an element, the last
+    /// zero-padded): for tests and tools that build a depth frame in memory. Stages write in place.
+    pub fn append_image(payload: &mut Vec<f32>, image: &[u8]) {
+        payload.extend(image.chunks(4).map(|c| {
+            let mut b = [0u8; 4];
+            b[..c.len()].copy_from_slice(c);
+            f32::from_ne_bytes(b)
+        }));
     }
 }
 
@@ -444,8 +486,50 @@ impl Message for DepthFrame {
             });
         }
         h.calib.validate(Self::NAME, false)?;
+        if h.image_format != 0 {
+            if PixelFormat::from_u32(h.image_format).is_none() {
+                return Err(WireError::OutOfRange {
+                    message: Self::NAME,
+                    field: "image_format",
+                    value: h.image_format.into(),
+                    expected: "0 (no image), 1 (Gray8) or 3 (Rgb8)",
+                });
+            }
+            check_range(
+                Self::NAME,
+                "image_width",
+                h.image_width,
+                1,
+                MAX_IMAGE_SIDE,
+                "1..=8192",
+            )?;
+            check_range(
+                Self::NAME,
+                "image_height",
+                h.image_height,
+                1,
+                MAX_IMAGE_SIDE,
+                "1..=8192",
+            )?;
+            if h.width > 0 && (h.width, h.height) != (h.image_width, h.image_height) {
+                return Err(WireError::OutOfRange {
+                    message: Self::NAME,
+                    field: "image_width",
+                    value: h.image_width.into(),
+                    expected: "the disparity map's size",
+                });
+            }
+        } else if h.image_width != 0 || h.image_height != 0 {
+            return Err(WireError::OutOfRange {
+                message: Self::NAME,
+                field: "image_width",
+                value: h.image_width.into(),
+                expected: "0 without an image",
+            });
+        }
         Ok(h.width as usize * h.height as usize
-            + 4 * (h.n_stereo_points as usize + h.n_lidar_points as usize))
+            + 4 * (h.n_stereo_points as usize + h.n_lidar_points as usize)
+            + h.image_elems())
     }
 }
 
@@ -455,7 +539,7 @@ impl Message for DepthFrame {
 /// The ground plane `normal . X + offset = 0` in rectified camera coordinates (KITTI `planes`: `a b c d`,
 /// normal pointing up, about (0, -1, 0), offset about the camera height 1.65 m).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("prop3d.GroundPlane.v1")]
+#[type_name("prop3d.GroundPlane.v2")]
 #[repr(C)]
 pub struct GroundPlane {
     pub normal: [f32; 3],
@@ -478,7 +562,7 @@ impl GroundPlane {
 
 /// Header of a ground plane message: the frame header alone. Payload: `[GroundPlane]` of length 1.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("prop3d.GroundPlaneHeader.v1")]
+#[type_name("prop3d.GroundPlaneHeader.v2")]
 #[repr(C)]
 pub struct GroundHeader {
     pub frame: FrameHeader,
@@ -561,7 +645,7 @@ impl ObjectClass {
 
 /// One 3D box proposal.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("prop3d.Proposal.v1")]
+#[type_name("prop3d.Proposal.v2")]
 #[repr(C)]
 pub struct Proposal {
     /// An [`ObjectClass`] value.
@@ -582,7 +666,7 @@ pub struct Proposal {
 
 /// Header of a proposal set. Payload: `[Proposal]`, `count` long, best first.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("prop3d.ProposalSet.v1")]
+#[type_name("prop3d.ProposalSet.v2")]
 #[repr(C)]
 pub struct ProposalHeader {
     pub frame: FrameHeader,
@@ -641,6 +725,7 @@ impl Message for ProposalSet {
     type Header = ProposalHeader;
     type Elem = Proposal;
     const NAME: &'static str = "ProposalSet";
+    const LOAN_AT_MAX: bool = true;
 
     fn frame(h: &ProposalHeader) -> &FrameHeader {
         &h.frame
@@ -671,7 +756,7 @@ impl Message for ProposalSet {
 
 /// One scored detection.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("prop3d.Detection.v1")]
+#[type_name("prop3d.Detection.v2")]
 #[repr(C)]
 pub struct Detection {
     /// An [`ObjectClass`] value.
@@ -690,7 +775,7 @@ pub struct Detection {
 
 /// Header of a detection set. Payload: `[Detection]`, `count` long.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("prop3d.DetectionSet.v1")]
+#[type_name("prop3d.DetectionSet.v2")]
 #[repr(C)]
 pub struct DetectionHeader {
     pub frame: FrameHeader,
@@ -706,6 +791,7 @@ impl Message for DetectionSet {
     type Header = DetectionHeader;
     type Elem = Detection;
     const NAME: &'static str = "DetectionSet";
+    const LOAN_AT_MAX: bool = true;
 
     fn frame(h: &DetectionHeader) -> &FrameHeader {
         &h.frame
@@ -734,11 +820,155 @@ impl Message for DetectionSet {
 }
 
 // ---------------------------------------------------------------------------------------------------------
+// Ledger
+
+/// What happened to a run of source frames, as a stage reports it on the ledger topic.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum LedgerKind {
+    /// The source assigned these sequence numbers (published, or rejected as bad input).
+    Published = 1,
+    /// Dropped by policy: newest-wins, a join whose partner was skipped, the freshness bound.
+    Skipped = 2,
+    /// Dropped as bad input: a malformed message, a corrupt file, a frame the stage cannot process.
+    Rejected = 3,
+    /// The sink: every frame below `end_seq` is accounted for (delivered or dropped). Lockstep
+    /// sources wait for it.
+    Accounted = 4,
+}
+
+impl LedgerKind {
+    pub fn from_u32(v: u32) -> Option<Self> {
+        [
+            Self::Published,
+            Self::Skipped,
+            Self::Rejected,
+            Self::Accounted,
+        ]
+        .into_iter()
+        .find(|k| *k as u32 == v)
+    }
+}
+
+/// One ledger report: the source frames `first_seq..end_seq` (by [`FrameHeader::source_seq`]) had
+/// `kind` at `stage`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("prop3d.LedgerEntry.v2")]
+#[repr(C)]
+pub struct LedgerEntry {
+    pub first_seq: u64,
+    pub end_seq: u64,
+    /// A [`LedgerKind`] value.
+    pub kind: u32,
+    /// The [`crate::StageId`] that reports.
+    pub stage: u32,
+}
+
+/// Header of a ledger message. Payload: `count` [`LedgerEntry`]s. A source's last message carries
+/// [`FrameHeader::END_OF_STREAM`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("prop3d.LedgerHeader.v2")]
+#[repr(C)]
+pub struct LedgerHeader {
+    pub frame: FrameHeader,
+    /// The reporting [`crate::StageId`].
+    pub stage: u32,
+    pub count: u32,
+}
+
+/// Most entries in one ledger message.
+pub const MAX_LEDGER_ENTRIES: u32 = 1024;
+
+/// Marker for the ledger topic.
+#[derive(Debug)]
+pub struct LedgerMsg;
+
+impl Message for LedgerMsg {
+    type Header = LedgerHeader;
+    type Elem = LedgerEntry;
+    const NAME: &'static str = "Ledger";
+
+    fn frame(h: &LedgerHeader) -> &FrameHeader {
+        &h.frame
+    }
+    fn frame_mut(h: &mut LedgerHeader) -> &mut FrameHeader {
+        &mut h.frame
+    }
+    fn expected_len(h: &LedgerHeader) -> Result<usize, WireError> {
+        if crate::StageId::from_u32(h.stage).is_none() {
+            return Err(WireError::OutOfRange {
+                message: Self::NAME,
+                field: "stage",
+                value: h.stage.into(),
+                expected: "a stage id 1..=6",
+            });
+        }
+        check_range(
+            Self::NAME,
+            "count",
+            h.count,
+            0,
+            MAX_LEDGER_ENTRIES,
+            "<= 1024",
+        )?;
+        Ok(h.count as usize)
+    }
+    fn validate_elements(_h: &LedgerHeader, payload: &[LedgerEntry]) -> Result<(), WireError> {
+        for (index, e) in payload.iter().enumerate() {
+            if LedgerKind::from_u32(e.kind).is_none() {
+                return Err(WireError::BadElement {
+                    message: Self::NAME,
+                    index,
+                    reason: "unknown kind",
+                });
+            }
+            if crate::StageId::from_u32(e.stage).is_none() {
+                return Err(WireError::BadElement {
+                    message: Self::NAME,
+                    index,
+                    reason: "unknown stage id",
+                });
+            }
+            if e.end_seq < e.first_seq || e.end_seq - e.first_seq > 1 << 32 {
+                return Err(WireError::BadElement {
+                    message: Self::NAME,
+                    index,
+                    reason: "end_seq before first_seq, or a run over 2^32 frames",
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The sink's ledger counts: `published = received + skipped + lost + rejected + in_flight`, and
+/// `in_flight` is 0 at the end of a run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("prop3d.LedgerCounts.v2")]
+#[repr(C)]
+pub struct LedgerCounts {
+    pub published: u64,
+    pub received: u64,
+    pub skipped: u64,
+    pub lost: u64,
+    pub rejected: u64,
+    /// Published, not yet delivered nor known to be dropped.
+    pub in_flight: u64,
+}
+
+impl LedgerCounts {
+    /// Whether the identity holds.
+    pub fn balanced(&self) -> bool {
+        self.published == self.received + self.skipped + self.lost + self.rejected + self.in_flight
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------------
 // Telemetry
 
 /// Counters one stage process publishes about itself, about once a second, on the telemetry topic.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("prop3d.StageStats.v1")]
+#[type_name("prop3d.StageStats.v2")]
 #[repr(C)]
 pub struct StageStats {
     /// A [`crate::StageId`] value.
@@ -764,6 +994,9 @@ pub struct StageStats {
     /// Sum and max of the stage's processing time (ns) over `frames_out`.
     pub busy_ns_total: u64,
     pub busy_ns_max: u64,
+    /// The sink only: its ledger (every source frame accounted for once, across restarts; see
+    /// [`LedgerMsg`]). Zero in every other stage.
+    pub ledger: LedgerCounts,
     /// The stage instance name (UTF-8, NUL padded), e.g. "depth" or "depth-lidar".
     pub instance: [u8; 32],
 }
@@ -788,7 +1021,7 @@ impl StageStats {
 
 /// Header of a telemetry message. Payload: `[StageStats]` of length 1.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("prop3d.StatsHeader.v1")]
+#[type_name("prop3d.StatsHeader.v2")]
 #[repr(C)]
 pub struct StatsHeader {
     pub frame: FrameHeader,
@@ -833,7 +1066,7 @@ pub const MAX_CONTROL_ARG: u32 = 4096;
 /// UTF-8 (the argument of a request, e.g. a model path; the explanation of a reply). The frame id is the
 /// request id; a reply carries the id of its request.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("prop3d.ControlHeader.v1")]
+#[type_name("prop3d.ControlHeader.v2")]
 #[repr(C)]
 pub struct ControlHeader {
     pub frame: FrameHeader,
