@@ -122,6 +122,15 @@ pub fn remove(dir: &Path) {
     let _ = std::fs::remove_file(dir.join("status.json"));
 }
 
+/// The pid of a live supervisor whose status file is in `dir`, if any (a stale file of a supervisor that
+/// died is not one).
+pub fn running_supervisor(dir: &Path) -> Option<u32> {
+    let text = std::fs::read_to_string(dir.join("status.json")).ok()?;
+    let status: Status = serde_json::from_str(&text).ok()?;
+    let pid = status.supervisor_pid;
+    (pid != std::process::id() && alive(pid)).then_some(pid)
+}
+
 fn alive(pid: u32) -> bool {
     // SAFETY: signal 0 only checks that the process exists.
     unsafe { libc::kill(pid as libc::pid_t, 0) == 0 }

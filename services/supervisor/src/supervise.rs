@@ -164,6 +164,22 @@ fn validate(file: &ConfigFile) -> anyhow::Result<PipelineSection> {
         }
     }
     crate::compat::check(file, &pipeline)?;
+    let runs: prop3d_config::StagesSection = file.section("stages")?;
+    for (name, run) in &runs {
+        if !pipeline.stages.contains(name) {
+            return Err(file
+                .bad_value(
+                    "stages",
+                    name,
+                    format!(
+                        "no stage {name:?} in this pipeline (its stages: {})",
+                        pipeline.stages.join(", ")
+                    ),
+                )
+                .into());
+        }
+        run.check(file, name)?;
+    }
     prop3d_source::resolve_config(file, &prop3d_source::Overrides::default())?;
     prop3d_sink::resolve_config(file, &prop3d_sink::Overrides::default())?;
     if pipeline.stages.iter().any(|s| s == "scoring") {
@@ -180,9 +196,32 @@ fn validate(file: &ConfigFile) -> anyhow::Result<PipelineSection> {
     Ok(pipeline)
 }
 
+/// The `[stages.<name>]` settings of the running pipeline's config file (none when it has none or
+/// cannot be read: it was validated at start).
+fn stage_run(config: &Path, name: &str) -> prop3d_config::StageRun {
+    ConfigFile::read(config)
+        .ok()
+        .and_then(|f| f.section::<prop3d_config::StagesSection>("stages").ok())
+        .and_then(|mut m| m.remove(name))
+        .unwrap_or_default()
+}
+
 fn spawn(name: &str, config: &Path, prefix: &str) -> anyhow::Result<Child> {
     let exe = std::env::current_exe().context("locating the prop3d executable")?;
+    let run = stage_run(config, name);
     let mut cmd = Command::new(exe);
+    if let Some(n) = run.threads {
+        cmd.env("RAYON_NUM_THREADS", n.to_string());
+    }
+    // SAFETY: an all-zero cpu_set_t is the empty set; CPU_SET writes within it for indices checked to be
+    // below CPU_SETSIZE at validation.
+    let cpus = run.cpus.as_ref().map(|cpus| unsafe {
+        let mut set: libc::cpu_set_t = core::mem::zeroed();
+        for &c in cpus.iter().filter(|c| **c <= prop3d_config::MAX_CPU) {
+            libc::CPU_SET(c, &mut set);
+        }
+        set
+    });
     cmd.arg("stage")
         .arg(name)
         .arg("--config")
@@ -194,9 +233,16 @@ fn spawn(name: &str, config: &Path, prefix: &str) -> anyhow::Result<Child> {
         .process_group(0);
     // SAFETY: prctl is async-signal-safe; it only asks the kernel to send SIGTERM to this child when
     // the supervisor dies, so stages never outlive it.
+    // sched_setaffinity is a plain system call too: `[stages.<name>] cpus` pins the process (and every
+    // thread it starts) before it runs any of its own code.
     unsafe {
-        cmd.pre_exec(|| {
+        cmd.pre_exec(move || {
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            if let Some(set) = &cpus
+                && libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), set) != 0
+            {
+                return Err(std::io::Error::last_os_error());
+            }
             Ok(())
         });
     }
@@ -535,13 +581,30 @@ pub fn request_swap(a: &crate::cli::SwapArgs) -> anyhow::Result<ExitCode> {
 
 pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     let (table, _base) = effective_config(a)?;
+    let text = toml::to_string(&table).context("writing the effective config")?;
+    let shown = a
+        .config
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("<embedded default>"));
+    // Validate against the user's file name, so errors name it, before anything in a run directory is
+    // touched.
+    let user_view = ConfigFile::parse(&shown, &text)?;
+    let pipeline = validate(&user_view)?;
     let prefix = a
         .bus_prefix
         .clone()
+        .or_else(|| pipeline.bus_prefix.clone())
         .or_else(|| std::env::var(prop3d_bus::PREFIX_ENV).ok())
         .unwrap_or_default();
     let dir = run_dir(&prefix);
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    if let Some(pid) = crate::status::running_supervisor(&dir) {
+        bail!(
+            "a pipeline with bus prefix {prefix:?} is already running (supervisor pid {pid}, {}); stop \
+             it or choose another --bus-prefix",
+            dir.join("status.json").display()
+        );
+    }
     // A new run: the source starts at its first sample and the ledger is empty. (Restarts of stages
     // within this run keep these files, so nothing is replayed twice or counted twice.)
     for f in prop3d_config::RUN_STATE_FILES {
@@ -552,14 +615,6 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         }
     }
     let config_path = dir.join("pipeline.toml");
-    let text = toml::to_string(&table).context("writing the effective config")?;
-    let shown = a
-        .config
-        .clone()
-        .unwrap_or_else(|| PathBuf::from("<embedded default>"));
-    // Validate against the user's file name, so errors name it.
-    let user_view = ConfigFile::parse(&shown, &text)?;
-    let pipeline = validate(&user_view)?;
     std::fs::write(&config_path, &text)
         .with_context(|| format!("writing {}", config_path.display()))?;
 

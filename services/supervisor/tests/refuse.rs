@@ -251,6 +251,26 @@ fn swap_refuses_a_depth_mode_the_running_pipeline_cannot_serve_and_the_old_stage
         })
     });
 
+    // A second `prop3d run` on the same bus prefix is refused, and leaves the running one's state alone.
+    let second = prop3d()
+        .args([
+            "run",
+            "--config",
+            cfg.to_str().expect("utf8"),
+            "--bus-prefix",
+            &p,
+        ])
+        .env("PROP3D_RUN_DIR", dir.path())
+        .output()
+        .expect("second run");
+    let said = String::from_utf8_lossy(&second.stderr);
+    assert!(!second.status.success(), "{said}");
+    assert!(said.contains("already running"), "{said}");
+    assert!(
+        dir.path().join(&p).join("ledger.state").exists(),
+        "the running pipeline's ledger stays"
+    );
+
     let bad = dir.path().join("lidar-depth.toml");
     std::fs::write(&bad, "[depth]\nmode = \"lidar\"\n").expect("bad config");
     let t = Instant::now();
@@ -309,4 +329,92 @@ fn swap_refuses_a_depth_mode_the_running_pipeline_cannot_serve_and_the_old_stage
     assert!(st.success(), "{st}\n{log}");
     // One depth process was started at start-up and one by the good swap; none by the refused one.
     assert_eq!(log.matches("ready stage=depth").count(), 2, "{log}");
+}
+
+/// `[stages.<name>] threads/cpus`: bad values are refused at start, naming the key; good ones pin the
+/// stage's process to its cores and size its thread pool.
+#[test]
+fn stage_settings_pin_cores_and_size_pools_and_bad_ones_are_refused() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let base = format!(
+        "[pipeline]\nmode = \"stereo\"\nstages = [\"source\", \"depth\", \"sink\"]\n\
+         [source]\ndataset = {}\nlayout = \"object\"\nloop = true\nrate = \"2\"\n",
+        object_sample()
+    );
+    for (extra, expected) in [
+        (
+            "[stages.depth]\ncpus = []\n",
+            "[stages.depth] cpus: expected at least one core",
+        ),
+        (
+            "[stages.depth]\nthreads = 0\n",
+            "[stages.depth] threads: expected at least 1",
+        ),
+        (
+            "[stages.ground]\nthreads = 1\n",
+            "[stages] ground: no stage \"ground\" in this pipeline",
+        ),
+        ("[stages.depth]\nbogus = 1\n", "bogus"),
+    ] {
+        let cfg = dir.path().join("bad.toml");
+        std::fs::write(&cfg, format!("{base}{extra}")).expect("config");
+        let out = prop3d()
+            .args(["run", "--config", cfg.to_str().expect("utf8")])
+            .args(["--bus-prefix", &prefix("badstage")])
+            .env("PROP3D_RUN_DIR", dir.path())
+            .output()
+            .expect("run");
+        let said = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{extra}: {said}");
+        assert!(said.contains(expected), "{expected}\nnot in:\n{said}");
+    }
+
+    let p = prefix("pinned");
+    let cfg = dir.path().join("pinned.toml");
+    std::fs::write(
+        &cfg,
+        format!("{base}[stages.depth]\ncpus = [0]\nthreads = 1\n"),
+    )
+    .expect("cfg");
+    let mut sup = Guard(
+        prop3d()
+            .args([
+                "run",
+                "--config",
+                cfg.to_str().expect("utf8"),
+                "--bus-prefix",
+                &p,
+            ])
+            .env("PROP3D_RUN_DIR", dir.path())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("spawn"),
+    );
+    let mut pid = 0;
+    wait_for("the depth stage", Duration::from_secs(120), || {
+        status_json(dir.path(), &p).is_some_and(|s| {
+            pid = stage(&s, "depth").0;
+            pid != 0
+        })
+    });
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).expect("proc status");
+    let allowed = status
+        .lines()
+        .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+        .map(str::trim);
+    assert_eq!(allowed, Some("0"), "{status}");
+    let environ = std::fs::read(format!("/proc/{pid}/environ")).expect("environ");
+    assert!(
+        environ
+            .split(|b| *b == 0)
+            .any(|v| v == b"RAYON_NUM_THREADS=1"),
+        "RAYON_NUM_THREADS=1 not in the depth stage's environment"
+    );
+    // SAFETY: signalling the supervisor this test started.
+    unsafe {
+        libc::kill(sup.0.id() as libc::pid_t, libc::SIGTERM);
+    }
+    let st = wait_at_most(&mut sup.0, Duration::from_secs(60), "prop3d run");
+    assert!(st.success());
 }

@@ -14,6 +14,7 @@ use serde::de::DeserializeOwned;
 /// The sections a pipeline file may contain.
 pub const SECTIONS: &[&str] = &[
     "pipeline",
+    "stages",
     "source",
     "depth",
     "ground",
@@ -170,6 +171,45 @@ pub fn run_dir(prefix: &str) -> PathBuf {
     })
 }
 
+/// `[stages.<name>]`: how the supervisor runs one stage's process (the same keys for every stage).
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StageRun {
+    /// Worker threads of the process's rayon pool (set as `RAYON_NUM_THREADS`); absent: one per core.
+    pub threads: Option<usize>,
+    /// The CPU cores the process may run on (`sched_setaffinity` before it starts); absent: all.
+    pub cpus: Option<Vec<usize>>,
+}
+
+/// `[stages]`: a [`StageRun`] per stage name.
+pub type StagesSection = std::collections::BTreeMap<String, StageRun>;
+
+/// Largest CPU index `cpus` may name (the kernel's `CPU_SETSIZE`).
+pub const MAX_CPU: usize = 1023;
+
+impl StageRun {
+    /// Checks the values; `stage` names the table in errors.
+    pub fn check(&self, file: &ConfigFile, stage: &str) -> Result<(), ConfigError> {
+        let section = format!("stages.{stage}");
+        if self.threads == Some(0) {
+            return Err(file.bad_value(&section, "threads", "expected at least 1"));
+        }
+        if let Some(cpus) = &self.cpus {
+            if cpus.is_empty() {
+                return Err(file.bad_value(&section, "cpus", "expected at least one core"));
+            }
+            if let Some(c) = cpus.iter().find(|c| **c > MAX_CPU) {
+                return Err(file.bad_value(
+                    &section,
+                    "cpus",
+                    format!("core {c} is over {MAX_CPU}"),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Files in the run directory that carry a run's state across restarts of its processes. A new run
 /// (`prop3d run`) removes them first.
 pub const RUN_STATE_FILES: &[&str] = &["source.state", "ledger.state"];
@@ -197,10 +237,19 @@ impl StageArgs {
         }
     }
 
-    /// The bus prefix: the flag, else the environment, else empty.
+    /// The bus prefix: the flag, else `[pipeline] bus_prefix` of the config file, else the environment,
+    /// else empty. (A config file that cannot be read has no say here; the stage reports it when it
+    /// reads its own section.)
     pub fn prefix(&self) -> String {
         self.bus_prefix
             .clone()
+            .or_else(|| {
+                self.config_file()
+                    .ok()?
+                    .section::<PipelineSection>("pipeline")
+                    .ok()?
+                    .bus_prefix
+            })
             .or_else(|| std::env::var("PROP3D_BUS_PREFIX").ok())
             .unwrap_or_default()
     }
@@ -238,6 +287,20 @@ mod tests {
             .expect_err("unknown section")
             .to_string();
         assert!(e.contains("sauce"), "{e}");
+        // A pipeline file names its own bus prefix; the flag still wins.
+        let dir = std::env::temp_dir().join(format!("prop3d-config-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let cfg = dir.join("p.toml");
+        std::fs::write(&cfg, "[pipeline]\nbus_prefix = \"car7/\"\n").expect("write");
+        let mut args = StageArgs {
+            config: Some(cfg),
+            ..StageArgs::default()
+        };
+        assert_eq!(args.prefix(), "car7/");
+        args.bus_prefix = Some("flag/".into());
+        assert_eq!(args.prefix(), "flag/");
+        let _ = std::fs::remove_dir_all(&dir);
+
         let e = ConfigFile::parse(p, "[source]\nrate_hz = \"fast\"\n")
             .expect("parse")
             .section::<S>("source")
@@ -266,6 +329,9 @@ pub enum InputMode {
 pub struct PipelineSection {
     /// A name for logs and status.
     pub name: String,
+    /// The bus prefix of this pipeline (and so its run directory), unless `--bus-prefix` says otherwise;
+    /// before `PROP3D_BUS_PREFIX`.
+    pub bus_prefix: Option<String>,
     pub mode: InputMode,
     /// Stage processes, in pipeline order. `source` first, `sink` last.
     pub stages: Vec<String>,
@@ -283,6 +349,7 @@ impl Default for PipelineSection {
     fn default() -> Self {
         Self {
             name: "default".into(),
+            bus_prefix: None,
             mode: InputMode::Stereo,
             stages: vec!["source".into(), "sink".into()],
             restart_backoff_ms: 200,
