@@ -4,20 +4,20 @@
 //!
 //! These tests check liveness and counts, never speed. They run one at a time (each loads both cores).
 
+mod common;
+
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+
+use common::{prefix, prop3d, signal};
 
 static SERIAL: Mutex<()> = Mutex::new(());
 
 fn serial() -> std::sync::MutexGuard<'static, ()> {
     SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-fn prefix(tag: &str) -> String {
-    format!("t-ledger-{tag}-{}", std::process::id())
 }
 
 fn sample(name: &str) -> PathBuf {
@@ -30,13 +30,6 @@ fn model(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../scoring/tests/data")
         .join(name)
-}
-
-fn signal(pid: u32, sig: libc::c_int) {
-    // SAFETY: sending a signal to a process this test started (or one of its children).
-    unsafe {
-        libc::kill(pid as libc::pid_t, sig);
-    }
 }
 
 /// A supervised pipeline; its stdout is collected line by line as it comes.
@@ -60,7 +53,7 @@ impl Pipeline {
     fn start(dir: &Path, prefix: &str, config: &str, extra: &[&str]) -> Self {
         let cfg = dir.join("pipeline.toml");
         std::fs::write(&cfg, config).expect("config");
-        let mut child = Command::new(env!("CARGO_BIN_EXE_prop3d"))
+        let mut child = prop3d()
             .args([
                 "run",
                 "--config",
@@ -109,8 +102,7 @@ impl Pipeline {
     }
 
     fn status(&self) -> Option<serde_json::Value> {
-        let text = std::fs::read_to_string(self.dir.join(&self.prefix).join("status.json")).ok()?;
-        serde_json::from_str(&text).ok()
+        common::status_json(&self.dir, &self.prefix)
     }
 
     fn pid(&self, stage: &str) -> Option<u32> {
@@ -279,7 +271,7 @@ fn kill_minus_9_of_any_stage_keeps_the_ledger_balanced() {
         }
     }
     // `prop3d status` shows the ledger too, in the same form.
-    let st = Command::new(env!("CARGO_BIN_EXE_prop3d"))
+    let st = prop3d()
         .args(["status", "--bus-prefix", &p])
         .env("PROP3D_RUN_DIR", dir.path())
         .output()
@@ -359,7 +351,7 @@ fn swapping_any_stage_loses_no_frame() {
     pipeline.wait_delivered(3, Duration::from_secs(180));
     for stage in ["depth", "ground", "proposals", "scoring", "sink", "source"] {
         let old = pipeline.pid(stage).expect("pid");
-        let out = Command::new(env!("CARGO_BIN_EXE_prop3d"))
+        let out = prop3d()
             .args(["swap", stage, "--bus-prefix", &p])
             .env("PROP3D_RUN_DIR", dir.path())
             .output()

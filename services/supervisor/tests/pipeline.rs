@@ -1,22 +1,12 @@
 //! The real `prop3d` binary, real stage processes, real iceoryx2 services, the embedded KITTI sample.
 //! Each test uses its own bus prefix and run directory.
 
+mod common;
+
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn prop3d() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_prop3d"))
-}
-
-fn prefix(tag: &str) -> String {
-    format!(
-        "t-{tag}-{}-{}",
-        std::process::id(),
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.subsec_nanos())
-    )
-}
+use common::{prefix, prop3d};
 
 fn run_to_end(args: &[&str], run_dir: &Path) -> Output {
     prop3d()

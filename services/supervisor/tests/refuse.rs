@@ -2,37 +2,18 @@
 //! `prop3d run` and at `prop3d swap`), and a reader of `prop3d status` that goes away early (not an
 //! error at all). The real binary; each test has its own bus prefix and run directory.
 
+mod common;
+
 use std::io::Read;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
+use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
-fn prop3d() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_prop3d"))
-}
-
-fn prefix(tag: &str) -> String {
-    format!(
-        "t-{tag}-{}-{}",
-        std::process::id(),
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.subsec_nanos())
-    )
-}
+use common::{Guard, prefix, prop3d, status_json, wait_for};
 
 fn object_sample() -> String {
     let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/sample/kitti/object");
     format!("{:?}", p.to_string_lossy())
-}
-
-/// Kills the child if a test fails before it ended.
-struct Guard(Child);
-impl Drop for Guard {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
 }
 
 /// Waits for the child, at most `timeout` (then kills it and fails).
@@ -49,17 +30,6 @@ fn wait_at_most(child: &mut Child, timeout: Duration, what: &str) -> std::proces
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-}
-
-fn wait_for(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
-    let end = Instant::now() + timeout;
-    while Instant::now() < end {
-        if f() {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    panic!("timed out waiting for {what}");
 }
 
 /// A `status.json` as the supervisor writes it, with `n` stages (megabytes of JSON, far more than a
@@ -194,12 +164,6 @@ fn run_refuses_a_depth_mode_its_pipeline_cannot_serve_before_starting_anything()
         assert!(!run.join("pipeline.toml").exists());
         assert!(!run.join("status.json").exists());
     }
-}
-
-fn status_json(run_dir: &Path, prefix: &str) -> Option<serde_json::Value> {
-    let path: PathBuf = run_dir.join(prefix).join("status.json");
-    let text = std::fs::read_to_string(path).ok()?;
-    serde_json::from_str(&text).ok()
 }
 
 fn stage(s: &serde_json::Value, name: &str) -> (u64, u64, u64) {

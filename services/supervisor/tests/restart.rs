@@ -1,46 +1,20 @@
 //! Restart, runtime swap and clean shutdown, in a test binary of its own: it compares /dev/shm before and after, so no
 //! other test of this process may create segments meanwhile (cargo test runs test binaries one by one).
 
-use std::io::{BufReader, Read};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+mod common;
 
-fn prop3d() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_prop3d"))
-}
+use std::io::{BufReader, Read};
+use std::path::Path;
+use std::process::Stdio;
+use std::time::Duration;
+
+use common::{Guard, prefix, prop3d, signal, status_json, wait_for};
 
 /// The tests of this binary run one at a time: the shared-memory check must not see another test's segments.
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn serial() -> std::sync::MutexGuard<'static, ()> {
     SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-fn prefix(tag: &str) -> String {
-    format!("t-{tag}-{}", std::process::id())
-}
-
-struct Guard(Child);
-impl Drop for Guard {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn sigterm(pid: u32) {
-    // SAFETY: sending a signal to a process we started.
-    unsafe {
-        libc::kill(pid as libc::pid_t, libc::SIGTERM);
-    }
-}
-
-fn sigkill(pid: u32) {
-    // SAFETY: as above.
-    unsafe {
-        libc::kill(pid as libc::pid_t, libc::SIGKILL);
-    }
 }
 
 /// A supervised pipeline started by a test, its stdout and stderr drained by threads (so the sink never
@@ -92,7 +66,7 @@ impl Pipeline {
 
     /// SIGTERM to the supervisor; returns whether it exited 0, and its stdout and stderr.
     fn stop(mut self) -> (bool, String, String) {
-        sigterm(self.sup.0.id());
+        signal(self.sup.0.id(), libc::SIGTERM);
         let ok = self.sup.0.wait().expect("wait").success();
         let out = self.stdout.join().expect("stdout");
         let err = self.stderr.join().expect("stderr");
@@ -111,12 +85,6 @@ fn shm_entries() -> Vec<String> {
         .unwrap_or_default();
     v.sort();
     v
-}
-
-fn status_json(run_dir: &Path, prefix: &str) -> Option<serde_json::Value> {
-    let path: PathBuf = run_dir.join(prefix).join("status.json");
-    let text = std::fs::read_to_string(path).ok()?;
-    serde_json::from_str(&text).ok()
 }
 
 fn stage<'a>(s: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
@@ -158,17 +126,6 @@ fn assert_nothing_lost(stdout: &str) {
     assert!(line.contains(" lost 0,"), "{line}");
 }
 
-fn wait_for(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
-    let end = Instant::now() + timeout;
-    while Instant::now() < end {
-        if f() {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    panic!("timed out waiting for {what}");
-}
-
 #[test]
 fn a_stage_killed_with_sigkill_is_restarted_and_sigterm_leaves_no_shared_memory() {
     let _serial = serial();
@@ -191,7 +148,7 @@ fn a_stage_killed_with_sigkill_is_restarted_and_sigterm_leaves_no_shared_memory(
             k["frames_in"].as_u64().unwrap_or(0) >= 3
         })
     });
-    sigkill(sink_pid as u32);
+    signal(sink_pid as u32, libc::SIGKILL);
     wait_for(
         "the sink to be restarted and receive again",
         Duration::from_secs(60),
