@@ -22,8 +22,7 @@ use crate::grid::{Camera, GridSpec};
 use crate::model::{CloudKind, ProposalModel, Variant, default_model_dir};
 use crate::stage::{ProposalStage, StageConfig};
 
-/// At most one warning per this many dropped frames.
-const WARN_EVERY: u64 = 100;
+use prop3d_bus::WARN_EVERY;
 /// Frames waiting for their partner message, and how long (ns).
 const JOIN_CAP: usize = prop3d_bus::qos::JOIN_MAX_PENDING;
 const JOIN_TIMEOUT_NS: u64 = 500_000_000;
