@@ -4,20 +4,8 @@ use crate::cloud::CloudConfig;
 use crate::sgm::SgmConfig;
 use std::path::{Path, PathBuf};
 
-/// Which clouds the stage produces (paper Sec. "Stereo vs LIDAR").
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize, clap::ValueEnum,
-)]
-#[serde(rename_all = "lowercase")]
-pub enum Mode {
-    /// SGM disparity + stereo cloud from `StereoFrame`s.
-    Stereo,
-    /// LIDAR cloud from `LidarScan`s.
-    Lidar,
-    /// Both, paired by frame id: disparity + stereo cloud for road classification, LIDAR cloud for the
-    /// plane fit and the proposal potentials.
-    Hybrid,
-}
+/// Which clouds the stage produces (paper Sec. "Stereo vs LIDAR"): the pipeline's one input-mode type.
+pub use prop3d_config::InputMode as Mode;
 
 /// The whole depth configuration.
 #[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]

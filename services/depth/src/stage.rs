@@ -371,11 +371,7 @@ pub mod daemon {
         let file = args.config_file()?;
         let cfg: DepthConfig = file.section("depth")?;
         let pipeline: prop3d_config::PipelineSection = file.section("pipeline")?;
-        let mode = mode_override.or(cfg.mode).unwrap_or(match pipeline.mode {
-            prop3d_config::InputMode::Stereo => Mode::Stereo,
-            prop3d_config::InputMode::Lidar => Mode::Lidar,
-            prop3d_config::InputMode::Hybrid => Mode::Hybrid,
-        });
+        let mode = mode_override.or(cfg.mode).unwrap_or(pipeline.mode);
         let bus = Bus::with_prefix("prop3d-depth", &args.prefix())?;
         // The source publishes a left image in LIDAR mode only for a pipeline with a scoring stage;
         // depth carries it on in the depth frame.

@@ -75,14 +75,6 @@ pub struct Processor {
     est: GroundEstimator,
 }
 
-fn mode_of(m: InputMode) -> Mode {
-    match m {
-        InputMode::Stereo => Mode::Stereo,
-        InputMode::Lidar => Mode::Lidar,
-        InputMode::Hybrid => Mode::Hybrid,
-    }
-}
-
 impl Processor {
     pub fn new(section: &GroundSection, mode: Mode) -> anyhow::Result<Self> {
         let mlp = if mode == Mode::Lidar {
@@ -195,7 +187,6 @@ pub fn run_on(
     instance: &str,
     stop: impl Fn() -> bool,
 ) -> anyhow::Result<()> {
-    let mode = mode_of(mode);
     let mut proc_ = Processor::new(section, mode)?;
     let depth_sub = bus.subscriber(DEPTH)?;
     let mut publisher = bus.publisher(GROUND, StageId::Ground, 1)?;

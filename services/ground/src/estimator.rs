@@ -14,19 +14,9 @@ pub const FLAG_VALID: u32 = 1;
 /// The fit was rejected (or impossible); the plane is the last good one or the prior.
 pub const FLAG_FALLBACK: u32 = 2;
 
-/// Which cloud is classified and which is fitted (DESIGN.md "Input modes").
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
-)]
-#[serde(rename_all = "lowercase")]
-pub enum Mode {
-    /// Road superpixels from image + stereo depth; plane fitted to their stereo points.
-    Stereo,
-    /// RANSAC on the LIDAR points (no image).
-    Lidar,
-    /// Road superpixels from image + stereo depth; plane fitted to the LIDAR points inside them.
-    Hybrid,
-}
+/// Which cloud is classified and which is fitted (DESIGN.md "Input modes"): the pipeline's one
+/// input-mode type.
+pub use prop3d_config::InputMode as Mode;
 
 /// Rectified stereo camera (left = KITTI camera 2), from the 3x4 projection matrices P2, P3.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -108,11 +108,7 @@ pub fn check_stage(
 fn check_depth(file: &ConfigFile, pipeline: &PipelineSection) -> anyhow::Result<()> {
     let cfg: DepthConfig = file.section("depth")?;
     let own: PipelineSection = file.section("pipeline")?;
-    let mode = cfg.mode.unwrap_or(match own.mode {
-        InputMode::Stereo => Mode::Stereo,
-        InputMode::Lidar => Mode::Lidar,
-        InputMode::Hybrid => Mode::Hybrid,
-    });
+    let mode = cfg.mode.unwrap_or(own.mode);
     // Names where the mode came from, as the user wrote it (or did not).
     let what = match cfg.mode {
         Some(m) => format!("[depth] mode = {:?}", depth_name(m)),

@@ -34,24 +34,14 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     let pipeline: prop3d_config::PipelineSection = file.section("pipeline")?;
     let mut depth = if pipeline.stages.iter().any(|s| s == "depth") {
         let dcfg: prop3d_depth::config::DepthConfig = file.section("depth")?;
-        let dmode = match mode {
-            InputMode::Stereo => prop3d_depth::config::Mode::Stereo,
-            InputMode::Lidar => prop3d_depth::config::Mode::Lidar,
-            InputMode::Hybrid => prop3d_depth::config::Mode::Hybrid,
-        };
-        Some(prop3d_depth::stage::DepthProcessor::new(dcfg, dmode).context("[depth]")?)
+        Some(prop3d_depth::stage::DepthProcessor::new(dcfg, mode).context("[depth]")?)
     } else {
         None
     };
     let has = |name: &str| pipeline.stages.iter().any(|s| s == name);
     let mut ground = if has("ground") {
         let section: prop3d_ground::daemon::GroundSection = file.section("ground")?;
-        let gmode = match mode {
-            InputMode::Stereo => prop3d_ground::Mode::Stereo,
-            InputMode::Lidar => prop3d_ground::Mode::Lidar,
-            InputMode::Hybrid => prop3d_ground::Mode::Hybrid,
-        };
-        Some(prop3d_ground::daemon::Processor::new(&section, gmode).context("[ground]")?)
+        Some(prop3d_ground::daemon::Processor::new(&section, mode).context("[ground]")?)
     } else {
         None
     };

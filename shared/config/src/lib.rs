@@ -311,7 +311,9 @@ mod tests {
 }
 
 /// Input modes (the paper's "Stereo vs LIDAR").
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, clap::ValueEnum)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize, clap::ValueEnum,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum InputMode {
     /// The stereo cloud drives everything.
