@@ -2,19 +2,18 @@
 //! `DepthFrame` per input frame (per frame-id pair in hybrid mode).
 //!
 //! [`DepthProcessor`] is the per-frame work, without iceoryx2: it owns every buffer (allocated in
-//! [`DepthProcessor::new`]), rejects frames of the wrong size with a named [`FrameError`], and fills the
-//! wire payload. [`run`] is the thin bus loop around it.
+//! [`DepthProcessor::new`]), rejects frames of the wrong size with a named [`FrameError`], and writes the
+//! wire payload in place. [`daemon::DepthStage`] is the `prop3d_stage::Processor` the runtime runs.
 
 use crate::DepthError;
 use crate::cloud::{LidarProjector, StereoProjector};
 use crate::config::{DepthConfig, Mode};
-use crate::sgm::{INVALID_DISP, Sgm, rgb_to_gray};
+use crate::sgm::{Sgm, rgb_to_gray};
 use prop3d_frames::{
     Calib, DepthHeader, DepthSource, FrameHeader, LidarHeader, LidarPoint, LidarScan,
     MAX_LIDAR_POINTS, PixelFormat, StageId, StereoFrame, StereoHeader, WireError,
 };
 use prop3d_geometry::Calibration;
-use std::mem::MaybeUninit;
 
 /// Why one frame was dropped. Each variant names the frame and the field.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -47,7 +46,34 @@ struct CalibCache {
     lidar: LidarProjector,
 }
 
-/// Per-frame depth work with all buffers allocated once.
+/// One frame's inputs: the stereo pair (or, in LIDAR mode, the left image alone) and the LIDAR sweep.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct DepthInput<'a> {
+    pub stereo: Option<(&'a StereoHeader, &'a [u8])>,
+    pub lidar: Option<(&'a LidarHeader, &'a [LidarPoint])>,
+}
+
+impl DepthInput<'_> {
+    /// The frame's id, for errors.
+    pub fn frame_id(&self) -> u64 {
+        self.stereo
+            .map(|s| s.0.frame.frame_id)
+            .or(self.lidar.map(|l| l.0.frame.frame_id))
+            .unwrap_or(0)
+    }
+
+    /// The calibration the frame carries (the stereo message's when both come).
+    pub fn calib(&self) -> Calib {
+        self.stereo
+            .map(|s| s.0.calib)
+            .or(self.lidar.map(|l| l.0.calib))
+            .unwrap_or_default()
+    }
+}
+
+/// Per-frame depth work with all buffers allocated once. It writes the depth frame in place: SGM's
+/// disparity, the stereo points, the LIDAR points and the left image go straight into the output
+/// slice (the loaned shared memory in the daemon), in the wire layout.
 #[derive(Debug)]
 pub struct DepthProcessor {
     cfg: DepthConfig,
@@ -57,13 +83,7 @@ pub struct DepthProcessor {
     sgm: Option<Sgm>,
     gray_l: Vec<u8>,
     gray_r: Vec<u8>,
-    disp: Vec<f32>,
-    stereo_pts: Vec<[f32; 4]>,
-    n_stereo: usize,
     lidar_in: Vec<[f32; 4]>,
-    lidar_pts: Vec<[f32; 4]>,
-    n_lidar: usize,
-    has_disp: bool,
     calib: Option<CalibCache>,
 }
 
@@ -94,13 +114,7 @@ impl DepthProcessor {
             sgm,
             gray_l: vec![0; n],
             gray_r: vec![0; n],
-            disp: vec![INVALID_DISP; n],
-            stereo_pts: vec![[0.0; 4]; n],
-            n_stereo: 0,
             lidar_in: vec![[0.0; 4]; nl],
-            lidar_pts: vec![[0.0; 4]; nl],
-            n_lidar: 0,
-            has_disp: false,
             calib: None,
             cfg,
         })
@@ -114,6 +128,26 @@ impl DepthProcessor {
     /// The frame size the buffers are allocated for.
     pub fn size(&self) -> (usize, usize) {
         (self.w, self.h)
+    }
+
+    /// The instruction set SGM runs on (None in LIDAR mode).
+    pub fn isa(&self) -> Option<prop3d_simd::Isa> {
+        self.sgm.as_ref().map(Sgm::isa)
+    }
+
+    /// The most payload elements a frame of the current size takes, with an image of `image_bytes`.
+    pub fn max_len(&self, image_bytes: usize) -> usize {
+        let stereo = if self.mode != Mode::Lidar {
+            self.w * self.h * (1 + 4)
+        } else {
+            0
+        };
+        let lidar = if self.mode != Mode::Stereo {
+            4 * self.lidar_in.len()
+        } else {
+            0
+        };
+        stereo + lidar + image_bytes.div_ceil(4)
     }
 
     /// Adapts to a frame of `width x height`: within the configured limit, the buffers are reallocated
@@ -146,8 +180,6 @@ impl DepthProcessor {
         let mut next =
             Self::with_size(self.cfg.clone(), self.mode, width as usize, height as usize)
                 .map_err(|source| FrameError::Depth { frame_id, source })?;
-        next.n_lidar = self.n_lidar;
-        next.lidar_pts = std::mem::take(&mut self.lidar_pts);
         next.lidar_in = std::mem::take(&mut self.lidar_in);
         *self = next;
         Ok(())
@@ -172,221 +204,295 @@ impl DepthProcessor {
         })
     }
 
-    /// Matches a validated stereo pair and back-projects it. The previous LIDAR cloud is kept (hybrid).
-    pub fn process_stereo(&mut self, h: &StereoHeader, payload: &[u8]) -> Result<(), FrameError> {
-        let frame_id = h.frame.frame_id;
-        let view = StereoFrame::view(h, payload)
-            .map_err(|source| FrameError::Wire { frame_id, source })?;
-        if !h.has_right() {
-            return Err(FrameError::Wire {
-                frame_id,
-                source: prop3d_frames::WireError::OutOfRange {
-                    message: "StereoFrame",
-                    field: "views",
-                    value: h.views.into(),
-                    expected: "2: stereo matching needs the right image",
-                },
-            });
-        }
-        self.ensure_size(frame_id, h.width, h.height)?;
-        let depth = |source| FrameError::Depth { frame_id, source };
-        match PixelFormat::from_u32(h.format) {
-            Some(PixelFormat::Rgb8) => {
-                rgb_to_gray(view.left, &mut self.gray_l).map_err(depth)?;
-                rgb_to_gray(view.right, &mut self.gray_r).map_err(depth)?;
-            }
-            _ => {
-                self.gray_l.copy_from_slice(view.left);
-                self.gray_r.copy_from_slice(view.right);
-            }
-        }
-        let Some(sgm) = self.sgm.as_mut() else {
-            return Err(depth(DepthError::BadConfig {
-                field: "mode",
+    /// Checks a frame's inputs against the mode and the limits, adapts to its size, and returns the
+    /// payload length to give [`DepthProcessor::write`] (the most this frame can take).
+    pub fn prepare(&mut self, input: &DepthInput<'_>) -> Result<usize, FrameError> {
+        let frame_id = input.frame_id();
+        let needs_pair = self.mode != Mode::Lidar;
+        let wire = |source| FrameError::Wire { frame_id, source };
+        if needs_pair && input.stereo.is_none() {
+            return Err(wire(WireError::OutOfRange {
+                message: "StereoFrame",
+                field: "views",
                 value: 0,
-                expected: "stereo or hybrid for stereo frames",
+                expected: "a stereo pair in stereo and hybrid modes",
             }));
-        };
-        sgm.compute(&self.gray_l, &self.gray_r, &mut self.disp)
-            .map_err(depth)?;
-        let stereo = self.projectors(frame_id, &h.calib)?.stereo;
-        self.n_stereo = stereo.project(
-            &self.disp,
-            self.w,
-            Some(&self.gray_l),
-            &self.cfg.cloud,
-            &mut self.stereo_pts,
-        );
-        self.has_disp = true;
-        Ok(())
+        }
+        if self.mode != Mode::Stereo && input.lidar.is_none() {
+            return Err(wire(WireError::OutOfRange {
+                message: "LidarScan",
+                field: "n_points",
+                value: 0,
+                expected: "a LIDAR sweep in LIDAR and hybrid modes",
+            }));
+        }
+        let mut image_bytes = 0;
+        if let Some((h, payload)) = input.stereo {
+            StereoFrame::view(h, payload).map_err(wire)?;
+            if needs_pair {
+                if !h.has_right() {
+                    return Err(wire(WireError::OutOfRange {
+                        message: "StereoFrame",
+                        field: "views",
+                        value: h.views.into(),
+                        expected: "2: stereo matching needs the right image",
+                    }));
+                }
+                self.ensure_size(frame_id, h.width, h.height)?;
+            }
+            image_bytes = h.image_bytes();
+        }
+        if let Some((h, pts)) = input.lidar {
+            <LidarScan as prop3d_frames::Message>::validate(h, pts).map_err(wire)?;
+            if pts.len() > self.lidar_in.len() {
+                return Err(FrameError::TooManyPoints {
+                    frame_id,
+                    n: pts.len(),
+                    max: self.lidar_in.len(),
+                });
+            }
+        }
+        Ok(self.max_len(image_bytes))
     }
 
-    /// Transforms and crops a validated LIDAR sweep.
-    pub fn process_lidar(&mut self, h: &LidarHeader, pts: &[LidarPoint]) -> Result<(), FrameError> {
-        let frame_id = h.frame.frame_id;
-        <LidarScan as prop3d_frames::Message>::validate(h, pts)
-            .map_err(|source| FrameError::Wire { frame_id, source })?;
-        if pts.len() > self.lidar_in.len() {
-            return Err(FrameError::TooManyPoints {
-                frame_id,
-                n: pts.len(),
-                max: self.lidar_in.len(),
-            });
+    /// Builds the depth frame of `input` into `out` (at least [`DepthProcessor::prepare`]'s length):
+    /// disparity and stereo cloud (stereo, hybrid), LIDAR cloud (LIDAR, hybrid), then the left image;
+    /// fills every field of `header` but its frame header. Returns the elements used.
+    pub fn write(
+        &mut self,
+        input: &DepthInput<'_>,
+        header: &mut DepthHeader,
+        out: &mut [f32],
+    ) -> Result<usize, FrameError> {
+        let frame_id = input.frame_id();
+        let calib = input.calib();
+        let depth = |source| FrameError::Depth { frame_id, source };
+        let image = input.stereo.map(|(h, _)| h);
+        let needed = self.max_len(image.map_or(0, StereoHeader::image_bytes));
+        if out.len() < needed {
+            return Err(depth(DepthError::BadConfig {
+                field: "output",
+                value: out.len() as i64,
+                expected: "at least the length prepare() returned",
+            }));
         }
-        for (d, p) in self.lidar_in.iter_mut().zip(pts) {
-            *d = [p.x, p.y, p.z, p.reflectance];
+        let (mut n_disp, mut n_stereo, mut n_lidar) = (0, 0, 0);
+        let (w, h) = (self.w, self.h);
+        if self.mode != Mode::Lidar
+            && let Some((sh, payload)) = input.stereo
+        {
+            let view = StereoFrame::view(sh, payload)
+                .map_err(|source| FrameError::Wire { frame_id, source })?;
+            match PixelFormat::from_u32(sh.format) {
+                Some(PixelFormat::Rgb8) => {
+                    rgb_to_gray(view.left, &mut self.gray_l).map_err(depth)?;
+                    rgb_to_gray(view.right, &mut self.gray_r).map_err(depth)?;
+                }
+                _ => {
+                    self.gray_l.copy_from_slice(view.left);
+                    self.gray_r.copy_from_slice(view.right);
+                }
+            }
+            let (disp, rest) = out.split_at_mut(w * h);
+            let Some(sgm) = self.sgm.as_mut() else {
+                return Err(depth(DepthError::BadConfig {
+                    field: "mode",
+                    value: 0,
+                    expected: "stereo or hybrid for stereo frames",
+                }));
+            };
+            sgm.compute(&self.gray_l, &self.gray_r, disp)
+                .map_err(depth)?;
+            let stereo = self.projectors(frame_id, &calib)?.stereo;
+            let (points, _) = rest.as_chunks_mut::<4>();
+            n_stereo = stereo.project(disp, w, Some(&self.gray_l), &self.cfg.cloud, points);
+            n_disp = w * h;
         }
-        let lidar = self.projectors(frame_id, &h.calib)?.lidar;
-        let n = pts.len();
-        self.n_lidar = lidar.project(
-            &self.lidar_in[..n],
-            self.w,
-            self.h,
-            &self.cfg.cloud,
-            &mut self.lidar_pts,
-        );
-        Ok(())
-    }
-
-    /// The header of the depth frame for `frame` (after the process calls of this frame). `image`: the
-    /// stereo message whose left image the frame carries on (wire v2), if any.
-    pub fn header(
-        &self,
-        frame: FrameHeader,
-        calib: Calib,
-        image: Option<&StereoHeader>,
-    ) -> DepthHeader {
+        let mut at = n_disp + 4 * n_stereo;
+        if self.mode != Mode::Stereo
+            && let Some((lh, pts)) = input.lidar
+        {
+            for (d, p) in self.lidar_in.iter_mut().zip(pts) {
+                *d = [p.x, p.y, p.z, p.reflectance];
+            }
+            let lidar = self.projectors(frame_id, &lh.calib)?.lidar;
+            let (points, _) = out[at..].as_chunks_mut::<4>();
+            n_lidar = lidar.project(&self.lidar_in[..pts.len()], w, h, &self.cfg.cloud, points);
+            at += 4 * n_lidar;
+        }
+        if let Some((sh, payload)) = input.stereo {
+            let bytes = &payload[..sh.image_bytes().min(payload.len())];
+            let dst = &mut out[at..at + bytes.len().div_ceil(4)];
+            for (o, c) in dst.iter_mut().zip(bytes.chunks(4)) {
+                let mut b = [0u8; 4];
+                b[..c.len()].copy_from_slice(c);
+                *o = f32::from_ne_bytes(b);
+            }
+            at += dst.len();
+        }
         let source = match self.mode {
             Mode::Stereo => DepthSource::Stereo,
             Mode::Lidar => DepthSource::Lidar,
             Mode::Hybrid => DepthSource::Hybrid,
         };
-        let stereo = self.mode != Mode::Lidar && self.has_disp;
-        let lidar = self.mode != Mode::Stereo;
-        let proj = self.calib.as_ref().map(|c| c.stereo);
-        DepthHeader {
-            frame,
+        let stereo = n_disp > 0;
+        *header = DepthHeader {
+            frame: header.frame,
             source: source as u32,
-            width: if stereo { self.w as u32 } else { 0 },
-            height: if stereo { self.h as u32 } else { 0 },
-            n_stereo_points: if stereo { self.n_stereo as u32 } else { 0 },
-            n_lidar_points: if lidar { self.n_lidar as u32 } else { 0 },
+            width: if stereo { w as u32 } else { 0 },
+            height: if stereo { h as u32 } else { 0 },
+            n_stereo_points: n_stereo as u32,
+            n_lidar_points: n_lidar as u32,
             image_format: image.map_or(0, |i| i.format),
             image_width: image.map_or(0, |i| i.width),
             image_height: image.map_or(0, |i| i.height),
             focal_px: calib.focal_px(),
-            baseline_m: if stereo {
-                calib.baseline_m()
-            } else {
-                proj.map_or(0.0, |_| calib.baseline_m())
-            },
+            baseline_m: calib.baseline_m(),
             calib,
-        }
+        };
+        Ok(at)
     }
 
-    /// Payload length for `header`.
-    pub fn payload_len(header: &DepthHeader) -> usize {
-        header.width as usize * header.height as usize
-            + 4 * (header.n_stereo_points as usize + header.n_lidar_points as usize)
-            + header.image_elems()
-    }
-
-    /// Writes the payload `header` describes into `dst` (`payload_len(header)` elements); `image` is the
-    /// left image the header announces (`header.image_bytes()` bytes, empty without one).
-    pub fn fill(&self, header: &DepthHeader, image: &[u8], dst: &mut [MaybeUninit<f32>]) {
-        let nd = header.width as usize * header.height as usize;
-        let ns = header.n_stereo_points as usize;
-        let nl = header.n_lidar_points as usize;
-        let (d_disp, rest) = dst.split_at_mut(nd.min(dst.len()));
-        for (o, &v) in d_disp.iter_mut().zip(&self.disp) {
-            o.write(v);
-        }
-        let (d_st, rest) = rest.split_at_mut((4 * ns).min(rest.len()));
-        for (o, v) in d_st.iter_mut().zip(self.stereo_pts[..ns].iter().flatten()) {
-            o.write(*v);
-        }
-        let (d_li, d_img) = rest.split_at_mut((4 * nl).min(rest.len()));
-        for (o, v) in d_li.iter_mut().zip(self.lidar_pts[..nl].iter().flatten()) {
-            o.write(*v);
-        }
-        let n_img = d_img.len() * 4;
-        // SAFETY: MaybeUninit<u8> has alignment 1 and the byte view covers exactly the element range.
-        let bytes: &mut [MaybeUninit<u8>] =
-            unsafe { core::slice::from_raw_parts_mut(d_img.as_mut_ptr().cast(), n_img) };
-        let n = image.len().min(n_img);
-        for (o, &b) in bytes[..n].iter_mut().zip(image) {
-            o.write(b);
-        }
-        for o in &mut bytes[n..] {
-            o.write(0);
-        }
+    /// A whole depth frame in memory, for tools and tests without the bus: the header (with `frame`)
+    /// and the payload exactly as the daemon publishes it. `out` is reused (grown once).
+    pub fn frame_into(
+        &mut self,
+        frame: FrameHeader,
+        input: &DepthInput<'_>,
+        out: &mut Vec<f32>,
+    ) -> Result<DepthHeader, FrameError> {
+        let len = self.prepare(input)?;
+        out.resize(len, 0.0);
+        let mut header = DepthHeader {
+            frame,
+            ..DepthHeader::default()
+        };
+        let used = self.write(input, &mut header, out)?;
+        out.truncate(used);
+        Ok(header)
     }
 }
 
-/// The daemon loop: `prop3d-depth --config pipeline.toml` (section `[depth]`).
+/// The daemon: `prop3d-depth --config pipeline.toml` (section `[depth]`), a `prop3d_stage::Processor`.
 pub mod daemon {
     use super::*;
     use anyhow::Context;
-    use prop3d_bus::{
-        Bus, DEPTH, Join2, LIDAR, PublishError, STEREO, StatsReporter, Wake, wait_loop,
-    };
+    use prop3d_bus::{Bus, DEPTH, LIDAR, STEREO, Topic};
     use prop3d_config::StageArgs;
+    use prop3d_stage::{Either, EitherItem, EitherSpec, JoinSpec, Out, Setup};
     use std::time::Duration;
 
-    /// The value of a receive, with its error logged.
-    fn received<T>(r: Result<Option<T>, prop3d_bus::BusError>) -> Option<T> {
-        r.unwrap_or_else(|e| {
-            tracing::error!("receive: {e}");
-            None
-        })
+    /// How long a stereo frame waits for its LIDAR sweep (or the reverse).
+    const JOIN_TIMEOUT: Duration = Duration::from_millis(500);
+
+    /// The depth stage as the runtime runs it.
+    #[derive(Debug)]
+    pub struct DepthStage {
+        proc_: DepthProcessor,
+        /// In LIDAR mode, also take the left image the source publishes and carry it on.
+        lidar_image: bool,
     }
 
-    /// The left image a depth frame carries on: its stereo header and bytes.
-    type Image<'a> = Option<(&'a StereoHeader, &'a [u8])>;
-
-    fn publish(
-        p: &mut prop3d_bus::Pub<prop3d_frames::DepthFrame>,
-        proc_: &DepthProcessor,
-        frame: FrameHeader,
-        calib: Calib,
-        received_ns: u64,
-        image: Image<'_>,
-    ) -> anyhow::Result<()> {
-        let header = proc_.header(frame, calib, image.map(|i| i.0));
-        let len = DepthProcessor::payload_len(&header);
-        let bytes = image.map_or(&[][..], |(h, b)| &b[..h.image_bytes().min(b.len())]);
-        p.publish(len, header, received_ns, |h, dst| {
-            proc_.fill(h, bytes, dst);
-            Ok::<(), std::convert::Infallible>(())
-        })
-        .map_err(|e| match e {
-            PublishError::Bus(b) => anyhow::Error::from(b),
-            PublishError::Fill(never) => match never {},
-        })?;
-        Ok(())
+    impl DepthStage {
+        pub fn new(cfg: DepthConfig, mode: Mode, lidar_image: bool) -> anyhow::Result<Self> {
+            Ok(Self {
+                proc_: DepthProcessor::new(cfg, mode).context("depth configuration")?,
+                lidar_image,
+            })
+        }
     }
 
-    /// Runs the stage until SIGTERM/SIGINT.
+    fn input_of(item: &EitherItem<StereoFrame, LidarScan>) -> DepthInput<'_> {
+        DepthInput {
+            stereo: item.a.as_ref().map(|r| (r.header(), r.payload())),
+            lidar: item.b.as_ref().map(|r| (r.header(), r.payload())),
+        }
+    }
+
+    impl prop3d_stage::Processor for DepthStage {
+        const STAGE: StageId = StageId::Depth;
+        const NAME: &'static str = "depth";
+        type Inputs = Either<StereoFrame, LidarScan>;
+        type Output = prop3d_frames::DepthFrame;
+        type Error = FrameError;
+
+        fn output(&self) -> Topic<prop3d_frames::DepthFrame> {
+            DEPTH
+        }
+        fn inputs(&self) -> EitherSpec<StereoFrame, LidarScan> {
+            let both = JoinSpec {
+                a: STEREO,
+                b: LIDAR,
+                timeout: JOIN_TIMEOUT,
+            };
+            match self.proc_.mode() {
+                Mode::Stereo => EitherSpec::First(STEREO),
+                Mode::Lidar if !self.lidar_image => EitherSpec::Second(LIDAR),
+                Mode::Lidar | Mode::Hybrid => EitherSpec::Both(both),
+            }
+        }
+        fn initial_len(&self) -> usize {
+            // The shared memory grows if larger frames come.
+            let (w, h) = self.proc_.size();
+            self.proc_.max_len(3 * w * h)
+        }
+        fn prepare(
+            &mut self,
+            item: &EitherItem<StereoFrame, LidarScan>,
+        ) -> Result<usize, FrameError> {
+            self.proc_.prepare(&input_of(item))
+        }
+        fn process(
+            &mut self,
+            item: &EitherItem<StereoFrame, LidarScan>,
+            out: Out<'_, prop3d_frames::DepthFrame>,
+        ) -> Result<(), FrameError> {
+            self.proc_
+                .write(&input_of(item), out.header, out.payload)
+                .map(|_| ())
+        }
+        fn describe(&self) -> String {
+            let (w, h) = self.proc_.size();
+            format!(
+                "mode {:?}, {w}x{h}, isa {:?}",
+                self.proc_.mode(),
+                self.proc_.isa()
+            )
+        }
+    }
+
+    impl prop3d_stage::FromConfig for DepthStage {
+        fn from_config(setup: &Setup<'_>) -> anyhow::Result<Self> {
+            let cfg: DepthConfig = setup.file.section("depth")?;
+            let mode = cfg.mode.unwrap_or(setup.pipeline.mode);
+            // The source publishes a left image in LIDAR mode only for a pipeline with a scoring stage;
+            // depth carries it on in the depth frame.
+            let lidar_image = setup.pipeline.stages.iter().any(|s| s == "scoring");
+            Self::new(cfg, mode, lidar_image)
+        }
+    }
+
+    /// Runs the stage until SIGTERM/SIGINT; `mode_override` (the binary's `--mode`) wins over the
+    /// config.
     pub fn run(args: &StageArgs, mode_override: Option<Mode>) -> anyhow::Result<()> {
+        let Some(mode) = mode_override else {
+            return prop3d_stage::run_node::<DepthStage>(args);
+        };
         let file = args.config_file()?;
         let cfg: DepthConfig = file.section("depth")?;
         let pipeline: prop3d_config::PipelineSection = file.section("pipeline")?;
-        let mode = mode_override.or(cfg.mode).unwrap_or(pipeline.mode);
         let bus = Bus::with_prefix("prop3d-depth", &args.prefix())?;
-        // The source publishes a left image in LIDAR mode only for a pipeline with a scoring stage;
-        // depth carries it on in the depth frame.
         let lidar_image = pipeline.stages.iter().any(|s| s == "scoring");
-        run_on(
+        let stage = DepthStage::new(cfg, mode, lidar_image)?;
+        prop3d_stage::run(
             &bus,
-            cfg,
-            mode,
-            lidar_image,
+            stage,
             args.instance.as_deref().unwrap_or("depth"),
             || false,
         )
     }
 
-    /// The loop on an existing bus; `stop()` is polled after every wake-up (tests use it).
+    /// The stage on an existing bus; `stop()` is polled after every wake-up (tests use it).
     /// `lidar_image`: in LIDAR mode, also take the left image the source publishes and carry it on.
     pub fn run_on(
         bus: &Bus,
@@ -396,127 +502,12 @@ pub mod daemon {
         instance: &str,
         stop: impl Fn() -> bool,
     ) -> anyhow::Result<()> {
-        let mut proc_ = DepthProcessor::new(cfg, mode).context("depth configuration")?;
-        // Sized for the initial frame size; the shared memory grows if larger frames come.
-        let (w, h) = proc_.size();
-        let stereo_sub = if mode != Mode::Lidar || lidar_image {
-            Some(bus.subscriber(STEREO)?)
-        } else {
-            None
-        };
-        let lidar_sub = if mode != Mode::Stereo {
-            Some(bus.subscriber(LIDAR)?)
-        } else {
-            None
-        };
-        let mut publisher = bus.publisher(DEPTH, StageId::Depth, w * h * 6 + 4 * 120_000)?;
-        let mut stats = StatsReporter::new(bus, StageId::Depth, instance)?;
-        let mut join = Join2::<StereoFrame, LidarScan>::new(3, 500_000_000);
-        let mut rejected = 0u64;
-        let mut listeners = Vec::new();
-        if let Some(s) = &stereo_sub {
-            listeners.push(s.listener());
-        }
-        if let Some(s) = &lidar_sub {
-            listeners.push(s.listener());
-        }
-        tracing::info!(?mode, width = w, height = h, isa = ?proc_.sgm.as_ref().map(|s| s.isa()), "depth ready");
-        let exit = wait_loop(&listeners, Duration::from_millis(200), |wake| {
-            if wake == Wake::Data {
-                let t0 = prop3d_frames::now_ns();
-                let mut finish = |proc_: &DepthProcessor,
-                                  stats: &mut StatsReporter,
-                                  res: Result<(), FrameError>,
-                                  frame: &FrameHeader,
-                                  calib: Calib,
-                                  received: u64,
-                                  image: Image<'_>| {
-                    match res {
-                        Ok(()) => {
-                            if let Err(e) =
-                                publish(&mut publisher, proc_, *frame, calib, received, image)
-                            {
-                                prop3d_bus::ledger::report_rejected(frame);
-                                tracing::error!(frame = frame.frame_id, "publish failed: {e:#}");
-                            }
-                            stats.record_busy(prop3d_frames::now_ns().saturating_sub(t0));
-                        }
-                        Err(e) => {
-                            rejected += 1;
-                            prop3d_bus::ledger::report_rejected(frame);
-                            if rejected % prop3d_bus::WARN_EVERY == 1 {
-                                tracing::warn!(rejected, "dropped: {e}");
-                            }
-                        }
-                    }
-                };
-                match (mode, &stereo_sub, &lidar_sub) {
-                    (Mode::Hybrid | Mode::Lidar, Some(s), Some(l)) => {
-                        if let Some((rs, rl)) = received(join.poll(s, l)) {
-                            // What the receive dropped goes to the ledger before the frame's work.
-                            stats.flush_ledger();
-                            let res = if mode == Mode::Hybrid {
-                                proc_.process_stereo(rs.header(), rs.payload())
-                            } else {
-                                Ok(())
-                            }
-                            .and_then(|()| proc_.process_lidar(rl.header(), rl.payload()));
-                            let image = Some((rs.header(), rs.payload()));
-                            finish(
-                                &proc_,
-                                &mut stats,
-                                res,
-                                rs.frame(),
-                                rs.header().calib,
-                                rs.received_ns,
-                                image,
-                            );
-                        }
-                    }
-                    (_, Some(s), None) => {
-                        if let Some(r) = received(s.receive_newest()) {
-                            stats.flush_ledger();
-                            let res = proc_.process_stereo(r.header(), r.payload());
-                            let image = Some((r.header(), r.payload()));
-                            finish(
-                                &proc_,
-                                &mut stats,
-                                res,
-                                r.frame(),
-                                r.header().calib,
-                                r.received_ns,
-                                image,
-                            );
-                        }
-                    }
-                    (_, None, Some(l)) => {
-                        if let Some(r) = received(l.receive_newest()) {
-                            stats.flush_ledger();
-                            let res = proc_.process_lidar(r.header(), r.payload());
-                            finish(
-                                &proc_,
-                                &mut stats,
-                                res,
-                                r.frame(),
-                                r.header().calib,
-                                r.received_ns,
-                                None,
-                            );
-                        }
-                    }
-                    _ => {}
-                }
-            }
-            let counts = [
-                stereo_sub.as_ref().map(|s| s.counts()).unwrap_or_default(),
-                lidar_sub.as_ref().map(|s| s.counts()).unwrap_or_default(),
-            ];
-            stats.update(&counts, rejected, publisher.sent());
-            !stop()
-        })?;
-        stats.maybe_publish(true);
-        tracing::info!(?exit, frames = publisher.sent(), rejected, "depth stopped");
-        Ok(())
+        prop3d_stage::run(
+            bus,
+            DepthStage::new(cfg, mode, lidar_image)?,
+            instance,
+            stop,
+        )
     }
 }
 
@@ -547,9 +538,16 @@ mod tests {
         DepthProcessor::new(cfg, mode).expect("processor")
     }
 
+    fn stereo<'a>(h: &'a StereoHeader, payload: &'a [u8]) -> DepthInput<'a> {
+        DepthInput {
+            stereo: Some((h, payload)),
+            lidar: None,
+        }
+    }
+
     #[test]
     fn wrong_size_and_malformed_frames_give_named_errors() {
-        let mut p = processor(Mode::Hybrid);
+        let mut p = processor(Mode::Stereo);
         let h = StereoHeader {
             frame: FrameHeader::new(7, 0),
             width: 80,
@@ -559,7 +557,7 @@ mod tests {
             calib: calib(),
         };
         let err = p
-            .process_stereo(&h, &vec![0u8; 2 * 80 * 32])
+            .prepare(&stereo(&h, &vec![0u8; 2 * 80 * 32]))
             .expect_err("over the limit");
         assert!(matches!(
             err,
@@ -574,30 +572,40 @@ mod tests {
         assert_eq!(p.size(), (64, 32), "a refused frame changes nothing");
         // A smaller frame within the limit is adapted to.
         let small = StereoHeader { width: 48, ..h };
-        p.process_stereo(&small, &vec![0u8; 2 * 48 * 32])
+        let len = p
+            .prepare(&stereo(&small, &vec![0u8; 2 * 48 * 32]))
             .expect("adapted");
         assert_eq!(p.size(), (48, 32));
+        assert_eq!(len, 48 * 32 * 5 + (48 * 32usize).div_ceil(4));
         // A payload shorter than the header says is caught by the wire validation.
         let h = StereoHeader { width: 64, ..h };
-        let err = p.process_stereo(&h, &[0u8; 10]).expect_err("short payload");
+        let err = p
+            .prepare(&stereo(&h, &[0u8; 10]))
+            .expect_err("short payload");
         assert!(matches!(err, FrameError::Wire { frame_id: 7, .. }), "{err}");
         // A left-only frame (LIDAR mode's image for scoring) cannot be matched.
         let left_only = StereoHeader { views: 1, ..h };
         let err = p
-            .process_stereo(&left_only, &vec![0u8; 64 * 32])
+            .prepare(&stereo(&left_only, &vec![0u8; 64 * 32]))
             .expect_err("left only");
         assert!(err.to_string().contains("views"), "{err}");
-        // A LIDAR header whose point count disagrees with the payload.
+        // Hybrid mode needs both inputs; a LIDAR header whose point count disagrees with the payload.
+        let mut p = processor(Mode::Hybrid);
+        let pair = vec![0u8; 2 * 64 * 32];
+        let err = p.prepare(&stereo(&h, &pair)).expect_err("no sweep");
+        assert!(err.to_string().contains("LIDAR"), "{err}");
         let lh = LidarHeader {
             frame: FrameHeader::new(8, 0),
             n_points: 3,
             _reserved: 0,
             calib: calib(),
         };
-        let err = p
-            .process_lidar(&lh, &[LidarPoint::default()])
-            .expect_err("count mismatch");
-        assert!(matches!(err, FrameError::Wire { frame_id: 8, .. }), "{err}");
+        let input = DepthInput {
+            lidar: Some((&lh, &[LidarPoint::default()])),
+            ..stereo(&h, &pair)
+        };
+        let err = p.prepare(&input).expect_err("count mismatch");
+        assert!(matches!(err, FrameError::Wire { .. }), "{err}");
     }
 
     #[test]
@@ -624,7 +632,6 @@ mod tests {
                 reflectance: 0.5,
             },
         ];
-        p.process_lidar(&lh, &pts).expect("lidar");
         let h = StereoHeader {
             frame: FrameHeader::new(9, 0),
             width: 64,
@@ -634,20 +641,39 @@ mod tests {
             calib: calib(),
         };
         let img: Vec<u8> = (0..2 * 64 * 32).map(|i| ((i * 7919) % 251) as u8).collect();
-        p.process_stereo(&h, &img).expect("stereo");
-        // The frame carries the left image on (wire v2).
-        let left = &img[..h.image_bytes()];
-        let hdr = p.header(h.frame, h.calib, Some(&h));
+        let input = DepthInput {
+            stereo: Some((&h, &img)),
+            lidar: Some((&lh, &pts)),
+        };
+        // Written into a longer, dirty buffer, as into a reused loan: only the used part counts.
+        let len = p.prepare(&input).expect("prepare");
+        let mut buf = vec![f32::NAN; len + 7];
+        let mut hdr = DepthHeader {
+            frame: h.frame,
+            ..DepthHeader::default()
+        };
+        let used = p.write(&input, &mut hdr, &mut buf).expect("write");
         assert_eq!(hdr.source, DepthSource::Hybrid as u32);
         assert_eq!((hdr.width, hdr.height, hdr.n_lidar_points), (64, 32, 1));
+        // The frame carries the left image on (wire v2).
         assert_eq!((hdr.image_width, hdr.image_height), (64, 32));
-        let mut buf = vec![MaybeUninit::new(0f32); DepthProcessor::payload_len(&hdr)];
-        p.fill(&hdr, left, &mut buf);
-        // SAFETY: every element was initialised above.
-        let data: Vec<f32> = buf.iter().map(|v| unsafe { v.assume_init() }).collect();
-        let view = prop3d_frames::DepthFrame::view(&hdr, &data).expect("valid depth frame");
+        let view = prop3d_frames::DepthFrame::view(&hdr, &buf).expect("valid depth frame");
+        assert_eq!(
+            used,
+            <prop3d_frames::DepthFrame as prop3d_frames::Message>::used(&hdr, &buf).len()
+        );
         assert_eq!(view.lidar_points, &[0.0, 0.0, 10.0, 0.5]);
         assert_eq!(view.stereo_points.len(), 4 * hdr.n_stereo_points as usize);
+        let left = &img[..h.image_bytes()];
         assert_eq!(view.image, left, "the image comes back byte for byte");
+        // The in-memory form is the same frame, exactly as long as it needs to be.
+        let mut v = Vec::new();
+        let again = p.frame_into(h.frame, &input, &mut v).expect("frame");
+        assert_eq!(again, hdr);
+        assert_eq!(v.len(), used);
+        assert_eq!(
+            v.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+            buf[..used].iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        );
     }
 }

@@ -1,5 +1,5 @@
-//! The `prop3d-ground` daemon: subscribes to the stereo frame (for the left image) and the `DepthFrame`,
-//! pairs them by frame id, runs [`GroundEstimator`] and publishes one `GroundPlane` per frame.
+//! The `prop3d-ground` daemon: subscribes to the `DepthFrame` (which carries the left image, wire v2),
+//! runs [`GroundEstimator`] and publishes one `GroundPlane` per frame.
 //!
 //! - stereo: road superpixels from the left image + disparity map, plane from their stereo points;
 //! - hybrid: the same classification, plane from the frame's LIDAR points inside road superpixels;
@@ -8,17 +8,16 @@
 //! Every frame that arrives gets a plane: a fresh fit (`VALID`) or the last good / prior plane marked
 //! `FALLBACK`. Only a malformed message is dropped (counted, rate-limited warning). The per-frame path
 //! allocates nothing: the estimator is built in `new` for the configured image size (and rebuilt, with an
-//! INFO log, only if the camera's image size changes).
+//! INFO log, only if the camera's image size changes). [`Processor`] is a `prop3d_stage::Processor`: the
+//! stage runtime owns the loop, and the plane is written into the loaned sample.
 
 use std::path::PathBuf;
-use std::time::Duration;
 
 use anyhow::Context;
-use prop3d_bus::{Bus, DEPTH, GROUND, StatsReporter, WARN_EVERY, Wake, wait_loop};
+use prop3d_bus::{Bus, DEPTH, GROUND, Received, Topic, WARN_EVERY};
 use prop3d_config::{InputMode, StageArgs};
-use prop3d_frames::{
-    DepthFrame, DepthHeader, GroundHeader, GroundPlane, PixelFormat, StageId, now_ns,
-};
+use prop3d_frames::{DepthFrame, DepthHeader, GroundPlane, GroundPlaneMsg, PixelFormat, StageId};
+use prop3d_stage::{One, Out, Setup};
 use serde::Deserialize;
 
 use crate::estimator::{
@@ -64,6 +63,8 @@ pub enum Drop {
     Calib(#[from] crate::estimator::SetupError),
     #[error("frame: {0}")]
     Frame(#[from] crate::slic::FrameError),
+    #[error("the output loan holds no plane")]
+    NoOutput,
 }
 
 /// The per-frame work.
@@ -73,6 +74,8 @@ pub struct Processor {
     mlp: Mlp,
     mode: Mode,
     est: GroundEstimator,
+    /// Frames that got the fallback plane.
+    fallbacks: u64,
 }
 
 impl Processor {
@@ -94,6 +97,7 @@ impl Processor {
             mlp,
             mode,
             est,
+            fallbacks: 0,
         })
     }
 
@@ -121,7 +125,7 @@ impl Processor {
     }
 
     /// Any mode: the depth frame, which carries the left image in stereo and hybrid modes (wire v2).
-    pub fn process(&mut self, depth: &DepthHeader, payload: &[f32]) -> Result<GroundOutput, Drop> {
+    pub fn estimate(&mut self, depth: &DepthHeader, payload: &[f32]) -> Result<GroundOutput, Drop> {
         if self.mode == Mode::Lidar {
             return self.process_lidar(depth, payload);
         }
@@ -164,22 +168,70 @@ pub fn to_wire(out: &GroundOutput) -> GroundPlane {
     }
 }
 
-/// Runs the stage until SIGTERM/SIGINT.
-pub fn run(args: &StageArgs) -> anyhow::Result<()> {
-    let file = args.config_file()?;
-    let section: GroundSection = file.section("ground")?;
-    let pipeline: prop3d_config::PipelineSection = file.section("pipeline")?;
-    let bus = Bus::with_prefix("prop3d-ground", &args.prefix())?;
-    run_on(
-        &bus,
-        &section,
-        pipeline.mode,
-        args.instance.as_deref().unwrap_or("ground"),
-        || false,
-    )
+impl prop3d_stage::Processor for Processor {
+    const STAGE: StageId = StageId::Ground;
+    const NAME: &'static str = "ground";
+    type Inputs = One<DepthFrame>;
+    type Output = GroundPlaneMsg;
+    type Error = Drop;
+
+    fn output(&self) -> Topic<GroundPlaneMsg> {
+        GROUND
+    }
+    fn inputs(&self) -> Topic<DepthFrame> {
+        DEPTH
+    }
+    fn initial_len(&self) -> usize {
+        1
+    }
+    fn prepare(&mut self, _: &Received<DepthFrame>) -> Result<usize, Drop> {
+        Ok(1)
+    }
+    fn process(
+        &mut self,
+        depth: &Received<DepthFrame>,
+        out: Out<'_, GroundPlaneMsg>,
+    ) -> Result<(), Drop> {
+        let result = self.estimate(depth.header(), depth.payload())?;
+        if result.flags & crate::FLAG_FALLBACK != 0 {
+            self.fallbacks += 1;
+            if self.fallbacks % WARN_EVERY == 1 {
+                tracing::warn!(
+                    frame = depth.frame().frame_id,
+                    fallbacks = self.fallbacks,
+                    reason = ?result.reject,
+                    "ground fit rejected; fallback plane"
+                );
+            }
+        }
+        // The header is the input's frame header, which the runner set.
+        let Some(plane) = out.payload.first_mut() else {
+            return Err(Drop::NoOutput);
+        };
+        *plane = to_wire(&result);
+        Ok(())
+    }
+    fn describe(&self) -> String {
+        format!("mode {:?}", self.mode)
+    }
+    fn summary(&self) -> String {
+        format!("fallbacks {}", self.fallbacks)
+    }
 }
 
-/// The loop on an existing bus; `stop()` is polled after every wake-up (tests use it).
+impl prop3d_stage::FromConfig for Processor {
+    fn from_config(setup: &Setup<'_>) -> anyhow::Result<Self> {
+        let section: GroundSection = setup.file.section("ground")?;
+        Self::new(&section, setup.pipeline.mode)
+    }
+}
+
+/// Runs the stage until SIGTERM/SIGINT.
+pub fn run(args: &StageArgs) -> anyhow::Result<()> {
+    prop3d_stage::run_node::<Processor>(args)
+}
+
+/// The stage on an existing bus; `stop()` is polled after every wake-up (tests use it).
 pub fn run_on(
     bus: &Bus,
     section: &GroundSection,
@@ -187,68 +239,5 @@ pub fn run_on(
     instance: &str,
     stop: impl Fn() -> bool,
 ) -> anyhow::Result<()> {
-    let mut proc_ = Processor::new(section, mode)?;
-    let depth_sub = bus.subscriber(DEPTH)?;
-    let mut publisher = bus.publisher(GROUND, StageId::Ground, 1)?;
-    let mut stats = StatsReporter::new(bus, StageId::Ground, instance)?;
-    let (mut rejected, mut fallbacks) = (0u64, 0u64);
-    tracing::info!(?mode, "ground ready");
-    let exit = wait_loop(
-        &[depth_sub.listener()],
-        Duration::from_millis(200),
-        |wake| {
-            if wake == Wake::Data {
-                loop {
-                    let rd = match depth_sub.receive_newest() {
-                        Ok(Some(r)) => r,
-                        Ok(None) => break,
-                        Err(e) => {
-                            tracing::error!("receive: {e}");
-                            break;
-                        }
-                    };
-                    // What the receive dropped goes to the ledger before the frame's work.
-                    stats.flush_ledger();
-                    let t0 = now_ns();
-                    let frame = rd.frame();
-                    match proc_.process(rd.header(), rd.payload()) {
-                        Ok(out) => {
-                            if out.flags & crate::FLAG_FALLBACK != 0 {
-                                fallbacks += 1;
-                                if fallbacks % WARN_EVERY == 1 {
-                                    tracing::warn!(frame = frame.frame_id, fallbacks, reason = ?out.reject, "ground fit rejected; fallback plane");
-                                }
-                            }
-                            let header = GroundHeader { frame: *frame };
-                            if let Err(e) =
-                                publisher.publish_copy(header, rd.received_ns, &[to_wire(&out)])
-                            {
-                                depth_sub.reject(frame);
-                                tracing::error!(frame = frame.frame_id, "publish failed: {e}");
-                            }
-                            stats.record_busy(now_ns().saturating_sub(t0));
-                        }
-                        Err(e) => {
-                            rejected += 1;
-                            depth_sub.reject(frame);
-                            if rejected % WARN_EVERY == 1 {
-                                tracing::warn!(rejected, frame = frame.frame_id, "dropped: {e}");
-                            }
-                        }
-                    }
-                }
-            }
-            stats.update(&[depth_sub.counts()], rejected, publisher.sent());
-            !stop()
-        },
-    )?;
-    stats.maybe_publish(true);
-    tracing::info!(
-        ?exit,
-        frames = publisher.sent(),
-        rejected,
-        fallbacks,
-        "ground stopped"
-    );
-    Ok(())
+    prop3d_stage::run(bus, Processor::new(section, mode)?, instance, stop)
 }

@@ -1,10 +1,7 @@
-//! The `prop3d-scoring` daemon: subscribes to `StereoFrame` (the left image), `ProposalSet` and, for
-//! RGB-HHA models, `DepthFrame` and `GroundPlane`; publishes a `DetectionSet` per proposal set.
-//!
-//! The left image arrives long before the proposals of its frame (depth, ground and proposals run in
-//! between), so it is copied into a small ring of preallocated slots keyed by frame id and the sample
-//! goes back at once (a subscriber may hold only a few samples). Disparity and planes are kept the same
-//! way when the model needs them.
+//! The `prop3d-scoring` daemon: pairs each `ProposalSet` with the `DepthFrame` of its frame id (which
+//! carries the left image and the disparity map, wire v2), takes the `GroundPlane`s for RGB-HHA models
+//! into a small ring keyed by frame id, and publishes a `DetectionSet` per proposal set, written into the
+//! loaned sample. [`ScoringStage`] is a `prop3d_stage::Processor`: the stage runtime owns the loop.
 //!
 //! Model swaps: a `LOAD_MODEL` request on [`prop3d_bus::SCORING_CONTROL`] (`prop3d swap scoring --model
 //! F`) or SIGHUP (re-read the config file) loads the new session on a background thread while the old one
@@ -17,23 +14,22 @@ use std::time::Duration;
 
 use anyhow::Context;
 use prop3d_bus::{
-    Bus, DEPTH, DETECTIONS, GROUND, Join2, PROPOSALS, SCORING_CONTROL, SCORING_CONTROL_REPLY,
-    StatsReporter, Wake, wait_loop,
+    Bus, DEPTH, DETECTIONS, GROUND, PROPOSALS, Received, SCORING_CONTROL, SCORING_CONTROL_REPLY,
+    Sub, SubCounts, Topic,
 };
 use prop3d_config::StageArgs;
 use prop3d_frames::{
-    ControlHeader, ControlMsg, DepthFrame, Detection, DetectionHeader, FrameHeader, PixelFormat,
-    ProposalSet, StageId, now_ns,
+    ControlHeader, ControlMsg, DepthFrame, DetectionHeader, DetectionSet, FrameHeader,
+    GroundPlaneMsg, PixelFormat, ProposalSet, StageId, now_ns,
 };
+use prop3d_stage::{Join, JoinSpec, Out, Setup};
 use serde::Deserialize;
 
 use crate::contract::Channels;
 use crate::scorer::{FrameInput, Scorer, ScoringError, ScoringParams};
 
-/// At most one warning per this many dropped frames.
-use prop3d_bus::WARN_EVERY;
 /// How long a proposal set waits for its depth frame (or the reverse) when the other topic is silent.
-const JOIN_TIMEOUT_NS: u64 = 1_000_000_000;
+const JOIN_TIMEOUT: Duration = Duration::from_secs(1);
 /// The shipped model file, under deploy/models.
 pub const DEFAULT_MODEL: &str = "scoring-rgb-v1.onnx";
 
@@ -171,22 +167,272 @@ fn start_load(section: ScoringSection, request: Option<u64>) -> PendingLoad {
     }
 }
 
-/// Runs the stage until SIGTERM/SIGINT.
-pub fn run(args: &StageArgs) -> anyhow::Result<()> {
-    let file = args.config_file()?;
-    let section: ScoringSection = file.section("scoring")?;
-    let bus = Bus::with_prefix("prop3d-scoring", &args.prefix())?;
-    let config_path = args.config.clone();
-    run_on(
-        &bus,
-        &section,
-        args.instance.as_deref().unwrap_or("scoring"),
-        config_path.as_deref(),
-        || false,
-    )
+/// Why a frame was dropped.
+#[derive(Debug, thiserror::Error)]
+pub enum Drop {
+    #[error("depth frame: {0}")]
+    Depth(#[from] prop3d_frames::WireError),
+    #[error(
+        "the depth frame carries no left image (LIDAR mode needs a pipeline whose source publishes it)"
+    )]
+    NoImage,
+    #[error("{0}")]
+    Score(#[from] ScoringError),
 }
 
-/// The loop on an existing bus; `stop()` is polled after every wake-up (tests use it). `config` is the
+/// The scoring stage as the runtime runs it: the scorer, its side ports (ground planes for RGB-HHA
+/// models, the control topic) and a model load in progress.
+pub struct ScoringStage {
+    scorer: Scorer,
+    section: ScoringSection,
+    config: Option<PathBuf>,
+    ground_sub: Sub<GroundPlaneMsg>,
+    control_sub: Sub<ControlMsg>,
+    reply_pub: prop3d_bus::Pub<ControlMsg>,
+    planes: Ring<(Option<u64>, [f32; 4])>,
+    pending: Option<PendingLoad>,
+    swaps: u64,
+}
+
+impl core::fmt::Debug for ScoringStage {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("ScoringStage")
+            .field("model", &self.scorer.path())
+            .field("swaps", &self.swaps)
+            .finish()
+    }
+}
+
+impl ScoringStage {
+    /// Loads the model and opens the side ports. `config` is the file SIGHUP re-reads (None: SIGHUP
+    /// only reloads the current model file).
+    pub fn new(bus: &Bus, section: &ScoringSection, config: Option<&Path>) -> anyhow::Result<Self> {
+        let model = section.model_path();
+        let scorer = Scorer::load(&model, &section.params, section.ort_library.as_deref())
+            .with_context(|| format!("loading the scoring model {}", model.display()))?;
+        Ok(Self {
+            scorer,
+            section: section.clone(),
+            config: config.map(Path::to_path_buf),
+            ground_sub: bus.subscriber(GROUND)?,
+            control_sub: bus.subscriber(SCORING_CONTROL)?,
+            reply_pub: bus.publisher(SCORING_CONTROL_REPLY, StageId::Scoring, 1024)?,
+            planes: Ring::new(section.ring.max(2), Default::default),
+            pending: None,
+            swaps: 0,
+        })
+    }
+
+    /// Planes that arrived, into the ring (their samples go back at once).
+    fn take_planes(&mut self) {
+        while let Ok(Some(r)) = self.ground_sub.receive() {
+            if let Some(g) = r.payload().first() {
+                *self.planes.put() = (
+                    Some(r.frame().frame_id),
+                    [g.normal[0], g.normal[1], g.normal[2], g.offset],
+                );
+            }
+        }
+    }
+
+    /// A finished background load: switch between frames, answer the request.
+    fn finish_load(&mut self) {
+        let Some(p) = &self.pending else {
+            return;
+        };
+        let result = match p.rx.try_recv() {
+            Ok(r) => r,
+            Err(TryRecvError::Empty) => return,
+            Err(TryRecvError::Disconnected) => Err(ScoringError::Inference(
+                "the model loader stopped without an answer".into(),
+            )),
+        };
+        let (status, text) = match result {
+            Ok(new) => {
+                let msg = format!(
+                    "scoring now serves {} ({}, {})",
+                    new.path().display(),
+                    new.info().channels.as_str(),
+                    new.info().version
+                );
+                tracing::info!(old = %self.scorer.path().display(), "{msg}");
+                self.section = p.section.clone();
+                self.scorer = new;
+                self.swaps += 1;
+                (ControlMsg::OK, msg)
+            }
+            Err(e) => {
+                let msg = format!(
+                    "refused {}: {e}; still serving {}",
+                    p.section.model_path().display(),
+                    self.scorer.path().display()
+                );
+                tracing::error!("{msg}");
+                (ControlMsg::REFUSED, msg)
+            }
+        };
+        if let Some(id) = p.request {
+            reply(&mut self.reply_pub, id, status, &text);
+        }
+        self.pending = None;
+    }
+
+    /// SIGHUP and control requests start a background load.
+    fn take_requests(&mut self) {
+        if prop3d_bus::take_reload_request() {
+            match reload_section(self.config.as_deref()) {
+                Ok(new) if self.pending.is_none() => {
+                    tracing::info!(model = %new.model_path().display(), "SIGHUP: reloading");
+                    self.pending = Some(start_load(new, None));
+                }
+                Ok(_) => tracing::warn!("SIGHUP ignored: a model load is in progress"),
+                Err(e) => tracing::error!("SIGHUP: config not reloaded: {e:#}"),
+            }
+        }
+        while let Ok(Some(r)) = self.control_sub.receive() {
+            let h = *r.header();
+            let id = h.frame.frame_id;
+            if h.command != ControlMsg::LOAD_MODEL {
+                continue;
+            }
+            if self.pending.is_some() {
+                reply(
+                    &mut self.reply_pub,
+                    id,
+                    ControlMsg::REFUSED,
+                    "refused: another model load is in progress",
+                );
+                continue;
+            }
+            // Another model, the stage's other settings as they are.
+            let new = ScoringSection {
+                model: Some(PathBuf::from(ControlMsg::text(r.payload()))),
+                ..self.section.clone()
+            };
+            tracing::info!(model = %new.model_path().display(), "swap requested");
+            self.pending = Some(start_load(new, Some(id)));
+        }
+    }
+}
+
+impl prop3d_stage::Processor for ScoringStage {
+    const STAGE: StageId = StageId::Scoring;
+    const NAME: &'static str = "scoring";
+    const TICK: Duration = Duration::from_millis(100);
+    type Inputs = Join<ProposalSet, DepthFrame>;
+    type Output = DetectionSet;
+    type Error = Drop;
+
+    fn output(&self) -> Topic<DetectionSet> {
+        DETECTIONS
+    }
+    // The depth frame carries the left image and the disparity map (wire v2), so scoring pairs each
+    // proposal set with the depth frame of its frame id: whatever rate the source runs at, the image is
+    // the one depth chose. Depth frames come at most one depth-stage period ahead of their proposals, so
+    // the join's few pending depth frames always hold it.
+    fn inputs(&self) -> JoinSpec<ProposalSet, DepthFrame> {
+        JoinSpec {
+            a: PROPOSALS,
+            b: DEPTH,
+            timeout: JOIN_TIMEOUT,
+        }
+    }
+    fn initial_len(&self) -> usize {
+        self.section.params.max_detections.max(1)
+    }
+    fn tick(&mut self) {
+        self.finish_load();
+        self.take_requests();
+        self.take_planes();
+    }
+    fn side_counts(&self) -> SubCounts {
+        self.ground_sub.counts()
+    }
+    fn prepare(
+        &mut self,
+        _: &(Received<ProposalSet>, Received<DepthFrame>),
+    ) -> Result<usize, Drop> {
+        // The plane of this frame came before its proposals (proposals needed it).
+        self.take_planes();
+        // Loaned at the maximum: the count is known after NMS (wire v2, `len >= count`).
+        Ok(self.scorer.max_output().max(1))
+    }
+    fn process(
+        &mut self,
+        (proposals, depth): &(Received<ProposalSet>, Received<DepthFrame>),
+        out: Out<'_, DetectionSet>,
+    ) -> Result<(), Drop> {
+        let id = proposals.frame().frame_id;
+        let view = DepthFrame::view(depth.header(), depth.payload())?;
+        if view.image.is_empty() {
+            return Err(Drop::NoImage);
+        }
+        let hha = self.scorer.info().channels == Channels::RgbHha;
+        let h = view.header;
+        let channels = PixelFormat::from_u32(h.image_format).map_or(0, PixelFormat::channels);
+        let plane = self
+            .planes
+            .slots
+            .iter()
+            .find(|p| p.0 == Some(id))
+            .map(|p| p.1);
+        let input = FrameInput {
+            pixels: view.image,
+            width: h.image_width,
+            height: h.image_height,
+            channels,
+            calib: &h.calib,
+            disparity: (hha && !view.disparity.is_empty()).then_some(view.disparity),
+            plane,
+        };
+        let s = self
+            .scorer
+            .score_into(&input, proposals.payload(), out.payload)?;
+        tracing::debug!(
+            frame = id,
+            scored = s.scored,
+            kept = s.kept,
+            prep_ms = s.prep_ms,
+            infer_ms = s.infer_ms,
+            decode_ms = s.decode_ms,
+            "scored"
+        );
+        *out.header = DetectionHeader {
+            frame: out.header.frame,
+            count: s.kept as u32,
+            _reserved: 0,
+        };
+        Ok(())
+    }
+    fn describe(&self) -> String {
+        format!(
+            "model {}, {} {}, cuda {}, upscale {}, top_n {}",
+            self.scorer.path().display(),
+            self.scorer.info().channels.as_str(),
+            self.scorer.info().version,
+            self.scorer.uses_cuda(),
+            self.section.params.upscale,
+            self.section.params.top_n
+        )
+    }
+    fn summary(&self) -> String {
+        format!("swaps {}", self.swaps)
+    }
+}
+
+impl prop3d_stage::FromConfig for ScoringStage {
+    fn from_config(setup: &Setup<'_>) -> anyhow::Result<Self> {
+        let section: ScoringSection = setup.file.section("scoring")?;
+        Self::new(setup.bus, &section, setup.config_path)
+    }
+}
+
+/// Runs the stage until SIGTERM/SIGINT.
+pub fn run(args: &StageArgs) -> anyhow::Result<()> {
+    prop3d_stage::run_node::<ScoringStage>(args)
+}
+
+/// The stage on an existing bus; `stop()` is polled after every wake-up (tests use it). `config` is the
 /// file SIGHUP re-reads (None: SIGHUP only reloads the current model file).
 pub fn run_on(
     bus: &Bus,
@@ -195,228 +441,12 @@ pub fn run_on(
     config: Option<&Path>,
     stop: impl Fn() -> bool,
 ) -> anyhow::Result<()> {
-    prop3d_bus::install_signal_handlers();
-    let model = section.model_path();
-    let mut scorer = Scorer::load(
-        &model,
-        &section.params.clone(),
-        section.ort_library.as_deref(),
+    prop3d_stage::run(
+        bus,
+        ScoringStage::new(bus, section, config)?,
+        instance,
+        stop,
     )
-    .with_context(|| format!("loading the scoring model {}", model.display()))?;
-    let mut section = section.clone();
-    // The depth frame carries the left image and the disparity map (wire v2), so scoring pairs each
-    // proposal set with the depth frame of its frame id: whatever rate the source runs at, the image is
-    // the one depth chose. Depth frames come at most one depth-stage period ahead of their proposals, so
-    // the join's few pending depth frames always hold it.
-    let proposals_sub = bus.subscriber(PROPOSALS)?;
-    let depth_sub = bus.subscriber(DEPTH)?;
-    let ground_sub = bus.subscriber(GROUND)?;
-    let control_sub = bus.subscriber(SCORING_CONTROL)?;
-    let mut reply_pub = bus.publisher(SCORING_CONTROL_REPLY, StageId::Scoring, 1024)?;
-    let max_out = section.params.max_detections.max(1);
-    let mut publisher = bus.publisher(DETECTIONS, StageId::Scoring, max_out)?;
-    let mut stats = StatsReporter::new(bus, StageId::Scoring, instance)?;
-    let ring = section.ring.max(2);
-    let mut join =
-        Join2::<DepthFrame, ProposalSet>::new(prop3d_bus::qos::JOIN_MAX_PENDING, JOIN_TIMEOUT_NS);
-    let mut planes: Ring<(Option<u64>, [f32; 4])> = Ring::new(ring, Default::default);
-    let mut dets: Vec<Detection> = Vec::with_capacity(16384);
-    let mut pending: Option<PendingLoad> = None;
-    let mut rejected = 0u64;
-    let mut swaps = 0u64;
-    tracing::info!(
-        model = %scorer.path().display(),
-        channels = scorer.info().channels.as_str(),
-        version = %scorer.info().version,
-        cuda = scorer.uses_cuda(),
-        upscale = section.params.upscale,
-        top_n = section.params.top_n,
-        "scoring ready"
-    );
-    let listeners = [
-        proposals_sub.listener(),
-        depth_sub.listener(),
-        ground_sub.listener(),
-        control_sub.listener(),
-    ];
-    let exit = wait_loop(&listeners, Duration::from_millis(100), |wake| {
-        // A finished background load: switch between frames, answer the request.
-        if let Some(p) = &pending {
-            let done = match p.rx.try_recv() {
-                Ok(r) => Some(r),
-                Err(TryRecvError::Empty) => None,
-                Err(TryRecvError::Disconnected) => Some(Err(ScoringError::Inference(
-                    "the model loader stopped without an answer".into(),
-                ))),
-            };
-            if let Some(result) = done {
-                let (status, text) = match result {
-                    Ok(new) => {
-                        let msg = format!(
-                            "scoring now serves {} ({}, {})",
-                            new.path().display(),
-                            new.info().channels.as_str(),
-                            new.info().version
-                        );
-                        tracing::info!(old = %scorer.path().display(), "{msg}");
-                        section = p.section.clone();
-                        scorer = new;
-                        swaps += 1;
-                        (ControlMsg::OK, msg)
-                    }
-                    Err(e) => {
-                        let msg = format!(
-                            "refused {}: {e}; still serving {}",
-                            p.section.model_path().display(),
-                            scorer.path().display()
-                        );
-                        tracing::error!("{msg}");
-                        (ControlMsg::REFUSED, msg)
-                    }
-                };
-                if let Some(id) = p.request {
-                    reply(&mut reply_pub, id, status, &text);
-                }
-                pending = None;
-            }
-        }
-        if prop3d_bus::take_reload_request() {
-            match reload_section(config) {
-                Ok(new) if pending.is_none() => {
-                    tracing::info!(model = %new.model_path().display(), "SIGHUP: reloading");
-                    pending = Some(start_load(new, None));
-                }
-                Ok(_) => tracing::warn!("SIGHUP ignored: a model load is in progress"),
-                Err(e) => tracing::error!("SIGHUP: config not reloaded: {e:#}"),
-            }
-        }
-        if wake == Wake::Data {
-            while let Ok(Some(r)) = control_sub.receive() {
-                let h = *r.header();
-                let id = h.frame.frame_id;
-                if h.command != ControlMsg::LOAD_MODEL {
-                    continue;
-                }
-                if pending.is_some() {
-                    reply(
-                        &mut reply_pub,
-                        id,
-                        ControlMsg::REFUSED,
-                        "refused: another model load is in progress",
-                    );
-                    continue;
-                }
-                // Another model, the stage's other settings as they are.
-                let new = ScoringSection {
-                    model: Some(PathBuf::from(ControlMsg::text(r.payload()))),
-                    ..section.clone()
-                };
-                tracing::info!(model = %new.model_path().display(), "swap requested");
-                pending = Some(start_load(new, Some(id)));
-            }
-            // Left images: copy into the ring, release the sample.
-            while let Ok(Some(r)) = ground_sub.receive() {
-                if let Some(g) = r.payload().first() {
-                    *planes.put() = (
-                        Some(r.frame().frame_id),
-                        [g.normal[0], g.normal[1], g.normal[2], g.offset],
-                    );
-                }
-            }
-            loop {
-                let (rd, r) = match join.poll(&depth_sub, &proposals_sub) {
-                    Ok(Some(pair)) => pair,
-                    Ok(None) => break,
-                    Err(e) => {
-                        tracing::error!("receive: {e}");
-                        break;
-                    }
-                };
-                // What the join dropped goes to the ledger before the frame's work.
-                stats.flush_ledger();
-                let t0 = now_ns();
-                let mut frame = *r.frame();
-                let id = frame.frame_id;
-                let depth = match DepthFrame::view(rd.header(), rd.payload()) {
-                    Ok(v) if !v.image.is_empty() => v,
-                    Ok(_) => {
-                        rejected += 1;
-                        proposals_sub.reject(&frame);
-                        if rejected % WARN_EVERY == 1 {
-                            tracing::warn!(
-                                rejected,
-                                frame = id,
-                                "dropped: the depth frame carries no left image (LIDAR mode needs \
-                                 a pipeline whose source publishes it)"
-                            );
-                        }
-                        continue;
-                    }
-                    Err(e) => {
-                        rejected += 1;
-                        proposals_sub.reject(&frame);
-                        if rejected % WARN_EVERY == 1 {
-                            tracing::warn!(rejected, frame = id, "dropped: {e}");
-                        }
-                        continue;
-                    }
-                };
-                let hha = scorer.info().channels == Channels::RgbHha;
-                let h = depth.header;
-                let channels =
-                    PixelFormat::from_u32(h.image_format).map_or(0, PixelFormat::channels);
-                let plane = planes.slots.iter().find(|p| p.0 == Some(id)).map(|p| p.1);
-                let input = FrameInput {
-                    pixels: depth.image,
-                    width: h.image_width,
-                    height: h.image_height,
-                    channels,
-                    calib: &h.calib,
-                    disparity: (hha && !depth.disparity.is_empty()).then_some(depth.disparity),
-                    plane,
-                };
-                match scorer.score(&input, r.payload(), &mut dets) {
-                    Ok(s) => {
-                        tracing::debug!(
-                            frame = id,
-                            scored = s.scored,
-                            kept = s.kept,
-                            prep_ms = s.prep_ms,
-                            infer_ms = s.infer_ms,
-                            decode_ms = s.decode_ms,
-                            "scored"
-                        );
-                        frame.merge_stamps(rd.frame());
-                        publish(&mut publisher, frame, r.received_ns, &dets);
-                        stats.record_busy(now_ns().saturating_sub(t0));
-                    }
-                    Err(e) => {
-                        rejected += 1;
-                        proposals_sub.reject(&frame);
-                        if rejected % WARN_EVERY == 1 {
-                            tracing::warn!(rejected, frame = id, "dropped: {e}");
-                        }
-                    }
-                }
-            }
-        }
-        let counts = [
-            proposals_sub.counts(),
-            depth_sub.counts(),
-            ground_sub.counts(),
-        ];
-        stats.update(&counts, rejected, publisher.sent());
-        !stop()
-    })?;
-    stats.maybe_publish(true);
-    tracing::info!(
-        ?exit,
-        frames = publisher.sent(),
-        rejected,
-        swaps,
-        "scoring stopped"
-    );
-    Ok(())
 }
 
 fn reload_section(config: Option<&Path>) -> anyhow::Result<ScoringSection> {
@@ -425,24 +455,6 @@ fn reload_section(config: Option<&Path>) -> anyhow::Result<ScoringSection> {
     };
     let file = prop3d_config::ConfigFile::read(path)?;
     Ok(file.section("scoring")?)
-}
-
-fn publish(
-    publisher: &mut prop3d_bus::Pub<prop3d_frames::DetectionSet>,
-    frame: FrameHeader,
-    received_ns: u64,
-    dets: &[Detection],
-) {
-    let header = DetectionHeader {
-        frame,
-        count: dets.len() as u32,
-        _reserved: 0,
-    };
-    // One copy, from the scorer's buffer into the loaned shared memory.
-    if let Err(e) = publisher.publish_copy(header, received_ns, dets) {
-        prop3d_bus::ledger::report_rejected(&frame);
-        tracing::error!(frame = frame.frame_id, "publish failed: {e}");
-    }
 }
 
 fn reply(publisher: &mut prop3d_bus::Pub<ControlMsg>, id: u64, status: u32, text: &str) {

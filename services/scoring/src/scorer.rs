@@ -316,6 +316,27 @@ impl Scorer {
         out: &mut Vec<Detection>,
     ) -> Result<ScoreStats, ScoringError> {
         out.clear();
+        out.resize(self.params.max_detections, Detection::default());
+        let result = self.score_into(frame, proposals, out);
+        let n = result.as_ref().map_or(0, |s| s.kept.min(out.len()));
+        out.truncate(n);
+        result
+    }
+
+    /// Most detections one frame gets (`max_detections`): the length [`Scorer::score_into`] needs.
+    pub fn max_output(&self) -> usize {
+        self.params.max_detections
+    }
+
+    /// As [`Scorer::score`], writing the detections into the first `stats.kept` elements of `out` (the
+    /// loaned shared memory in the daemon), which must hold [`Scorer::max_output`]; a shorter `out`
+    /// keeps the best that fit.
+    pub fn score_into(
+        &mut self,
+        frame: &FrameInput<'_>,
+        proposals: &[Proposal],
+        out: &mut [Detection],
+    ) -> Result<ScoreStats, ScoringError> {
         let t0 = Instant::now();
         let (w, h) = (frame.width, frame.height);
         if w == 0 || h == 0 || !(frame.channels == 1 || frame.channels == 3) {
@@ -510,7 +531,9 @@ impl Scorer {
             self.params.nms_iou,
             self.params.max_detections,
         );
-        out.extend_from_slice(&self.candidates[..kept]);
+        let kept = kept.min(out.len());
+        let out = &mut out[..kept];
+        out.copy_from_slice(&self.candidates[..kept]);
         out.sort_unstable_by(|a, b| {
             b.score
                 .partial_cmp(&a.score)

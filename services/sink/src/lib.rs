@@ -16,13 +16,14 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use prop3d_bus::{Bus, Received, StatsReporter, Sub, Topic};
+use prop3d_bus::{Bus, Received, Sub, Topic};
 use prop3d_config::{ConfigFile, InputMode, PipelineSection, StageArgs};
 use prop3d_frames::{
     Detection, DetectionSet, FrameHeader, Message, ObjectClass, Proposal, ProposalSet, StageId,
     StageStats, StatsMsg, now_ns,
 };
 use prop3d_frames::{LedgerCounts, LedgerEntry, LedgerKind, LedgerMsg};
+use prop3d_stage::StatsReporter;
 use prop3d_telemetry::{LatencyRecorder, Summary};
 
 pub mod ledger;

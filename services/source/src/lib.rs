@@ -20,13 +20,14 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::Context;
-use prop3d_bus::{Bus, Pub, PublishError, StatsReporter};
+use prop3d_bus::{Bus, Pub, PublishError};
 use prop3d_config::{ConfigFile, InputMode, PipelineSection, StageArgs};
 use prop3d_frames::{
     Calib, FrameHeader, LedgerEntry, LedgerKind, LidarHeader, LidarPoint, LidarScan, PixelFormat,
     StageId, StereoFrame, StereoHeader, now_ns,
 };
 use prop3d_kitti::KittiError;
+use prop3d_stage::StatsReporter;
 
 /// The sample that ships in the repository (KITTI odometry sequence 00, first 5 frames).
 pub const EMBEDDED_SAMPLE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/sample/kitti");

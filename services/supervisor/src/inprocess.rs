@@ -79,7 +79,8 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     let mut ground_t = LatencyRecorder::new(n.max(1));
     let mut proposals_t = LatencyRecorder::new(n.max(1));
     // The depth frame's payload, as the depth daemon writes it into shared memory.
-    let mut depth_payload: Vec<std::mem::MaybeUninit<f32>> = Vec::new();
+    let mut depth_payload: Vec<f32> = Vec::new();
+    let mut boxes: Vec<prop3d_frames::Proposal> = Vec::new();
     let mut lidar_pts: Vec<prop3d_frames::LidarPoint> = Vec::new();
     let mut source = LatencyRecorder::new(n.max(1));
     let mut e2e = LatencyRecorder::new(n.max(1));
@@ -144,35 +145,28 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
             }
             if let Some(d) = depth.as_mut() {
                 let t = Instant::now();
-                if let Some(h) = &stereo {
-                    d.process_stereo(h, &pair)
-                        .map_err(|e| anyhow::anyhow!("depth: {e}"))?;
-                }
-                if let Some(h) = &lidar {
-                    d.process_lidar(h, &lidar_pts)
-                        .map_err(|e| anyhow::anyhow!("depth: {e}"))?;
-                }
-                let header = d.header(frame, calib, stereo.as_ref());
-                let len = prop3d_depth::stage::DepthProcessor::payload_len(&header);
-                depth_payload.resize(len, std::mem::MaybeUninit::new(0.0));
-                let left = &pair[..header.image_bytes().min(pair.len())];
-                d.fill(&header, left, &mut depth_payload);
-                t_depth = t.elapsed().as_nanos() as u64;
-                // SAFETY: `fill` initialised every element (its contract, as for the loaned sample).
-                let payload: &[f32] = unsafe {
-                    std::slice::from_raw_parts(depth_payload.as_ptr().cast::<f32>(), len)
+                let input = prop3d_depth::stage::DepthInput {
+                    stereo: stereo.as_ref().map(|h| (h, &pair[..])),
+                    lidar: lidar.as_ref().map(|h| (h, &lidar_pts[..])),
                 };
+                // The depth frame's header and payload, exactly as the daemon writes them into its loan.
+                let header = d
+                    .frame_into(frame, &input, &mut depth_payload)
+                    .map_err(|e| anyhow::anyhow!("depth: {e}"))?;
+                t_depth = t.elapsed().as_nanos() as u64;
+                let payload = &depth_payload[..];
                 if let Some(g) = ground.as_mut() {
                     let t = Instant::now();
                     let out = g
-                        .process(&header, payload)
+                        .estimate(&header, payload)
                         .map_err(|e| anyhow::anyhow!("ground: {e}"))?;
                     let plane = prop3d_ground::daemon::to_wire(&out);
                     t_ground = t.elapsed().as_nanos() as u64;
                     if let Some(p) = proposals.as_mut() {
                         let t = Instant::now();
+                        boxes.resize(p.max_output(), prop3d_frames::Proposal::default());
                         let n_props = p
-                            .process(&header, payload, &[plane])
+                            .propose(&header, payload, &[plane], &mut boxes)
                             .map_err(|e| anyhow::anyhow!("proposals: {e}"))?;
                         t_proposals = t.elapsed().as_nanos() as u64;
                         if let Some(sc) = scoring.as_mut() {
@@ -194,7 +188,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                                     plane.offset,
                                 ]),
                             };
-                            sc.score(&input, &p.output()[..n_props], &mut detections)
+                            sc.score(&input, &boxes[..n_props], &mut detections)
                                 .map_err(|e| anyhow::anyhow!("scoring: {e}"))?;
                             t_scoring = t.elapsed().as_nanos() as u64;
                         }

@@ -4,7 +4,7 @@
 //! skipped (dropped by policy), rejected (bad input) or lost (a crash, a kill, a gap nobody explains). The
 //! sink keeps that ledger (`prop3d-sink`); the stages feed it. Whenever a subscriber, a join or a stage
 //! drops a frame it records the frame's [`FrameHeader::source_seq`] here, and the process's
-//! [`crate::StatsReporter`] sends what accumulated on the ledger topic at its next call (every wake-up of
+//! `prop3d_stage::StatsReporter` sends what accumulated on the ledger topic at its next call (every wake-up of
 //! the stage), stamped with the stage's id.
 //!
 //! The log is per process and fixed in size (no allocation on the frame path). Adjacent sequence numbers of

@@ -24,7 +24,6 @@ use core::marker::PhantomData;
 use core::mem::MaybeUninit;
 use core::time::Duration;
 
-use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -33,9 +32,8 @@ use iceoryx2::sample::Sample;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use iceoryx2::waitset::WaitSetRunResult;
 use prop3d_frames::{
-    ControlMsg, DepthFrame, DetectionSet, FrameHeader, GroundPlaneMsg, LedgerEntry, LedgerHeader,
-    LedgerKind, LedgerMsg, LidarScan, MAX_LEDGER_ENTRIES, Message, ProposalSet, StageId,
-    StageStats, StatsMsg, StereoFrame, now_ns,
+    ControlMsg, DepthFrame, DetectionSet, FrameHeader, GroundPlaneMsg, LedgerKind, LedgerMsg,
+    LidarScan, Message, ProposalSet, StageId, StatsMsg, StereoFrame, now_ns,
 };
 
 mod join;
@@ -44,6 +42,9 @@ pub use join::{Join2, Pair};
 
 /// The iceoryx2 service flavour prop3d uses: inter-process.
 pub type Svc = ipc::Service;
+
+/// The listener of a topic's event service, which a wait loop blocks on.
+pub type Listener = iceoryx2::port::listener::Listener<Svc>;
 
 /// A named, typed topic.
 #[derive(Debug)]
@@ -406,6 +407,28 @@ impl<M: Message> Pub<M> {
         Ok(reached)
     }
 
+    /// As [`Pub::publish`], with the loaned memory viewed as initialised elements, so that a stage can
+    /// hand it to code that takes `&mut [Elem]` (SGM's disparity output, the point projections, NMS's
+    /// result) and write its output in place. `fill` need not write every element; what it leaves holds
+    /// whatever an earlier sample left there (readers use only what the header describes).
+    pub fn publish_in_place<E>(
+        &mut self,
+        len: usize,
+        header: M::Header,
+        received_ns: u64,
+        fill: impl FnOnce(&mut M::Header, &mut [M::Elem]) -> Result<(), E>,
+    ) -> Result<usize, PublishError<E>> {
+        self.publish(len, header, received_ns, |h, dst| {
+            // SAFETY: the loan is shared memory that iceoryx2 created zero-filled (a POSIX shared-memory
+            // file, extended with ftruncate) and that only prop3d writers, which write `M::Elem` values,
+            // have written since: every byte is initialised. `M::Elem: Pod`, so any bytes are a valid
+            // value, and `MaybeUninit<T>` has the layout of `T`.
+            let init: &mut [M::Elem] =
+                unsafe { core::slice::from_raw_parts_mut(dst.as_mut_ptr().cast(), dst.len()) };
+            fill(h, init)
+        })
+    }
+
     /// Publishes a copy of `payload` (for small messages: planes, telemetry).
     pub fn publish_copy(
         &mut self,
@@ -517,7 +540,7 @@ impl SeqSlot {
 #[derive(Debug)]
 pub struct Sub<M: Message> {
     subscriber: Subscriber<Svc, [M::Elem], M::Header>,
-    listener: Listener<Svc>,
+    listener: Listener,
     topic: String,
     counts: Counts,
     /// The last sample per recent publisher, to count gaps.
@@ -563,7 +586,7 @@ fn publisher_key(id: u128) -> u64 {
 
 impl<M: Message> Sub<M> {
     /// The listener the wait loop blocks on.
-    pub fn listener(&self) -> &Listener<Svc> {
+    pub fn listener(&self) -> &Listener {
         &self.listener
     }
 
@@ -720,7 +743,7 @@ pub enum Wake {
 /// until `on_wake` returns `false` or a termination signal arrives. Listener events are drained before
 /// `on_wake` runs, so the callback should receive everything available.
 pub fn wait_loop(
-    listeners: &[&Listener<Svc>],
+    listeners: &[&Listener],
     tick: Duration,
     mut on_wake: impl FnMut(Wake) -> bool,
 ) -> Result<LoopExit, BusError> {
@@ -843,172 +866,5 @@ pub fn sleep_unless_shutdown(d: Duration) -> bool {
             return true;
         }
         std::thread::sleep((end - now).min(Duration::from_millis(20)));
-    }
-}
-
-/// Publishes a stage's [`StageStats`] on the telemetry topic about once a second, and at every call the
-/// drop reports its process accumulated (see [`ledger`]) on the ledger topic.
-#[derive(Debug)]
-pub struct StatsReporter {
-    publisher: Pub<StatsMsg>,
-    ledger: Pub<LedgerMsg>,
-    stats: StageStats,
-    last_ns: u64,
-    period_ns: u64,
-}
-
-impl StatsReporter {
-    pub fn new(bus: &Bus, stage: StageId, instance: &str) -> Result<Self, BusError> {
-        let publisher = bus.publisher(TELEMETRY, stage, 1)?;
-        let ledger = bus.publisher(LEDGER, stage, MAX_LEDGER_ENTRIES as usize)?;
-        if stage == StageId::Sink {
-            // The sink's own drops are losses: never report them.
-            ledger::discard();
-        }
-        let mut stats = StageStats {
-            stage: stage as u32,
-            pid: std::process::id(),
-            started_ns: now_ns(),
-            ..StageStats::default()
-        };
-        stats.set_instance_name(instance);
-        Ok(Self {
-            publisher,
-            ledger,
-            stats,
-            last_ns: 0,
-            period_ns: 1_000_000_000,
-        })
-    }
-
-    /// Sends the drop reports that accumulated in this process (none for the sink).
-    pub fn flush_ledger(&mut self) {
-        let stage = self.stats.stage;
-        if stage == StageId::Sink as u32 {
-            ledger::discard();
-            return;
-        }
-        loop {
-            let n = ledger::pending().min(MAX_LEDGER_ENTRIES as usize);
-            if n == 0 {
-                return;
-            }
-            let now = now_ns();
-            let header = LedgerHeader {
-                frame: FrameHeader::new(now, now),
-                stage,
-                count: n as u32,
-            };
-            let result =
-                self.ledger
-                    .publish(n, header, now, |h, dst: &mut [MaybeUninit<LedgerEntry>]| {
-                        let mut buf = [LedgerEntry::default(); 64];
-                        let mut filled = 0;
-                        while filled < n {
-                            let k = ledger::take(&mut buf[..(n - filled).min(64)]);
-                            if k == 0 {
-                                break;
-                            }
-                            for (d, e) in dst[filled..filled + k].iter_mut().zip(&buf[..k]) {
-                                d.write(LedgerEntry { stage, ..*e });
-                            }
-                            filled += k;
-                        }
-                        // Only this reporter takes from the log, so `filled == n`; stay sound regardless.
-                        for d in &mut dst[filled..] {
-                            d.write(LedgerEntry {
-                                kind: LedgerKind::Skipped as u32,
-                                stage,
-                                ..LedgerEntry::default()
-                            });
-                        }
-                        h.count = n as u32;
-                        Ok::<(), core::convert::Infallible>(())
-                    });
-            if let Err(PublishError::Bus(e)) = result {
-                tracing::warn!("ledger report not sent: {e}");
-                return;
-            }
-        }
-    }
-
-    /// Sends one ledger message as given (the source's published runs and end of stream; the sink's
-    /// answers).
-    pub fn send_ledger(&mut self, entries: &[LedgerEntry], flags: u32) {
-        let now = now_ns();
-        let mut frame = FrameHeader::new(now, now);
-        frame.flags = flags;
-        let header = LedgerHeader {
-            frame,
-            stage: self.stats.stage,
-            count: entries.len() as u32,
-        };
-        if let Err(e) = self.ledger.publish_copy(header, now, entries) {
-            tracing::warn!("ledger report not sent: {e}");
-        }
-    }
-
-    /// The counters, to update in place.
-    pub fn stats_mut(&mut self) -> &mut StageStats {
-        &mut self.stats
-    }
-
-    pub fn stats(&self) -> &StageStats {
-        &self.stats
-    }
-
-    /// Records one processed frame's busy time.
-    pub fn record_busy(&mut self, ns: u64) {
-        self.stats.busy_ns_total += ns;
-        self.stats.busy_ns_max = self.stats.busy_ns_max.max(ns);
-    }
-
-    /// Copies a subscriber's counters in (the sum over the stage's inputs is the caller's job when
-    /// there are several).
-    ///
-    /// A processing stage takes the newest frame when it falls behind, so samples overwritten in its
-    /// input buffer meanwhile are skipped by design and reported as skipped. Only the sink, which never
-    /// skips, reports overwritten samples as lost.
-    ///
-    /// `rejected` becomes the subscribers' malformed-message count; [`Self::update`] adds the frames
-    /// the stage dropped itself.
-    pub fn absorb(&mut self, counts: &[SubCounts]) {
-        let sink = self.stats.stage == StageId::Sink as u32;
-        let s = &mut self.stats;
-        s.frames_in = counts.iter().map(|c| c.accepted).sum();
-        let overflowed: u64 = counts.iter().map(|c| c.lost).sum();
-        s.skipped =
-            counts.iter().map(|c| c.skipped).sum::<u64>() + if sink { 0 } else { overflowed };
-        s.lost = if sink { overflowed } else { 0 };
-        s.duplicates = counts.iter().map(|c| c.duplicates).sum();
-        let rejected: u64 = counts.iter().map(|c| c.rejected).sum();
-        s.rejected = rejected;
-    }
-
-    /// A processing stage's bookkeeping after each wake-up: its subscribers' counters, the frames it
-    /// dropped itself (`rejected` = malformed messages seen by the subscribers + `stage_rejected`), the
-    /// messages it published; then publishes if a period has passed.
-    pub fn update(&mut self, counts: &[SubCounts], stage_rejected: u64, frames_out: u64) {
-        self.absorb(counts);
-        self.stats.rejected += stage_rejected;
-        self.stats.frames_out = frames_out;
-        self.maybe_publish(false);
-    }
-
-    /// Sends pending drop reports, and the counters if a period has passed (or `force`).
-    pub fn maybe_publish(&mut self, force: bool) {
-        self.flush_ledger();
-        let now = now_ns();
-        if !force && now.saturating_sub(self.last_ns) < self.period_ns {
-            return;
-        }
-        self.last_ns = now;
-        self.stats.updated_ns = now;
-        let header = prop3d_frames::StatsHeader {
-            frame: FrameHeader::new(now, now),
-        };
-        if let Err(e) = self.publisher.publish_copy(header, now, &[self.stats]) {
-            tracing::debug!("telemetry publish failed: {e}");
-        }
     }
 }

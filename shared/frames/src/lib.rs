@@ -277,12 +277,25 @@ fn clock_ns(clock: libc::clockid_t) -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// Plain old data: `Copy`, no padding-dependent invariants, and every bit pattern of its size is a valid
+/// value (integers, floats and `#[repr(C)]` structs of them). A writer may view loaned shared memory as
+/// initialised values of such a type and write its output in place (see `prop3d_bus::Pub::publish_in_place`).
+///
+/// # Safety
+/// Implement it only for types whose every bit pattern is valid: no `bool`, no enums, no references.
+pub unsafe trait Pod: Copy {}
+
+// SAFETY: integers and floats accept every bit pattern.
+unsafe impl Pod for u8 {}
+// SAFETY: as above.
+unsafe impl Pod for f32 {}
+
 /// A message type: its header, its payload element, and its validation.
 pub trait Message: 'static {
     /// The iceoryx2 user header.
     type Header: ZeroCopySend + Copy + Debug + Default + Send + Sync + 'static;
     /// The element of the slice payload.
-    type Elem: ZeroCopySend + Copy + Debug + Send + Sync + 'static;
+    type Elem: ZeroCopySend + Pod + Debug + Send + Sync + 'static;
     /// Name used in errors and reports, e.g. "StereoFrame".
     const NAME: &'static str;
 

@@ -223,8 +223,8 @@ fn box_sets_may_be_loaned_at_their_maximum() {
     let mut over = h;
     over.count = 5;
     assert!(DetectionSet::validate(&over, &payload).is_err());
-    // Other messages keep the exact length.
-    const { assert!(!StereoFrame::LOAN_AT_MAX && !DepthFrame::LOAN_AT_MAX) };
+    // The sensor messages keep the exact length; depth frames are loaned at their maximum too.
+    const { assert!(!StereoFrame::LOAN_AT_MAX && !LidarScan::LOAN_AT_MAX && DepthFrame::LOAN_AT_MAX) };
 }
 
 #[test]

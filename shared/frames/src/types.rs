@@ -257,6 +257,9 @@ pub struct LidarPoint {
     pub reflectance: f32,
 }
 
+// SAFETY: a `#[repr(C)]` struct of integers and floats (arrays of them): every bit pattern is valid.
+unsafe impl crate::Pod for LidarPoint {}
+
 /// Header of a LIDAR sweep. Payload: `[LidarPoint]`, `n_points` long.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("prop3d.LidarScan.v2")]
@@ -420,6 +423,10 @@ impl Message for DepthFrame {
     type Elem = f32;
     const NAME: &'static str = "DepthFrame";
 
+    /// The stage writes its frame in place: the point counts are known only once the clouds are built,
+    /// so it loans the most a frame of its size can take and says in the header how much is used.
+    const LOAN_AT_MAX: bool = true;
+
     fn frame(h: &DepthHeader) -> &FrameHeader {
         &h.frame
     }
@@ -553,6 +560,9 @@ pub struct GroundPlane {
     pub _reserved: u32,
 }
 
+// SAFETY: a `#[repr(C)]` struct of integers and floats (arrays of them): every bit pattern is valid.
+unsafe impl crate::Pod for GroundPlane {}
+
 impl GroundPlane {
     /// The plane passed the plausibility gate on this frame.
     pub const VALID: u32 = 1;
@@ -664,6 +674,9 @@ pub struct Proposal {
     pub bbox2d: [f32; 4],
 }
 
+// SAFETY: a `#[repr(C)]` struct of integers and floats (arrays of them): every bit pattern is valid.
+unsafe impl crate::Pod for Proposal {}
+
 /// Header of a proposal set. Payload: `[Proposal]`, `count` long, best first.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("prop3d.ProposalSet.v2")]
@@ -773,6 +786,9 @@ pub struct Detection {
     pub bbox2d: [f32; 4],
 }
 
+// SAFETY: a `#[repr(C)]` struct of integers and floats (arrays of them): every bit pattern is valid.
+unsafe impl crate::Pod for Detection {}
+
 /// Header of a detection set. Payload: `[Detection]`, `count` long.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("prop3d.DetectionSet.v2")]
@@ -863,6 +879,9 @@ pub struct LedgerEntry {
     /// The [`crate::StageId`] that reports.
     pub stage: u32,
 }
+
+// SAFETY: a `#[repr(C)]` struct of integers and floats (arrays of them): every bit pattern is valid.
+unsafe impl crate::Pod for LedgerEntry {}
 
 /// Header of a ledger message. Payload: `count` [`LedgerEntry`]s. A source's last message carries
 /// [`FrameHeader::END_OF_STREAM`].
@@ -1000,6 +1019,9 @@ pub struct StageStats {
     /// The stage instance name (UTF-8, NUL padded), e.g. "depth" or "depth-lidar".
     pub instance: [u8; 32],
 }
+
+// SAFETY: a `#[repr(C)]` struct of integers and floats (arrays of them): every bit pattern is valid.
+unsafe impl crate::Pod for StageStats {}
 
 impl StageStats {
     /// The instance name as a string (lossy on bad UTF-8).
