@@ -121,7 +121,7 @@ impl Processor {
     ) -> Result<GroundOutput, Drop> {
         let view = DepthFrame::view(depth, payload).map_err(Drop::Depth)?;
         let (points, _) = view.lidar_points.as_chunks::<4>();
-        Ok(self.est.process_lidar(depth.frame.frame_id, points))
+        Ok(self.est.process_lidar(ransac_seed(&depth.frame), points))
     }
 
     /// Any mode: the depth frame, which carries the left image in stereo and hybrid modes (wire v2).
@@ -145,7 +145,7 @@ impl Processor {
             channels,
             disparity: Some(dv.disparity),
         };
-        let id = depth.frame.frame_id;
+        let id = ransac_seed(&depth.frame);
         Ok(match self.mode {
             Mode::Hybrid => {
                 let (points, _) = dv.lidar_points.as_chunks::<4>();
@@ -153,6 +153,17 @@ impl Processor {
             }
             _ => self.est.process_stereo(id, &input, &cam)?,
         })
+    }
+}
+
+/// The RANSAC seed of a frame: its dataset sample when it has one, so that a replay gives the same
+/// planes every time (and the same as `prop3d ground` on that sample); the frame id of a live frame.
+/// Frame ids come from the clock at the source's start, which made every replay differ.
+pub fn ransac_seed(frame: &prop3d_frames::FrameHeader) -> u64 {
+    if frame.sample_id == prop3d_frames::FrameHeader::LIVE {
+        frame.frame_id
+    } else {
+        frame.sample_id
     }
 }
 

@@ -388,7 +388,10 @@ fn run_typed<M: Message>(
     rows: Option<RowWriter<M>>,
     instance: &str,
 ) -> anyhow::Result<()> {
-    let sub = bus.subscriber(topic)?;
+    let mut sub = bus.subscriber(topic)?;
+    // A frame that reaches the sink is delivered, in whatever order: during a swap the old process may
+    // finish a frame after the new one published a later one.
+    sub.accept_late_frames();
     let telemetry = bus.subscriber(prop3d_bus::TELEMETRY)?;
     let ledger_sub = bus.subscriber(prop3d_bus::LEDGER)?;
     let mut stats = StatsReporter::new(bus, StageId::Sink, instance)?;

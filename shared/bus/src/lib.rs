@@ -324,6 +324,8 @@ impl Bus {
             counts: Counts::default(),
             last_seq: Cell::new([SeqSlot::EMPTY; SEQ_SLOTS]),
             last_frame: Cell::new(None),
+            seen: Cell::new(0),
+            accept_late: false,
             // Telemetry and the ledger have one publisher per stage, each with its own ids: no frame-id
             // ordering.
             dedupe: topic.name != TELEMETRY.name && topic.name != LEDGER.name,
@@ -547,6 +549,11 @@ pub struct Sub<M: Message> {
     last_seq: Cell<[SeqSlot; SEQ_SLOTS]>,
     /// Newest frame id handed out.
     last_frame: Cell<Option<u64>>,
+    /// Which of the 64 frame ids up to `last_frame` were handed out (bit `i`: `last_frame - i`).
+    seen: Cell<u64>,
+    /// Hand out a frame older than the newest if it was not handed out yet (the sink), instead of
+    /// dropping it as late.
+    accept_late: bool,
     /// Drop frame ids not newer than the last one handed out.
     dedupe: bool,
 }
@@ -657,6 +664,42 @@ impl<M: Message> Sub<M> {
         self.last_seq.set(slots);
     }
 
+    /// Whether a frame is new to this subscriber (and notes it). An id already handed out is a duplicate
+    /// (the same frame from two processes of a stage side by side during a swap). An older id not handed
+    /// out yet is late: a stage works newest-first, so it drops it as skipped (the ledger hears of it; if
+    /// the other process delivered the frame, delivered outranks skipped there); the sink takes it.
+    fn admit(&self, frame: &FrameHeader) -> bool {
+        let id = frame.frame_id;
+        match self.last_frame.get() {
+            Some(last) if id <= last => {
+                let back = last - id;
+                let seen = back < 64 && self.seen.get() & (1 << back) != 0;
+                if seen {
+                    bump(&self.counts.duplicates, 1);
+                    tracing::debug!(topic = %self.topic, frame = id, "dropped a duplicate");
+                    return false;
+                }
+                if !self.accept_late {
+                    bump(&self.counts.skipped, 1);
+                    ledger::report_skipped(frame);
+                    tracing::debug!(topic = %self.topic, frame = id, "dropped a late frame");
+                    return false;
+                }
+                if back < 64 {
+                    self.seen.set(self.seen.get() | (1 << back));
+                }
+                true
+            }
+            last => {
+                let shift = last.map_or(64, |last| id - last);
+                let kept = if shift >= 64 { 0 } else { self.seen.get() << shift };
+                self.seen.set(kept | 1);
+                self.last_frame.set(Some(id));
+                true
+            }
+        }
+    }
+
     /// Receives the next valid, new message, or `None` when the queue is empty. Malformed messages are
     /// dropped (logged, counted); duplicate or older frame ids are dropped (counted).
     pub fn receive(&self) -> Result<Option<Received<M>>, BusError> {
@@ -687,21 +730,21 @@ impl<M: Message> Sub<M> {
                 publisher_key(sample.header().publisher_id().value()),
                 &frame,
             );
-            if self.dedupe
-                && let Some(last) = self.last_frame.get()
-                && frame.frame_id <= last
-            {
-                bump(&self.counts.duplicates, 1);
-                tracing::debug!(topic = %self.topic, frame = frame.frame_id, "dropped a duplicate");
+            if self.dedupe && !self.admit(&frame) {
                 continue;
             }
-            self.last_frame.set(Some(frame.frame_id));
             bump(&self.counts.accepted, 1);
             return Ok(Some(Received {
                 sample,
                 received_ns,
             }));
         }
+    }
+
+    /// Hands out frames that arrive after a newer one if they were not handed out yet (the sink, which
+    /// delivers whatever reaches it), instead of dropping them as late.
+    pub fn accept_late_frames(&mut self) {
+        self.accept_late = true;
     }
 
     /// Drains the queue and returns only the newest message; the older ones count as skipped.

@@ -562,3 +562,58 @@ fn a_join_never_holds_what_its_subscriber_may_borrow_and_keeps_pairing() {
     assert!(sd.counts().skipped >= 39, "{:?}", sd.counts());
     assert!(ledger::pending() > 0);
 }
+
+/// Two processes of a stage side by side (a swap): the old one may publish frame 3 after the new one
+/// published 4. A stage drops the late frame as skipped and reports it; the sink delivers it; a frame
+/// handed out already is a duplicate for both.
+#[test]
+fn late_frames_are_reported_by_stages_and_delivered_by_the_sink() {
+    let _one = LEDGER_TESTS.lock().unwrap_or_else(|e| e.into_inner());
+    let prefix = unique_prefix("late");
+    let bus = Bus::with_prefix("test-late", &prefix).expect("bus");
+    let stage = bus.subscriber(DEPTH).expect("s");
+    let mut sink = bus.subscriber(DEPTH).expect("s");
+    sink.accept_late_frames();
+    let mut old = bus.publisher(DEPTH, StageId::Depth, 4).expect("p");
+    let mut new = bus.publisher(DEPTH, StageId::Depth, 4).expect("p");
+    let ids = |sub: &Sub<DepthFrame>| {
+        let mut v = Vec::new();
+        while let Some(r) = sub.receive().expect("rx") {
+            v.push(r.frame().frame_id);
+        }
+        v
+    };
+    ledger::discard();
+    for (p, id) in [(&mut old, 1), (&mut new, 2)] {
+        let (h, d) = depth_of(id);
+        p.publish_copy(h, now_ns(), &d).expect("publish");
+    }
+    assert_eq!(ids(&stage), [1, 2]);
+    assert_eq!(ids(&sink), [1, 2]);
+    let (h, d) = depth_of(4);
+    new.publish_copy(h, now_ns(), &d).expect("publish");
+    let (h, d) = depth_of(3);
+    old.publish_copy(h, now_ns(), &d).expect("publish");
+    assert_eq!(ids(&stage), [4], "the stage drops the late frame");
+    assert_eq!(ids(&sink), [4, 3], "the sink delivers it");
+    assert_eq!(stage.counts().skipped, 1);
+    let mut log = [LedgerEntry::default(); 8];
+    let n = ledger::take(&mut log);
+    assert_eq!(
+        log[..n]
+            .iter()
+            .map(|e| (e.first_seq, e.end_seq, e.kind))
+            .collect::<Vec<_>>(),
+        [(3, 4, LedgerKind::Skipped as u32)]
+    );
+    // The same frames again (the old process's copies): duplicates for both, reported by neither.
+    for id in [3, 4] {
+        let (h, d) = depth_of(id);
+        old.publish_copy(h, now_ns(), &d).expect("publish");
+    }
+    assert!(ids(&stage).is_empty());
+    assert!(ids(&sink).is_empty());
+    assert_eq!(stage.counts().duplicates, 1, "4 again (3 was reported once)");
+    assert_eq!(sink.counts().duplicates, 2);
+    assert_eq!(ledger::take(&mut log), 1, "3 again is late again for the stage");
+}
