@@ -179,6 +179,80 @@ pub struct StageRun {
     pub threads: Option<usize>,
     /// The CPU cores the process may run on (`sched_setaffinity` before it starts); absent: all.
     pub cpus: Option<Vec<usize>>,
+    /// A command to run in place of the built-in stage process (an external stage, docs/wire.md): the
+    /// supervisor starts `/bin/sh -c "exec CMD"` with the stage's environment. One line; it is run only
+    /// from a file that no other user can write (the supervisor checks).
+    pub exec: Option<String>,
+    /// The most private memory the process may map (`setrlimit(RLIMIT_DATA)` before it starts): bytes,
+    /// or a string with a K, M, G or T suffix (powers of 1024), e.g. `"512M"`.
+    pub memory_max: Option<ByteSize>,
+}
+
+/// A size in bytes as a config file gives it: an integer, or a string such as `"512M"`. [`StageRun::check`]
+/// refuses what is not one; [`ByteSize::bytes`] reads it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ByteSize {
+    Bytes(i64),
+    Text(String),
+}
+
+impl ByteSize {
+    /// The number of bytes, or why the value is not a size.
+    pub fn bytes(&self) -> Result<u64, String> {
+        let n = match self {
+            Self::Bytes(n) => u64::try_from(*n).map_err(|_| format!("{n} is negative"))?,
+            Self::Text(t) => {
+                let t = t.trim();
+                let (digits, unit) = match t.char_indices().find(|(_, c)| !c.is_ascii_digit()) {
+                    Some((i, _)) => t.split_at(i),
+                    None => (t, ""),
+                };
+                let shift = match unit.trim_start() {
+                    "" => 0,
+                    "K" | "k" => 10,
+                    "M" | "m" => 20,
+                    "G" | "g" => 30,
+                    "T" | "t" => 40,
+                    _ => {
+                        return Err(format!(
+                            "{t:?} is not a size (bytes, or a number with a K, M, G or T suffix, e.g. \"512M\")"
+                        ));
+                    }
+                };
+                let n: u64 = digits.parse().map_err(|_| {
+                    format!("{t:?} is not a size (bytes, or a number with a K, M, G or T suffix, e.g. \"512M\")")
+                })?;
+                n.checked_mul(1 << shift)
+                    .ok_or_else(|| format!("{t:?} is more than 2^64 bytes"))?
+            }
+        };
+        if n == 0 {
+            return Err("expected more than 0 bytes".into());
+        }
+        Ok(n)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for ByteSize {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Visitor;
+        impl serde::de::Visitor<'_> for Visitor {
+            type Value = ByteSize;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("memory_max: bytes (an integer) or a string such as \"512M\"")
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<ByteSize, E> {
+                Ok(ByteSize::Bytes(v))
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<ByteSize, E> {
+                Ok(ByteSize::Bytes(i64::try_from(v).unwrap_or(i64::MAX)))
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<ByteSize, E> {
+                Ok(ByteSize::Text(v.to_string()))
+            }
+        }
+        d.deserialize_any(Visitor)
+    }
 }
 
 /// `[stages]`: a [`StageRun`] per stage name.
@@ -206,7 +280,28 @@ impl StageRun {
                 ));
             }
         }
+        if let Some(cmd) = &self.exec {
+            if cmd.trim().is_empty() {
+                return Err(file.bad_value(&section, "exec", "expected a command"));
+            }
+            if cmd.contains(['\n', '\r', '\0']) {
+                return Err(file.bad_value(
+                    &section,
+                    "exec",
+                    "expected one line (no line breaks or NUL)",
+                ));
+            }
+        }
+        if let Some(m) = &self.memory_max {
+            m.bytes()
+                .map_err(|e| file.bad_value(&section, "memory_max", e))?;
+        }
         Ok(())
+    }
+
+    /// `memory_max` in bytes (`None` when absent or not a size: [`StageRun::check`] refuses that).
+    pub fn memory_max_bytes(&self) -> Option<u64> {
+        self.memory_max.as_ref().and_then(|m| m.bytes().ok())
     }
 }
 
@@ -307,6 +402,82 @@ mod tests {
             .expect_err("bad type")
             .to_string();
         assert!(e.contains("[source]"), "{e}");
+    }
+}
+
+#[cfg(test)]
+mod stage_run_tests {
+    use super::*;
+
+    fn stages(text: &str) -> Result<StagesSection, ConfigError> {
+        ConfigFile::parse(Path::new("p.toml"), text)?.section("stages")
+    }
+
+    fn checked(text: &str) -> Result<StageRun, String> {
+        let f = ConfigFile::parse(Path::new("p.toml"), text).map_err(|e| e.to_string())?;
+        let mut m: StagesSection = f.section("stages").map_err(|e| e.to_string())?;
+        let run = m.remove("depth").unwrap_or_default();
+        run.check(&f, "depth").map_err(|e| e.to_string())?;
+        Ok(run)
+    }
+
+    #[test]
+    fn exec_and_memory_max_are_read_and_bad_values_name_the_key() {
+        let run = checked(
+            "[stages.depth]\nexec = \"python3 d.py --x 1\"\nmemory_max = \"512M\"\nthreads = 2\n",
+        )
+        .expect("valid");
+        assert_eq!(run.exec.as_deref(), Some("python3 d.py --x 1"));
+        assert_eq!(run.memory_max_bytes(), Some(512 << 20));
+        for (text, bytes) in [
+            ("4096", 4096u64),
+            ("\"1G\"", 1 << 30),
+            ("\"64 k\"", 64 << 10),
+            ("\"2T\"", 2 << 40),
+            ("\"100\"", 100),
+        ] {
+            let run = checked(&format!("[stages.depth]\nmemory_max = {text}\n")).expect(text);
+            assert_eq!(run.memory_max_bytes(), Some(bytes), "{text}");
+        }
+        for (text, said) in [
+            (
+                "memory_max = 0",
+                "[stages.depth] memory_max: expected more than 0 bytes",
+            ),
+            (
+                "memory_max = \"0M\"",
+                "[stages.depth] memory_max: expected more than 0 bytes",
+            ),
+            (
+                "memory_max = -5",
+                "[stages.depth] memory_max: -5 is negative",
+            ),
+            (
+                "memory_max = \"lots\"",
+                "[stages.depth] memory_max: \"lots\" is not a size",
+            ),
+            (
+                "memory_max = \"512MB\"",
+                "[stages.depth] memory_max: \"512MB\" is not a size",
+            ),
+            ("memory_max = \"99999999999T\"", "more than 2^64 bytes"),
+            (
+                "memory_max = 1.5",
+                "memory_max: bytes (an integer) or a string",
+            ),
+            ("exec = \"\"", "[stages.depth] exec: expected a command"),
+            ("exec = \"  \"", "[stages.depth] exec: expected a command"),
+            ("exec = \"a\\nb\"", "[stages.depth] exec: expected one line"),
+            ("exec = 3", "invalid type"),
+            ("exe = \"x\"", "unknown field `exe`"),
+        ] {
+            let e = checked(&format!("[stages.depth]\n{text}\n")).expect_err(text);
+            assert!(e.contains(said) && e.contains("p.toml"), "{text}: {e}");
+        }
+        // Absent keys stay absent.
+        let m = stages("[stages.depth]\nthreads = 1\n").expect("valid");
+        assert_eq!(m["depth"].exec, None);
+        assert_eq!(m["depth"].memory_max_bytes(), None);
     }
 }
 
