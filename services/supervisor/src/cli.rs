@@ -114,9 +114,16 @@ pub struct StatusArgs {
 pub struct SwapArgs {
     /// The stage to replace (source, depth, ground, proposals, scoring, sink).
     pub stage: String,
-    /// Config file the new process reads (default: the running pipeline's).
+    /// Config file the new process reads (default: the running pipeline's). Its `[stages.<stage>] exec`,
+    /// if any, says what the new process is (else the built-in stage).
     #[arg(long, conflicts_with = "model")]
     pub config: Option<PathBuf>,
+    /// Run this command as the new process instead of the built-in stage (an external stage,
+    /// docs/wire.md): `/bin/sh -c "exec CMD"` in the current directory, with the stage's environment
+    /// and `[stages.<stage>]` limits. With --config, the command reads that file. Without --exec the
+    /// stage goes back to the built-in one (or to its config file's `exec`).
+    #[arg(long, conflicts_with = "model")]
+    pub exec: Option<String>,
     /// Scoring only: the ONNX model the running stage loads and switches to (the process stays; a
     /// model that fails to load or breaks the contract is refused and the old one keeps serving).
     #[arg(long)]

@@ -29,6 +29,10 @@ pub struct StageStatus {
     pub errors: u64,
     pub busy_mean_ms: f64,
     pub busy_max_ms: f64,
+    /// The command of an external stage (`[stages.<name>] exec`, `prop3d swap --exec`); absent for a
+    /// built-in stage.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub exec: Option<String>,
 }
 
 impl StageStatus {
@@ -67,6 +71,7 @@ impl StageStatus {
             errors: t.errors,
             busy_mean_ms,
             busy_max_ms: t.busy_ns_max as f64 / 1e6,
+            exec: None,
         }
     }
 }
@@ -174,6 +179,14 @@ pub fn render(s: &Status) -> String {
             st.lost,
             st.rejected,
             st.busy_mean_ms
+        );
+    }
+    for st in s.stages.iter().filter(|st| st.exec.is_some()) {
+        let _ = writeln!(
+            out,
+            "{}: external stage: {}",
+            st.name,
+            st.exec.as_deref().unwrap_or_default()
         );
     }
     if let Some(l) = &s.ledger {

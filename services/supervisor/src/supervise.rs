@@ -13,8 +13,13 @@
 //!   already accepted is lost.
 //! - Each stage runs in its own process group (Ctrl-C reaches the supervisor only, which then stops the
 //!   stages in order) and gets SIGTERM if the supervisor dies.
+//! - A stage may be an external program (`[stages.<name>] exec`, `prop3d swap <stage> --exec`): it is
+//!   started the same way, with the same environment and limits, as `/bin/sh -c "exec CMD"`. Such a
+//!   command is taken only from the operator: the command line, or a file no other user can write
+//!   ([`check_private`]); the run directory is private to the supervisor's user (0700).
 
 use std::collections::BTreeMap;
+use std::os::unix::fs::{DirBuilderExt, MetadataExt, OpenOptionsExt, PermissionsExt};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitCode, ExitStatus};
@@ -33,10 +38,140 @@ pub const EMBEDDED_CONFIG: &str = include_str!("../../../deploy/config/default.t
 /// Where its relative paths point from: the config folder of this source tree.
 pub const EMBEDDED_CONFIG_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/config");
 
+/// How a stage's process is started: the config file it reads and, for an external stage, the command
+/// that runs in place of the built-in one. A restart starts the same again.
+#[derive(Debug, Clone)]
+struct Launch {
+    config: PathBuf,
+    exec: Option<Exec>,
+}
+
+/// An external stage's command (`[stages.<name>] exec`, `prop3d swap --exec`).
+#[derive(Debug, Clone)]
+struct Exec {
+    command: String,
+    /// Where it runs: the folder of the config file that names it, or where `prop3d swap` was run.
+    dir: PathBuf,
+}
+
+impl Launch {
+    /// The process `config` describes for `stage`: its `[stages.<stage>] exec` if it has one (run in
+    /// `dir`), else the built-in stage. A file that names a command must be private to the operator.
+    fn from_file(config: &Path, stage: &str, dir: &Path) -> anyhow::Result<Self> {
+        let exec = match stage_run(config, stage).exec {
+            Some(command) => {
+                check_private(config, &format!("[stages.{stage}] exec"))?;
+                Some(Exec {
+                    command,
+                    dir: dir.to_path_buf(),
+                })
+            }
+            None => None,
+        };
+        Ok(Self {
+            config: config.to_path_buf(),
+            exec,
+        })
+    }
+
+    /// How `prop3d swap` and `prop3d status` show it.
+    fn describe(&self) -> String {
+        match &self.exec {
+            Some(e) => format!("exec: {}", e.command),
+            None => "built-in".into(),
+        }
+    }
+}
+
+/// Refuses `path` as the origin of a command to run unless only the operator can have written it: the
+/// file (after symbolic links) and the folder it is in must be owned by this process's user or root,
+/// and be writable by neither their group nor others. `what` names what the file asks for.
+fn check_private(path: &Path, what: &str) -> anyhow::Result<()> {
+    let file = path
+        .canonicalize()
+        .with_context(|| format!("{}", path.display()))?;
+    let meta = std::fs::metadata(&file).with_context(|| format!("{}", file.display()))?;
+    let refuse = |why: String| -> anyhow::Error {
+        anyhow::anyhow!(
+            "{}: {what} refused: {why}; a command to run is taken only from a file that no other user \
+             can write",
+            path.display()
+        )
+    };
+    if let Some(why) = not_private(&meta, "the file") {
+        return Err(refuse(why));
+    }
+    let dir = file.parent().unwrap_or(Path::new("/"));
+    let dmeta = std::fs::metadata(dir).with_context(|| format!("{}", dir.display()))?;
+    if let Some(why) = not_private(&dmeta, &format!("its folder {}", dir.display())) {
+        return Err(refuse(why));
+    }
+    Ok(())
+}
+
+/// Why a file or folder another user could write is not private, or `None`.
+fn not_private(meta: &std::fs::Metadata, what: &str) -> Option<String> {
+    // SAFETY: geteuid has no preconditions.
+    let me = unsafe { libc::geteuid() };
+    let mode = meta.mode() & 0o7777;
+    if meta.uid() != me && meta.uid() != 0 {
+        Some(format!(
+            "{what} is owned by uid {}, not by this supervisor's uid {me} or root",
+            meta.uid()
+        ))
+    } else if mode & 0o002 != 0 {
+        Some(format!("{what} is writable by others (mode {mode:o})"))
+    } else if mode & 0o020 != 0 {
+        Some(format!("{what} is writable by its group (mode {mode:o})"))
+    } else {
+        None
+    }
+}
+
+/// Creates the run directory private to this user (0700), or takes an existing one of this user's and
+/// makes it private. Another user's, or a symbolic link, is refused: whoever can write in it could ask
+/// this supervisor to run their command (`swap.request`) or change what its stages read.
+fn make_run_dir(dir: &Path) -> anyhow::Result<()> {
+    if let Some(parent) = dir.parent() {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("creating {}", parent.display()))?;
+    }
+    match std::fs::DirBuilder::new().mode(0o700).create(dir) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) => return Err(e).with_context(|| format!("creating {}", dir.display())),
+    }
+    let meta = std::fs::symlink_metadata(dir).with_context(|| format!("{}", dir.display()))?;
+    // SAFETY: geteuid has no preconditions.
+    let me = unsafe { libc::geteuid() };
+    if !meta.is_dir() {
+        bail!(
+            "the run directory {} is not a directory (a symbolic link?); remove it or choose another \
+             --bus-prefix or PROP3D_RUN_DIR",
+            dir.display()
+        );
+    }
+    if meta.uid() != me {
+        bail!(
+            "the run directory {} belongs to uid {}, not to this user (uid {me}): another user's \
+             pipeline; choose another --bus-prefix or PROP3D_RUN_DIR",
+            dir.display(),
+            meta.uid()
+        );
+    }
+    if meta.mode() & 0o077 != 0 {
+        std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))
+            .with_context(|| format!("making {} private (0700)", dir.display()))?;
+        tracing::info!(dir = %dir.display(), "made the run directory private (0700)");
+    }
+    Ok(())
+}
+
 /// One supervised stage.
 #[derive(Debug)]
 struct Stage {
     name: String,
+    launch: Launch,
     child: Option<Child>,
     started: Instant,
     restarts: u32,
@@ -206,10 +341,39 @@ fn stage_run(config: &Path, name: &str) -> prop3d_config::StageRun {
         .unwrap_or_default()
 }
 
-fn spawn(name: &str, config: &Path, prefix: &str) -> anyhow::Result<Child> {
-    let exe = std::env::current_exe().context("locating the prop3d executable")?;
+/// Starts `name` as `launch` says: the built-in stage (`prop3d stage NAME`) or the external command
+/// (`/bin/sh -c "exec CMD"`, so that the pid is the command's own). Either gets the stage's environment
+/// (`PROP3D_BUS_PREFIX`, `PROP3D_CONFIG`, `PROP3D_INSTANCE`, `PROP3D_STAGE`) and its `[stages.<name>]`
+/// settings, and runs in its own process group with SIGTERM as its parent-death signal.
+fn spawn(name: &str, launch: &Launch, prefix: &str) -> anyhow::Result<Child> {
+    let config = &launch.config;
     let run = stage_run(config, name);
-    let mut cmd = Command::new(exe);
+    let mut cmd = match &launch.exec {
+        None => {
+            let exe = std::env::current_exe().context("locating the prop3d executable")?;
+            let mut cmd = Command::new(exe);
+            cmd.arg("stage")
+                .arg(name)
+                .arg("--config")
+                .arg(config)
+                .arg("--bus-prefix")
+                .arg(prefix)
+                .arg("--instance")
+                .arg(name);
+            cmd
+        }
+        Some(e) => {
+            let mut cmd = Command::new("/bin/sh");
+            cmd.arg("-c")
+                .arg(format!("exec {}", e.command))
+                .current_dir(&e.dir);
+            cmd
+        }
+    };
+    cmd.env(prop3d_bus::PREFIX_ENV, prefix)
+        .env("PROP3D_CONFIG", config)
+        .env("PROP3D_INSTANCE", name)
+        .env("PROP3D_STAGE", name);
     if let Some(n) = run.threads {
         cmd.env("RAYON_NUM_THREADS", n.to_string());
     }
@@ -222,19 +386,18 @@ fn spawn(name: &str, config: &Path, prefix: &str) -> anyhow::Result<Child> {
         }
         set
     });
-    cmd.arg("stage")
-        .arg(name)
-        .arg("--config")
-        .arg(config)
-        .arg("--bus-prefix")
-        .arg(prefix)
-        .arg("--instance")
-        .arg(name)
-        .process_group(0);
+    let data = run.memory_max_bytes().map(|n| libc::rlimit {
+        rlim_cur: n as libc::rlim_t,
+        rlim_max: n as libc::rlim_t,
+    });
+    cmd.process_group(0);
     // SAFETY: prctl is async-signal-safe; it only asks the kernel to send SIGTERM to this child when
     // the supervisor dies, so stages never outlive it.
     // sched_setaffinity is a plain system call too: `[stages.<name>] cpus` pins the process (and every
     // thread it starts) before it runs any of its own code.
+    // setrlimit likewise: `[stages.<name>] memory_max` caps the private memory (RLIMIT_DATA) of the
+    // process before it runs, soft and hard limit alike. iceoryx2's shared memory is MAP_SHARED and does
+    // not count; heap, private mappings and thread stacks do.
     unsafe {
         cmd.pre_exec(move || {
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
@@ -243,11 +406,18 @@ fn spawn(name: &str, config: &Path, prefix: &str) -> anyhow::Result<Child> {
             {
                 return Err(std::io::Error::last_os_error());
             }
+            if let Some(limit) = &data
+                && libc::setrlimit(libc::RLIMIT_DATA, limit) != 0
+            {
+                return Err(std::io::Error::last_os_error());
+            }
             Ok(())
         });
     }
-    cmd.spawn()
-        .with_context(|| format!("starting stage {name}"))
+    cmd.spawn().with_context(|| match &launch.exec {
+        Some(e) => format!("starting stage {name} as `{}`", e.command),
+        None => format!("starting stage {name}"),
+    })
 }
 
 fn describe(status: ExitStatus) -> String {
@@ -386,14 +556,16 @@ fn write_status(
             .map(|s| {
                 let pid = s.child.as_ref().map(Child::id);
                 let t = pid.and_then(|p| latest.get(&p)).or(s.stats.as_ref());
-                StageStatus::new(
+                let mut st = StageStatus::new(
                     s.name.clone(),
                     pid,
                     s.started.elapsed(),
                     s.restarts,
                     s.last_exit.clone(),
                     t,
-                )
+                );
+                st.exec = s.launch.exec.as_ref().map(|e| e.command.clone());
+                st
             })
             .collect(),
         // The newest word of the sink (across its restarts).
@@ -408,17 +580,31 @@ fn write_status(
     }
 }
 
-/// A swap asked for by `prop3d swap`: `<stage>\n<config path or empty>`.
+/// A swap asked for by `prop3d swap`, in `swap.request`: `<stage>\n<config path or empty>\n`, then
+/// optionally `exec <command>\n` and `cwd <folder>\n` (a supervisor from before `--exec` reads the first
+/// two lines only).
 #[derive(Debug)]
 struct SwapRequest {
     stage: String,
     config: Option<PathBuf>,
+    /// `--exec`: the command to run in place of the built-in stage.
+    exec: Option<String>,
+    /// Where `prop3d swap` ran (the command's working directory).
+    cwd: Option<PathBuf>,
+    /// Why the request may not name a command (another user could have written it), if so.
+    untrusted: Option<String>,
 }
 
 fn take_swap_request(dir: &Path) -> Option<SwapRequest> {
+    use std::io::Read;
     let path = dir.join("swap.request");
-    let text = std::fs::read_to_string(&path).ok()?;
+    let mut file = std::fs::File::open(&path).ok()?;
+    // Judged by the file that was read (fstat), not by whatever has the name afterwards.
+    let meta = file.metadata();
+    let mut text = String::new();
+    let read = file.read_to_string(&mut text);
     let _ = std::fs::remove_file(&path);
+    read.ok()?;
     let mut lines = text.lines();
     let stage = lines.next()?.trim().to_string();
     let config = lines
@@ -426,7 +612,35 @@ fn take_swap_request(dir: &Path) -> Option<SwapRequest> {
         .map(str::trim)
         .filter(|c| !c.is_empty())
         .map(PathBuf::from);
-    Some(SwapRequest { stage, config })
+    let (mut exec, mut cwd) = (None, None);
+    for line in lines {
+        if let Some(c) = line.strip_prefix("exec ") {
+            exec = Some(c.to_string());
+        } else if let Some(d) = line.strip_prefix("cwd ") {
+            cwd = Some(PathBuf::from(d));
+        }
+    }
+    let why = match meta {
+        Ok(m) => not_private(&m, "the file").or_else(|| match std::fs::metadata(dir) {
+            Ok(d) => not_private(&d, &format!("the run directory {}", dir.display())),
+            Err(e) => Some(format!("the run directory {}: {e}", dir.display())),
+        }),
+        Err(e) => Some(e.to_string()),
+    };
+    let untrusted = why.map(|why| {
+        format!(
+            "{}: the request to run a command as stage {stage} is refused: {why}; only a request that \
+             no other user can have written may name a command",
+            path.display()
+        )
+    });
+    Some(SwapRequest {
+        stage,
+        config,
+        exec,
+        cwd,
+        untrusted,
+    })
 }
 
 /// Starts the replacement, waits until it is ready, then stops the old process (SIGTERM: it finishes
@@ -438,6 +652,7 @@ fn swap(
     running: &PipelineSection,
     stages: &mut [Stage],
     config_path: &Path,
+    base: &Path,
     prefix: &str,
     telemetry: &Sub<StatsMsg>,
     latest: &mut BTreeMap<u32, StageStats>,
@@ -446,15 +661,41 @@ fn swap(
     let Some(k) = stages.iter().position(|s| s.name == req.stage) else {
         bail!("no stage {:?} in this pipeline", req.stage);
     };
-    let config = req.config.as_deref().unwrap_or(config_path);
     if let Some(c) = &req.config {
         // Check the new file before touching the running stage.
         crate::compat::check_stage(&ConfigFile::read(c)?, running, &req.stage)?;
     }
-    let fresh = |config: &Path, stage: &Stage| -> anyhow::Result<Stage> {
+    // What the new process is: the command of `--exec`, else what its config file says (the built-in
+    // stage unless the file has `[stages.<stage>] exec`).
+    let launch = match &req.exec {
+        Some(command) => {
+            if let Some(why) = &req.untrusted {
+                bail!("{why}; the old process keeps serving");
+            }
+            if command.trim().is_empty() {
+                bail!("--exec: expected a command");
+            }
+            Launch {
+                config: req
+                    .config
+                    .clone()
+                    .unwrap_or_else(|| config_path.to_path_buf()),
+                exec: Some(Exec {
+                    command: command.clone(),
+                    dir: req.cwd.clone().unwrap_or_else(|| base.to_path_buf()),
+                }),
+            }
+        }
+        None => match &req.config {
+            Some(c) => Launch::from_file(c, &req.stage, c.parent().unwrap_or(base))?,
+            None => Launch::from_file(config_path, &req.stage, base)?,
+        },
+    };
+    let fresh = |launch: &Launch, stage: &Stage| -> anyhow::Result<Stage> {
         Ok(Stage {
             name: req.stage.clone(),
-            child: Some(spawn(&req.stage, config, prefix)?),
+            launch: launch.clone(),
+            child: Some(spawn(&req.stage, launch, prefix)?),
             started: Instant::now(),
             restarts: stage.restarts,
             backoff: stage.backoff,
@@ -469,12 +710,13 @@ fn swap(
         // saving its place), then the new one continues with the next sample and number. Nothing is lost;
         // the stream pauses for the start-up.
         let old_pid = stages[k].child.as_ref().map_or(0, Child::id);
+        let old_launch = stages[k].launch.clone();
         stop(&mut stages[k], Duration::from_secs(10));
-        let mut new = fresh(config, &stages[k])?;
+        let mut new = fresh(&launch, &stages[k])?;
         if let Err(e) = wait_ready(&mut new, telemetry, latest, ready_timeout) {
             stop(&mut new, Duration::from_secs(2));
             // Back to the running pipeline's source.
-            let mut again = fresh(config_path, &stages[k])?;
+            let mut again = fresh(&old_launch, &stages[k])?;
             wait_ready(&mut again, telemetry, latest, ready_timeout)?;
             stages[k] = again;
             return Err(
@@ -483,10 +725,14 @@ fn swap(
         }
         let new_pid = new.child.as_ref().map_or(0, Child::id);
         stages[k] = new;
-        tracing::info!(stage = %req.stage, old_pid, new_pid, "swapped");
-        return Ok(format!("{} {old_pid} -> {new_pid}", req.stage));
+        tracing::info!(stage = %req.stage, old_pid, new_pid, process = %launch.describe(), "swapped");
+        return Ok(format!(
+            "{} {old_pid} -> {new_pid} ({})",
+            req.stage,
+            launch.describe()
+        ));
     }
-    let mut new = fresh(config, &stages[k])?;
+    let mut new = fresh(&launch, &stages[k])?;
     if let Err(e) = wait_ready(&mut new, telemetry, latest, ready_timeout) {
         stop(&mut new, Duration::from_secs(2));
         return Err(e.context("the replacement did not start; the old process keeps serving"));
@@ -499,8 +745,12 @@ fn swap(
     let mut old = std::mem::replace(&mut stages[k], new);
     let old_pid = old.child.as_ref().map_or(0, Child::id);
     stop(&mut old, Duration::from_secs(10));
-    tracing::info!(stage = %req.stage, old_pid, new_pid, "swapped");
-    Ok(format!("{} {old_pid} -> {new_pid}", req.stage))
+    tracing::info!(stage = %req.stage, old_pid, new_pid, process = %launch.describe(), "swapped");
+    Ok(format!(
+        "{} {old_pid} -> {new_pid} ({})",
+        req.stage,
+        launch.describe()
+    ))
 }
 
 /// Waits until `stage`'s process reports a published message in its telemetry, up to `timeout`.
@@ -545,11 +795,33 @@ pub fn request_swap(a: &crate::cli::SwapArgs) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     let dir = run_dir(&prefix);
-    anyhow::ensure!(
-        dir.join("status.json").exists(),
-        "no pipeline running with bus prefix {prefix:?} ({} has no status.json)",
-        dir.display()
-    );
+    match std::fs::metadata(dir.join("status.json")) {
+        Ok(_) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::PermissionDenied => bail!(
+            "{}: permission denied: the pipeline with bus prefix {prefix:?} belongs to another user \
+             (its run directory is private to the user who started it)",
+            dir.display()
+        ),
+        Err(_) => bail!(
+            "no pipeline running with bus prefix {prefix:?} ({} has no status.json)",
+            dir.display()
+        ),
+    }
+    let mut extra = String::new();
+    if let Some(command) = &a.exec {
+        anyhow::ensure!(!command.trim().is_empty(), "--exec: expected a command");
+        anyhow::ensure!(
+            !command.contains(['\n', '\r', '\0']),
+            "--exec: expected one line (no line breaks or NUL)"
+        );
+        let cwd = std::env::current_dir().context("--exec: the current directory")?;
+        let cwd = cwd.to_string_lossy();
+        anyhow::ensure!(
+            !cwd.contains(['\n', '\r']),
+            "--exec: the current directory {cwd:?} has a line break in its name"
+        );
+        extra = format!("exec {command}\ncwd {cwd}\n");
+    }
     let config = match &a.config {
         Some(c) => c
             .canonicalize()
@@ -560,13 +832,30 @@ pub fn request_swap(a: &crate::cli::SwapArgs) -> anyhow::Result<ExitCode> {
     };
     let _ = std::fs::remove_file(dir.join("swap.done"));
     let tmp = dir.join("swap.request.tmp");
-    std::fs::write(&tmp, format!("{}\n{config}\n", a.stage))?;
+    let _ = std::fs::remove_file(&tmp);
+    // Private to this user: the supervisor runs a command only from a request no one else can write.
+    let mut file = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(&tmp)
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    std::io::Write::write_all(
+        &mut file,
+        format!("{}\n{config}\n{extra}", a.stage).as_bytes(),
+    )
+    .with_context(|| format!("writing {}", tmp.display()))?;
+    drop(file);
     std::fs::rename(&tmp, dir.join("swap.request"))?;
     let end = Instant::now() + Duration::from_secs_f64(a.timeout_s.max(1.0));
     while Instant::now() < end {
         if let Ok(answer) = std::fs::read_to_string(dir.join("swap.done")) {
             let _ = std::fs::remove_file(dir.join("swap.done"));
             return match answer.strip_prefix("ok ") {
+                Some(msg) if a.exec.is_some() && !msg.contains("(exec: ") => bail!(
+                    "the running supervisor swapped {msg} but ignored --exec: it is older than this \
+                     prop3d; restart the pipeline with this version"
+                ),
                 Some(msg) => {
                     println!("swapped {msg}");
                     Ok(ExitCode::SUCCESS)
@@ -580,7 +869,7 @@ pub fn request_swap(a: &crate::cli::SwapArgs) -> anyhow::Result<ExitCode> {
 }
 
 pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
-    let (table, _base) = effective_config(a)?;
+    let (table, base) = effective_config(a)?;
     let text = toml::to_string(&table).context("writing the effective config")?;
     let shown = a
         .config
@@ -590,6 +879,12 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     // touched.
     let user_view = ConfigFile::parse(&shown, &text)?;
     let pipeline = validate(&user_view)?;
+    let runs: prop3d_config::StagesSection = user_view.section("stages")?;
+    if let (Some((name, _)), Some(path)) = (runs.iter().find(|(_, r)| r.exec.is_some()), &a.config)
+    {
+        // The file names a command to run: only if no other user can have written it.
+        check_private(path, &format!("[stages.{name}] exec"))?;
+    }
     let prefix = a
         .bus_prefix
         .clone()
@@ -597,7 +892,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         .or_else(|| std::env::var(prop3d_bus::PREFIX_ENV).ok())
         .unwrap_or_default();
     let dir = run_dir(&prefix);
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    make_run_dir(&dir)?;
     if let Some(pid) = crate::status::running_supervisor(&dir) {
         bail!(
             "a pipeline with bus prefix {prefix:?} is already running (supervisor pid {pid}, {}); stop \
@@ -636,6 +931,16 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         .iter()
         .map(|name| Stage {
             name: name.clone(),
+            launch: Launch {
+                config: config_path.clone(),
+                exec: runs
+                    .get(name)
+                    .and_then(|r| r.exec.clone())
+                    .map(|command| Exec {
+                        command,
+                        dir: base.clone(),
+                    }),
+            },
             child: None,
             started: Instant::now(),
             restarts: 0,
@@ -657,7 +962,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     // Downstream first.
     let start_result = (|| -> anyhow::Result<()> {
         for k in (0..stages.len()).rev() {
-            let child = spawn(&stages[k].name, &config_path, &prefix)?;
+            let child = spawn(&stages[k].name, &stages[k].launch, &prefix)?;
             stages[k].child = Some(child);
             stages[k].started = Instant::now();
             wait_ready(&mut stages[k], &telemetry, &mut latest, ready_timeout)?;
@@ -721,7 +1026,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                 && draining_since.is_none()
             {
                 bus.cleanup_dead_nodes();
-                match spawn(&s.name, &config_path, &prefix) {
+                match spawn(&s.name, &s.launch, &prefix) {
                     Ok(child) => {
                         tracing::info!(stage = %s.name, pid = child.id(), "restarted");
                         s.child = Some(child);
@@ -742,6 +1047,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                 &pipeline,
                 &mut stages,
                 &config_path,
+                &base,
                 &prefix,
                 &telemetry,
                 &mut latest,
