@@ -454,7 +454,9 @@ class Settings:
         sgm = depth.get("sgm", {})
         nd = int(sgm.get("num_disparities", 128))
         if nd <= 0 or nd % 16:
-            raise SystemExit(f"prop3d_depth.py: [depth.sgm] num_disparities = {nd}: StereoSGBM needs a multiple of 16")
+            raise SystemExit(
+                f"prop3d_depth.py: [depth.sgm] num_disparities = {nd}: StereoSGBM needs a multiple of 16"
+            )
         self.num_disparities = nd
         self.lr_max_diff = int(sgm.get("lr_max_diff", 1))
         self.speckle_size = int(sgm.get("speckle_size", 400))
@@ -610,7 +612,8 @@ class Stage:
 
     def flush_ledger(self):
         while self.drops.runs:
-            runs, self.drops.runs = self.drops.runs[:MAX_LEDGER_ENTRIES], self.drops.runs[MAX_LEDGER_ENTRIES:]
+            runs = self.drops.runs[:MAX_LEDGER_ENTRIES]
+            self.drops.runs = self.drops.runs[MAX_LEDGER_ENTRIES:]
             now = now_ns()
             h = LedgerHeader()
             h.frame.frame_id, h.frame.sample_id, h.frame.sensor_ts_ns = now, FRAME_LIVE, now
@@ -669,7 +672,8 @@ class Stage:
         if h.width > s.max_width or h.height > s.max_height:
             return self.reject(
                 h.frame,
-                f"{h.width}x{h.height} pair, larger than [depth] width x height = {s.max_width}x{s.max_height}",
+                f"{h.width}x{h.height} pair, larger than [depth] width x height = "
+                f"{s.max_width}x{s.max_height}",
             )
         payload = np.frombuffer(sample.payload().as_memory_view(), dtype=np.uint8)
         disp, pts, image = self.depth.compute(h, payload)
@@ -733,7 +737,9 @@ class Stage:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--config", default=os.environ.get("PROP3D_CONFIG"), help="pipeline TOML (PROP3D_CONFIG)")
+    p.add_argument(
+        "--config", default=os.environ.get("PROP3D_CONFIG"), help="pipeline TOML (PROP3D_CONFIG)"
+    )
     p.add_argument("--bus-prefix", default=None, help="service-name prefix (PROP3D_BUS_PREFIX)")
     p.add_argument("--instance", default=os.environ.get("PROP3D_INSTANCE", "depth"), help="name in status")
     a = p.parse_args(argv)

@@ -663,7 +663,12 @@ fn swap(
     };
     if let Some(c) = &req.config {
         // Check the new file before touching the running stage.
-        crate::compat::check_stage(&ConfigFile::read(c)?, running, &req.stage)?;
+        let file = ConfigFile::read(c)?;
+        crate::compat::check_stage(&file, running, &req.stage)?;
+        let mut runs: prop3d_config::StagesSection = file.section("stages")?;
+        if let Some(run) = runs.remove(&req.stage) {
+            run.check(&file, &req.stage)?;
+        }
     }
     // What the new process is: the command of `--exec`, else what its config file says (the built-in
     // stage unless the file has `[stages.<stage>] exec`).

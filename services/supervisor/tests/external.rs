@@ -667,6 +667,20 @@ fn exec_is_refused_from_files_and_requests_another_user_could_write() {
         theirs.display()
     );
     assert!(said.contains(&expected), "{expected}\nnot in:\n{said}");
+    // A swap's config file gets the same checks of its [stages] values as at start.
+    let bad = conf.join("bad-limit.toml");
+    std::fs::write(
+        &bad,
+        "[pipeline]\nmode = \"lidar\"\n[stages.depth]\nmemory_max = \"lots\"\n",
+    )
+    .expect("cfg");
+    let out = pipeline.swap(&["depth", "--config", &bad.to_string_lossy()]);
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{said}");
+    assert!(
+        said.contains("[stages.depth] memory_max: \"lots\" is not a size"),
+        "{said}"
+    );
 
     assert!(!marker.exists(), "a refused command ran");
     let st = pipeline.stage("depth").expect("depth");
