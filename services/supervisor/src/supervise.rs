@@ -273,31 +273,53 @@ pub fn effective_config(a: &RunArgs) -> anyhow::Result<(toml::Table, PathBuf)> {
     Ok((table, base))
 }
 
+/// `[pipeline] stages`: known stages, each once, in pipeline order. A list need not start with the
+/// source or end with the sink: a bridge half is a pipeline too (its first stage's input comes from
+/// another pipeline or a bridge on the same bus; without a sink, nothing is accounted for here).
+fn check_stage_list(file: &ConfigFile, stages: &[String]) -> anyhow::Result<()> {
+    let bad = |why: String| -> anyhow::Error { file.bad_value("pipeline", "stages", why).into() };
+    if stages.is_empty() {
+        return Err(bad("names no stage".into()));
+    }
+    let mut last: Option<usize> = None;
+    for s in stages {
+        let Some(k) = STAGES.iter().position(|k| *k == s.as_str()) else {
+            return Err(bad(format!(
+                "unknown stage {s:?} (known: {})",
+                STAGES.join(", ")
+            )));
+        };
+        if last.is_some_and(|l| k <= l) {
+            return Err(bad(format!(
+                "{s:?} is out of order or repeated: stages run in the order {}",
+                STAGES.join(", ")
+            )));
+        }
+        last = Some(k);
+    }
+    Ok(())
+}
+
+/// What a pipeline that does not start at the source or end at the sink relies on, for the log.
+fn describe_partial(stages: &[String], prefix: &str) {
+    if let Some(first) = stages.first().filter(|f| f.as_str() != "source") {
+        tracing::info!(
+            first = %first,
+            bus_prefix = prefix,
+            "no source in this pipeline: {first}'s input comes from another pipeline or a bridge on this bus"
+        );
+    }
+    if stages.last().is_some_and(|l| l != "sink") {
+        tracing::info!(
+            "no sink in this pipeline: its frames are accounted for where they are received"
+        );
+    }
+}
+
 /// Checks every section the supervisor can check before anything starts.
 fn validate(file: &ConfigFile) -> anyhow::Result<PipelineSection> {
     let pipeline: PipelineSection = file.section("pipeline")?;
-    if pipeline.stages.first().map(String::as_str) != Some("source")
-        || pipeline.stages.last().map(String::as_str) != Some("sink")
-    {
-        return Err(file
-            .bad_value(
-                "pipeline",
-                "stages",
-                "must start with \"source\" and end with \"sink\"",
-            )
-            .into());
-    }
-    for s in &pipeline.stages {
-        if !STAGES.contains(&s.as_str()) {
-            return Err(file
-                .bad_value(
-                    "pipeline",
-                    "stages",
-                    format!("unknown stage {s:?} (known: {})", STAGES.join(", ")),
-                )
-                .into());
-        }
-    }
+    check_stage_list(file, &pipeline.stages)?;
     crate::compat::check(file, &pipeline)?;
     let runs: prop3d_config::StagesSection = file.section("stages")?;
     for (name, run) in &runs {
@@ -964,6 +986,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         "starting"
     );
 
+    describe_partial(&pipeline.stages, &prefix);
     // Downstream first.
     let start_result = (|| -> anyhow::Result<()> {
         for k in (0..stages.len()).rev() {
@@ -1107,10 +1130,17 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                 .unwrap_or_default();
             // Telemetry comes about once a second and not while a stage is inside a frame, which may take
             // `slowest` (or longer for a first frame, before any busy time was reported).
-            let quiet = Duration::from_secs(10) + slowest * 3;
+            // Without a sink here (a bridge half), the frames are accounted for elsewhere: done once
+            // the stages are quiet.
+            let has_sink = stages.iter().any(|s| s.name == "sink");
+            let quiet = if has_sink {
+                Duration::from_secs(10) + slowest * 3
+            } else {
+                Duration::from_secs(2) + slowest * 3
+            };
             let idle = now - last_progress.1 >= quiet;
             if received >= published || idle || now - since >= drain_timeout {
-                if received < published && !idle {
+                if received < published && !idle && has_sink {
                     tracing::warn!(published, received, "drain timed out");
                 }
                 return false;

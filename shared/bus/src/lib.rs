@@ -692,7 +692,11 @@ impl<M: Message> Sub<M> {
             }
             last => {
                 let shift = last.map_or(64, |last| id - last);
-                let kept = if shift >= 64 { 0 } else { self.seen.get() << shift };
+                let kept = if shift >= 64 {
+                    0
+                } else {
+                    self.seen.get() << shift
+                };
                 self.seen.set(kept | 1);
                 self.last_frame.set(Some(id));
                 true

@@ -590,12 +590,16 @@ fn late_frames_are_reported_by_stages_and_delivered_by_the_sink() {
     }
     assert_eq!(ids(&stage), [1, 2]);
     assert_eq!(ids(&sink), [1, 2]);
+    // (A subscriber takes from its publishers' queues in its own order, not in the order of sending:
+    // each side receives 4 before 3 is sent.)
     let (h, d) = depth_of(4);
     new.publish_copy(h, now_ns(), &d).expect("publish");
+    assert_eq!(ids(&stage), [4]);
+    assert_eq!(ids(&sink), [4]);
     let (h, d) = depth_of(3);
     old.publish_copy(h, now_ns(), &d).expect("publish");
-    assert_eq!(ids(&stage), [4], "the stage drops the late frame");
-    assert_eq!(ids(&sink), [4, 3], "the sink delivers it");
+    assert!(ids(&stage).is_empty(), "the stage drops the late frame");
+    assert_eq!(ids(&sink), [3], "the sink delivers it");
     assert_eq!(stage.counts().skipped, 1);
     let mut log = [LedgerEntry::default(); 8];
     let n = ledger::take(&mut log);
@@ -613,7 +617,15 @@ fn late_frames_are_reported_by_stages_and_delivered_by_the_sink() {
     }
     assert!(ids(&stage).is_empty());
     assert!(ids(&sink).is_empty());
-    assert_eq!(stage.counts().duplicates, 1, "4 again (3 was reported once)");
+    assert_eq!(
+        stage.counts().duplicates,
+        1,
+        "4 again (3 was reported once)"
+    );
     assert_eq!(sink.counts().duplicates, 2);
-    assert_eq!(ledger::take(&mut log), 1, "3 again is late again for the stage");
+    assert_eq!(
+        ledger::take(&mut log),
+        1,
+        "3 again is late again for the stage"
+    );
 }
