@@ -484,12 +484,11 @@ pub mod daemon {
         let bus = Bus::with_prefix("prop3d-depth", &args.prefix())?;
         let lidar_image = pipeline.stages.iter().any(|s| s == "scoring");
         let stage = DepthStage::new(cfg, mode, lidar_image)?;
-        prop3d_stage::run(
-            &bus,
-            stage,
-            args.instance.as_deref().unwrap_or("depth"),
-            || false,
-        )
+        let options = prop3d_stage::RunOptions {
+            instance: args.instance.as_deref(),
+            max_age: pipeline.max_age_ms.map(Duration::from_millis),
+        };
+        prop3d_stage::run_with(&bus, stage, &options, || false)
     }
 
     /// The stage on an existing bus; `stop()` is polled after every wake-up (tests use it).

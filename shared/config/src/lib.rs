@@ -514,8 +514,12 @@ pub struct PipelineSection {
     /// before `PROP3D_BUS_PREFIX`.
     pub bus_prefix: Option<String>,
     pub mode: InputMode,
-    /// Stage processes, in pipeline order. `source` first, `sink` last.
+    /// Stage processes, in pipeline order (source, depth, ground, proposals, scoring, sink): any of them,
+    /// each once; a list without the source or the sink is half a pipeline (a bridge's side).
     pub stages: Vec<String>,
+    /// Freshness bound: a stage drops a frame that is already older than this (from its capture) when it
+    /// would start on it, counted as skipped, so that a backlog never builds latency. None: no bound.
+    pub max_age_ms: Option<u64>,
     /// First restart delay after a crash; doubles on each crash in a row, up to the max.
     pub restart_backoff_ms: u64,
     pub restart_max_backoff_ms: u64,
@@ -533,6 +537,7 @@ impl Default for PipelineSection {
             bus_prefix: None,
             mode: InputMode::Stereo,
             stages: vec!["source".into(), "sink".into()],
+            max_age_ms: None,
             restart_backoff_ms: 200,
             restart_max_backoff_ms: 10_000,
             ready_timeout_s: 30.0,

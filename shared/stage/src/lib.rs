@@ -315,21 +315,46 @@ pub fn run_node<P: FromConfig>(args: &StageArgs) -> anyhow::Result<()> {
         config_path: args.config.as_deref(),
     };
     let stage = P::from_config(&setup)?;
-    run(
-        &bus,
-        stage,
-        args.instance.as_deref().unwrap_or(P::NAME),
-        || false,
-    )
+    let options = RunOptions {
+        instance: args.instance.as_deref(),
+        max_age: pipeline.max_age_ms.map(Duration::from_millis),
+    };
+    run_with(&bus, stage, &options, || false)
+}
+
+/// How a stage runs, beyond its own config.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RunOptions<'a> {
+    /// The instance name in telemetry and logs (the stage's name when None).
+    pub instance: Option<&'a str>,
+    /// `[pipeline] max_age_ms`: a frame older than this (from its capture) when the stage would start on
+    /// it is dropped as skipped.
+    pub max_age: Option<Duration>,
 }
 
 /// The one stage loop, on an existing bus. `stop()` is polled after every wake-up (tests use it).
 pub fn run<P: Processor>(
     bus: &Bus,
-    mut stage: P,
+    stage: P,
     instance: &str,
     stop: impl Fn() -> bool,
 ) -> anyhow::Result<()> {
+    let options = RunOptions {
+        instance: Some(instance),
+        max_age: None,
+    };
+    run_with(bus, stage, &options, stop)
+}
+
+/// [`run`] with [`RunOptions`].
+pub fn run_with<P: Processor>(
+    bus: &Bus,
+    mut stage: P,
+    options: &RunOptions<'_>,
+    stop: impl Fn() -> bool,
+) -> anyhow::Result<()> {
+    let instance = options.instance.unwrap_or(P::NAME);
+    let max_age_ns = options.max_age.map(|d| d.as_nanos() as u64);
     prop3d_bus::install_signal_handlers();
     let inputs = P::Inputs::open(bus, stage.inputs())
         .with_context(|| format!("{}: opening the inputs", P::NAME))?;
@@ -337,7 +362,7 @@ pub fn run<P: Processor>(
         .publisher(stage.output(), P::STAGE, stage.initial_len())
         .with_context(|| format!("{}: opening the output", P::NAME))?;
     let mut stats = StatsReporter::new(bus, P::STAGE, instance)?;
-    let mut rejected = 0u64;
+    let (mut rejected, mut stale) = (0u64, 0u64);
     let listeners = inputs.listeners();
     let describe = stage.describe();
     tracing::info!(stage = P::NAME, instance, "{} ready {describe}", P::NAME);
@@ -357,6 +382,23 @@ pub fn run<P: Processor>(
             stats.flush_ledger();
             let t0 = now_ns();
             let frame = P::Inputs::frame(&item);
+            if let Some(max) = max_age_ns
+                && t0.saturating_sub(frame.sensor_ts_ns) > max
+            {
+                // Too old to be worth the work: newest-wins by age, so a backlog cannot build latency.
+                stale += 1;
+                prop3d_bus::ledger::report_skipped(&frame);
+                if stale % WARN_EVERY == 1 {
+                    tracing::info!(
+                        stage = P::NAME,
+                        stale,
+                        frame = frame.frame_id,
+                        age_ms = t0.saturating_sub(frame.sensor_ts_ns) / 1_000_000,
+                        "skipped: older than [pipeline] max_age_ms"
+                    );
+                }
+                continue;
+            }
             let len = match stage.prepare(&item) {
                 Ok(len) => len,
                 Err(e) => {
@@ -384,7 +426,12 @@ pub fn run<P: Processor>(
             }
         }
         let [a, b] = inputs.counts();
-        stats.update(&[a, b, stage.side_counts()], rejected, publisher.sent());
+        stats.update(
+            &[a, b, stage.side_counts()],
+            rejected,
+            stale,
+            publisher.sent(),
+        );
         !stop()
     })?;
     stats.maybe_publish(true);
@@ -396,6 +443,7 @@ pub fn run<P: Processor>(
         signal = exit == LoopExit::Signal,
         frames = publisher.sent(),
         rejected,
+        stale,
         busy_p50_ms = format!("{:.1}", busy.p50_ms),
         busy_p99_ms = format!("{:.1}", busy.p99_ms),
         busy_max_ms = format!("{:.1}", busy.max_ms),

@@ -162,11 +162,19 @@ impl StatsReporter {
     }
 
     /// A processing stage's bookkeeping after each wake-up: its subscribers' counters, the frames it
-    /// dropped itself (`rejected` = malformed messages seen by the subscribers + `stage_rejected`), the
-    /// messages it published; then publishes if a period has passed.
-    pub fn update(&mut self, counts: &[SubCounts], stage_rejected: u64, frames_out: u64) {
+    /// dropped itself (`rejected` = malformed messages seen by the subscribers + `stage_rejected`;
+    /// `skipped` += `stage_skipped`, frames too old to start on), the messages it published; then
+    /// publishes if a period has passed.
+    pub fn update(
+        &mut self,
+        counts: &[SubCounts],
+        stage_rejected: u64,
+        stage_skipped: u64,
+        frames_out: u64,
+    ) {
         self.absorb(counts);
         self.stats.rejected += stage_rejected;
+        self.stats.skipped += stage_skipped;
         self.stats.frames_out = frames_out;
         self.maybe_publish(false);
     }

@@ -166,6 +166,67 @@ fn the_runner_writes_in_place_stamps_and_reports_what_it_drops() {
     }
 }
 
+/// `[pipeline] max_age_ms`: a frame captured longer ago than the bound is not started on; it is counted
+/// and reported as skipped, and a fresh one after it is processed.
+#[test]
+fn frames_older_than_max_age_are_skipped_not_processed() {
+    let _one = LEDGER_TESTS.lock().unwrap_or_else(|e| e.into_inner());
+    ledger::discard();
+    let prefix = unique_prefix("age");
+    let bus = Bus::with_prefix("test-stage-age", &prefix).expect("bus");
+    let planes = bus.subscriber(GROUND).expect("ground sub");
+    let reports = bus.subscriber(LEDGER).expect("ledger sub");
+    let mut depth = bus.publisher(DEPTH, StageId::Depth, 4).expect("depth pub");
+    let stop = std::sync::Arc::new(AtomicBool::new(false));
+    let runner = {
+        let (stop, prefix) = (stop.clone(), prefix.clone());
+        std::thread::spawn(move || {
+            let bus = Bus::with_prefix("test-stage-age-probe", &prefix).expect("bus");
+            let options = prop3d_stage::RunOptions {
+                instance: Some("probe"),
+                max_age: Some(Duration::from_millis(200)),
+            };
+            prop3d_stage::run_with(&bus, Probe { processed: 0 }, &options, || {
+                stop.load(Ordering::SeqCst)
+            })
+        })
+    };
+    let end = Instant::now() + Duration::from_secs(20);
+    let (mut fresh, mut skipped) = (Vec::new(), Vec::new());
+    // Frame 1 was captured 5 s ago; 2 just now (ids not multiples of 3: the probe takes both).
+    while (fresh.is_empty() || skipped.is_empty()) && Instant::now() < end {
+        for (id, age_ns) in [(1u64, 5_000_000_000u64), (2, 0)] {
+            let (mut h, d) = depth_of(id);
+            h.frame.sensor_ts_ns = now_ns().saturating_sub(age_ns);
+            depth.publish_copy(h, now_ns(), &d).expect("publish");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        std::thread::sleep(Duration::from_millis(200));
+        while let Some(p) = planes.receive().expect("rx") {
+            fresh.push(p.frame().frame_id);
+        }
+        while let Some(r) = reports.receive().expect("rx") {
+            for e in r.payload() {
+                assert_eq!(e.kind, LedgerKind::Skipped as u32, "{e:?}");
+                skipped.extend(e.first_seq..e.end_seq);
+            }
+        }
+    }
+    stop.store(true, Ordering::SeqCst);
+    runner.join().expect("runner thread").expect("runner");
+    assert_eq!(
+        fresh.first(),
+        Some(&2),
+        "the fresh frame is processed: {fresh:?}"
+    );
+    assert!(!fresh.contains(&1), "the stale one is not: {fresh:?}");
+    assert_eq!(
+        skipped.first(),
+        Some(&1),
+        "and is reported skipped: {skipped:?}"
+    );
+}
+
 /// A stage's drops reach the sink's ledger topic, stamped with the stage, coalesced into runs.
 #[test]
 fn drops_are_reported_on_the_ledger_topic() {
