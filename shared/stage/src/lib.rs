@@ -366,6 +366,8 @@ pub fn run_with<P: Processor>(
     let listeners = inputs.listeners();
     let describe = stage.describe();
     tracing::info!(stage = P::NAME, instance, "{} ready {describe}", P::NAME);
+    // Every port exists: the first telemetry message is the stage's readiness (docs/wire.md).
+    stats.maybe_publish(true);
     // A tick without data polls too: a join's timed-out frames are released and reported.
     let exit = wait_loop(&listeners, P::TICK, |_wake: Wake| {
         stage.tick();
@@ -382,47 +384,67 @@ pub fn run_with<P: Processor>(
             stats.flush_ledger();
             let t0 = now_ns();
             let frame = P::Inputs::frame(&item);
-            if let Some(max) = max_age_ns
-                && t0.saturating_sub(frame.sensor_ts_ns) > max
-            {
-                // Too old to be worth the work: newest-wins by age, so a backlog cannot build latency.
-                stale += 1;
-                prop3d_bus::ledger::report_skipped(&frame);
-                if stale % WARN_EVERY == 1 {
-                    tracing::info!(
-                        stage = P::NAME,
-                        stale,
-                        frame = frame.frame_id,
-                        age_ms = t0.saturating_sub(frame.sensor_ts_ns) / 1_000_000,
-                        "skipped: older than [pipeline] max_age_ms"
-                    );
+            'frame: {
+                if let Some(max) = max_age_ns
+                    && t0.saturating_sub(frame.sensor_ts_ns) > max
+                {
+                    // Too old to be worth the work: newest-wins by age, so a backlog cannot build
+                    // latency.
+                    stale += 1;
+                    prop3d_bus::ledger::report_skipped(&frame);
+                    if stale % WARN_EVERY == 1 {
+                        tracing::info!(
+                            stage = P::NAME,
+                            stale,
+                            frame = frame.frame_id,
+                            age_ms = t0.saturating_sub(frame.sensor_ts_ns) / 1_000_000,
+                            "skipped: older than [pipeline] max_age_ms"
+                        );
+                    }
+                    break 'frame;
                 }
-                continue;
+                let len = match stage.prepare(&item) {
+                    Ok(len) => len,
+                    Err(e) => {
+                        drop_frame::<P>(&frame, &e, &mut rejected);
+                        break 'frame;
+                    }
+                };
+                let mut header = <P::Output as Message>::Header::default();
+                *<P::Output as Message>::frame_mut(&mut header) = frame;
+                let received = P::Inputs::received_ns(&item);
+                let sent = publisher.publish_in_place(len, header, received, |header, payload| {
+                    stage.process(&item, Out { header, payload })
+                });
+                match sent {
+                    Ok(_) => stats.record_busy(now_ns().saturating_sub(t0)),
+                    Err(PublishError::Fill(e)) => drop_frame::<P>(&frame, &e, &mut rejected),
+                    Err(PublishError::Bus(e)) => {
+                        tracing::error!(
+                            stage = P::NAME,
+                            frame = frame.frame_id,
+                            "publish failed: {e}"
+                        );
+                        drop_frame::<P>(&frame, &e, &mut rejected);
+                    }
+                }
             }
-            let len = match stage.prepare(&item) {
-                Ok(len) => len,
-                Err(e) => {
-                    drop_frame::<P>(&frame, &e, &mut rejected);
-                    continue;
-                }
-            };
-            let mut header = <P::Output as Message>::Header::default();
-            *<P::Output as Message>::frame_mut(&mut header) = frame;
-            let received = P::Inputs::received_ns(&item);
-            let sent = publisher.publish_in_place(len, header, received, |header, payload| {
-                stage.process(&item, Out { header, payload })
-            });
-            match sent {
-                Ok(_) => stats.record_busy(now_ns().saturating_sub(t0)),
-                Err(PublishError::Fill(e)) => drop_frame::<P>(&frame, &e, &mut rejected),
-                Err(PublishError::Bus(e)) => {
-                    tracing::error!(
-                        stage = P::NAME,
-                        frame = frame.frame_id,
-                        "publish failed: {e}"
-                    );
-                    drop_frame::<P>(&frame, &e, &mut rejected);
-                }
+            drop(item);
+            // After every frame, not only when the queue is empty: a stage slower than its input always
+            // finds a newer frame, and must still report and stop in time.
+            let [a, b] = inputs.counts();
+            stats.update(
+                &[a, b, stage.side_counts()],
+                rejected,
+                stale,
+                publisher.sent(),
+            );
+            if prop3d_bus::shutdown_requested() {
+                // wait_loop sees the signal before it waits again.
+                return true;
+            }
+            if stop() {
+                return false;
             }
         }
         let [a, b] = inputs.counts();
