@@ -1,17 +1,24 @@
 //! Offline commands: `prop3d ground` (one frame -> KITTI plane file), `prop3d train ground` (the road
 //! MLP) and the ground-plane evaluation (`eval`, used for docs/evaluation.md).
+//!
+//! They work on depth frames as the depth stage publishes them ([`DepthFrames`]), which `prop3d-pipeline`
+//! makes with the depth stage's processor (the supervisor's `prop3d` wires the two), and they run the
+//! daemon's own [`Processor`]: a plane here is the plane the running pipeline computes.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 
-use crate::data::{self, Frame, StereoDepth};
-use crate::estimator::{GroundConfig, GroundEstimator, GroundOutput, Mode, StereoInput};
+use crate::daemon::{GroundSection, Processor};
+use crate::data::{self, DepthFrames};
+use crate::estimator::{GroundConfig, GroundEstimator, Mode};
 use crate::features::FEATURE_DIM;
 use crate::mlp::{self, Mlp, TrainConfig};
 
-/// The model shipped in `deploy/models/` (found by walking up from the current directory).
+/// The road model's file name under `deploy/models/`.
+pub const MODEL_FILE: &str = "ground-mlp-v1.json";
+/// Where `prop3d train ground` writes by default (relative to the working directory).
 pub const DEFAULT_MODEL: &str = "deploy/models/ground-mlp-v1.json";
 
 /// `prop3d ground`: estimate the ground plane of one KITTI frame.
@@ -27,33 +34,28 @@ pub struct Args {
     /// Output plane file (KITTI `planes` format: `a b c d`).
     #[arg(long)]
     pub out: PathBuf,
-    /// Road-classifier model (default: `deploy/models/ground-mlp-v1.json`).
+    /// Road-classifier model (default: `[ground] model`, else `deploy/models/ground-mlp-v1.json`).
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Stage configuration (TOML, `GroundConfig`; unknown keys are errors).
+    /// Pipeline TOML (`deploy/config/*.toml`): its `[depth]` and `[ground]` sections configure the two
+    /// stages as in `prop3d run` (unknown keys are errors); absent: the defaults.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Use this disparity map (KITTI uint16 PNG, value/256) instead of running SGM on image_2/image_3.
+    /// Use this disparity map (KITTI uint16 PNG, value/256) instead of the depth stage's SGM on
+    /// image_2/image_3.
     #[arg(long)]
     pub disparity: Option<PathBuf>,
-}
-
-/// Load a `GroundConfig` from TOML, or the defaults.
-pub fn load_config(path: Option<&Path>) -> Result<GroundConfig> {
-    let Some(path) = path else {
-        return Ok(GroundConfig::default());
-    };
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))
 }
 
 /// Load the road model given on the command line, or the shipped one.
 pub fn load_model(path: Option<&Path>) -> Result<Mlp> {
     let path = match path {
         Some(p) => p.to_path_buf(),
-        None => data::find_upwards(DEFAULT_MODEL).with_context(|| {
-            format!("no --model given and {DEFAULT_MODEL} not found above the current directory")
+        None => prop3d_config::find_model(MODEL_FILE).with_context(|| {
+            format!(
+                "no model given and {}/{MODEL_FILE} found neither above the current directory nor above the source tree",
+                prop3d_config::models::MODEL_DIR
+            )
         })?,
     };
     Ok(Mlp::load(&path)?)
@@ -68,74 +70,19 @@ pub fn write_plane(path: &Path, p: &[f32; 4]) -> Result<()> {
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
 }
 
-/// Run one mode on a loaded frame. `disparity` is needed by stereo and hybrid.
-pub fn estimate(
-    est: &mut GroundEstimator,
-    frame: &Frame,
-    mode: Mode,
-    disparity: Option<&[f32]>,
-) -> Result<GroundOutput> {
-    let cam = frame.camera()?;
-    let input = StereoInput {
-        image: &frame.left_rgb,
-        channels: 3,
-        disparity,
-    };
-    let out = match mode {
-        Mode::Lidar => {
-            let lidar = frame
-                .lidar_rect
-                .as_ref()
-                .with_context(|| format!("frame {}: no velodyne scan", frame.id))?;
-            est.process_lidar(0, lidar)
-        }
-        Mode::Stereo => est.process_stereo(0, &input, &cam)?,
-        Mode::Hybrid => {
-            let lidar = frame
-                .lidar_rect
-                .as_ref()
-                .with_context(|| format!("frame {}: no velodyne scan", frame.id))?;
-            est.process_hybrid(0, &input, &cam, lidar)?
-        }
-    };
-    Ok(out)
-}
-
-/// `prop3d ground --frame DIR/ID [--mode ..] --out plane.txt`.
-pub fn run(args: &Args) -> Result<()> {
-    let (dir, id) = data::split_frame_arg(&args.frame)?;
-    let cfg = load_config(args.config.as_deref())?;
-    let needs_image = args.mode != Mode::Lidar;
-    let needs_right = needs_image && args.disparity.is_none();
-    let frame = data::load_frame(&dir, &id, needs_right, args.mode != Mode::Stereo)?;
-    let mlp = if needs_image {
-        load_model(args.model.as_deref())?
-    } else {
-        data::unused_mlp()
-    };
-    let mut est = data::estimator_for(cfg, mlp, &frame)?;
-    let mut sgm: Option<StereoDepth> = None;
-    let loaded;
-    let disparity: Option<&[f32]> = match (&args.disparity, needs_image) {
-        (_, false) => None,
-        (Some(p), true) => {
-            let d = prop3d_kitti::read_disparity_png(p)?;
-            if (d.width as usize, d.height as usize) != (frame.width, frame.height) {
-                bail!(
-                    "{}: {}x{} does not match image_2 {}x{}",
-                    p.display(),
-                    d.width,
-                    d.height,
-                    frame.width,
-                    frame.height
-                );
-            }
-            loaded = d.data;
-            Some(&loaded)
-        }
-        (None, true) => Some(data::stereo_disparity(&frame, &mut sgm)?),
-    };
-    let out = estimate(&mut est, &frame, args.mode, disparity)?;
+/// `prop3d ground --frame DIR/ID [--mode ..] --out plane.txt`: the daemon's [`Processor`] (configured by
+/// `section`, the `[ground]` of `args.config`) on the frame's depth frame.
+pub fn run(args: &Args, section: &GroundSection, depth: &mut dyn DepthFrames) -> Result<()> {
+    let (dir, id) = prop3d_kitti::split_frame_arg(&args.frame)?;
+    let mut section = section.clone();
+    if args.model.is_some() {
+        section.model.clone_from(&args.model);
+    }
+    let mut proc_ = Processor::new(&section, args.mode)?;
+    let frame = depth.depth_frame(&dir, &id, args.mode, args.disparity.as_deref())?;
+    let out = proc_
+        .process(frame.header, frame.payload)
+        .with_context(|| format!("frame {id}: ground plane"))?;
     write_plane(&args.out, &out.plane)?;
     let status = if out.flags & crate::FLAG_VALID != 0 {
         "valid".to_owned()
@@ -177,7 +124,8 @@ pub struct TrainArgs {
     /// Use at most this many object frames per split (smoke tests); all when omitted.
     #[arg(long)]
     pub limit: Option<usize>,
-    /// Stage configuration (TOML) whose SLIC settings define the superpixels.
+    /// Pipeline TOML: `[depth]` makes the depth, `[ground.stage]` (its SLIC settings) the superpixels;
+    /// absent: the defaults.
     #[arg(long)]
     pub config: Option<PathBuf>,
 }
@@ -263,22 +211,29 @@ fn kitti_root(arg: Option<&Path>) -> Result<PathBuf> {
     }
 }
 
+/// An estimator for a frame of `size` with a model that is never used (label derivation).
+fn label_estimator(cfg: &GroundConfig, size: (usize, usize), id: &str) -> Result<GroundEstimator> {
+    GroundEstimator::new(*cfg, data::unused_mlp(), size.0, size.1)
+        .with_context(|| format!("frame {id}: creating the estimator"))
+}
+
 /// Superpixel samples of the road frames (labels from the road masks) and of the object frames of
-/// `stereo2015_to_object.txt` in `split` (labels from the LIDAR ground plane).
+/// `stereo2015_to_object.txt` in `split` (labels from the LIDAR ground plane), on the depth frames of
+/// `depth` (stereo mode for the road frames, hybrid for the object frames: disparity, image and LIDAR).
 pub fn collect_samples(
     kitti: &Path,
     cfg: &GroundConfig,
     road_frames: bool,
     split: &str,
     limit: Option<usize>,
+    depth: &mut dyn DepthFrames,
 ) -> Result<Samples> {
     let mut s = Samples::default();
-    let mut sgm: Option<StereoDepth> = None;
     let mut labels = Vec::new();
     if road_frames {
         let road = kitti.join("road/training");
         for id in ["um_000000", "umm_000000", "uu_000000", "uu_000093"] {
-            let frame = data::load_frame(&road, id, true, false)?;
+            let frame = depth.depth_frame(&road, id, Mode::Stereo, None)?;
             let (cat, num) = id
                 .split_once('_')
                 .with_context(|| format!("road id {id}"))?;
@@ -286,14 +241,8 @@ pub fn collect_samples(
                 .join("gt_image_2")
                 .join(format!("{cat}_road_{num}.png"));
             let mask = prop3d_kitti::read_road_mask(&mask_path)?;
-            let mut est = data::estimator_for(*cfg, data::unused_mlp(), &frame)?;
-            let disp = data::stereo_disparity(&frame, &mut sgm)?;
-            let input = StereoInput {
-                image: &frame.left_rgb,
-                channels: 3,
-                disparity: Some(disp),
-            };
-            est.compute_features(&input, &frame.camera()?)?;
+            let mut est = label_estimator(cfg, frame.size(), id)?;
+            est.compute_features(&frame.stereo_input()?, &frame.camera()?)?;
             data::mask_labels(&est, &mask, &mut labels);
             s.push_frame(&format!("road/{id}"), &est, &labels);
         }
@@ -306,17 +255,11 @@ pub fn collect_samples(
         .take(limit.unwrap_or(usize::MAX))
         .collect();
     for id in ids {
-        let frame = data::load_frame(&obj, &id, true, true)?;
+        let frame = depth.depth_frame(&obj, &id, Mode::Hybrid, None)?;
         let cam = frame.camera()?;
-        let mut est = data::estimator_for(*cfg, data::unused_mlp(), &frame)?;
-        let disp = data::stereo_disparity(&frame, &mut sgm)?;
-        let input = StereoInput {
-            image: &frame.left_rgb,
-            channels: 3,
-            disparity: Some(disp),
-        };
-        est.compute_features(&input, &cam)?;
-        if data::lidar_labels(&mut est, &frame, &cam, &mut labels).is_none() {
+        let mut est = label_estimator(cfg, frame.size(), &id)?;
+        est.compute_features(&frame.stereo_input()?, &cam)?;
+        if data::lidar_labels(&mut est, frame.lidar_points()?, &cam, &mut labels).is_none() {
             tracing::warn!(frame = %id, "LIDAR ground fit failed the gate; frame skipped for training");
             continue;
         }
@@ -342,13 +285,17 @@ fn accuracy(mlp: &Mlp, s: &Samples) -> (f64, f64, f64) {
     )
 }
 
-/// `prop3d train ground`. Deterministic: the same data and seed give the same file.
-pub fn train(args: &TrainArgs) -> Result<TrainReport> {
+/// `prop3d train ground` on the depth frames of `depth`, with the superpixels of `cfg` (the `[ground.stage]`
+/// of `args.config`). Deterministic: the same data and seed give the same file.
+pub fn train(
+    args: &TrainArgs,
+    cfg: &GroundConfig,
+    depth: &mut dyn DepthFrames,
+) -> Result<TrainReport> {
     let kitti = kitti_root(args.kitti.as_deref())?;
-    let cfg = load_config(args.config.as_deref())?;
     let t0 = std::time::Instant::now();
-    let train = collect_samples(&kitti, &cfg, true, "train", args.limit)?;
-    let held_out = collect_samples(&kitti, &cfg, false, "val", args.limit)?;
+    let train = collect_samples(&kitti, cfg, true, "train", args.limit, depth)?;
+    let held_out = collect_samples(&kitti, cfg, false, "val", args.limit, depth)?;
     if train.positives() == 0 || train.positives() == train.y.len() {
         bail!(
             "training data has one class only ({} superpixels, {} road)",
@@ -365,7 +312,8 @@ pub fn train(args: &TrainArgs) -> Result<TrainReport> {
     let provenance = format!(
         "prop3d train ground --epochs {} --seed {}{}: {} road + LIDAR-labelled superpixels ({} road) from {} frames \
          (KITTI road um/umm/uu_000000, uu_000093 with road masks; stereo2015_to_object train-split object frames \
-         with LIDAR-derived ground labels); depth = prop3d-depth SGM (default config)",
+         with LIDAR-derived ground labels); depth = the depth stage's processor ([depth] of {}), LIDAR cloud \
+         cropped as the depth stage crops it",
         args.epochs,
         args.seed,
         args.limit
@@ -374,6 +322,9 @@ pub fn train(args: &TrainArgs) -> Result<TrainReport> {
         train.y.len(),
         train.positives(),
         train.frames.len(),
+        args.config
+            .as_ref()
+            .map_or("the defaults".to_owned(), |p| p.display().to_string()),
     );
     let (model, final_loss) = mlp::train(&train.x, &train.y, &tcfg, &provenance);
     let mlp = Mlp::from_file(&model, "trained model")?;
@@ -456,7 +407,15 @@ fn model_card(args: &TrainArgs, r: &TrainReport) -> String {
     );
     let _ = writeln!(
         s,
-        "- Depth: `prop3d-depth` SGM (default config) on image_2/image_3, the same depth the stage sees at run time."
+        "- Depth: the depth stage's processor (`prop3d_depth::stage::DepthProcessor`, run by `prop3d-pipeline` with \
+         the `[depth]` of {}) on image_2/image_3 and the Velodyne scan: the disparity map and the LIDAR cloud \
+         (cropped to the image and the `[depth.cloud]` box) the stage sees at run time.",
+        args.config
+            .as_ref()
+            .map_or("the default config".to_owned(), |p| format!(
+                "`{}`",
+                p.display()
+            ))
     );
     let _ = writeln!(s, "\n## Data\n");
     let _ = writeln!(
@@ -468,7 +427,7 @@ fn model_card(args: &TrainArgs, r: &TrainReport) -> String {
     let _ = writeln!(
         s,
         "- KITTI object frames of `stereo2015_to_object.txt` (train split of ImageSets_3DOP): labels derived from \
-         the LIDAR scan: the LIDAR-mode ground fit of the stage, LIDAR points projected into the image; a \
+         the LIDAR scan: the LIDAR-mode ground fit of the stage on the depth stage's LIDAR cloud, those points projected into the image; a \
          superpixel with >= {} LIDAR points is ground when >= 80 % of them lie within {} m of the plane, not \
          ground when <= 20 %, else unused. This labels drivable ground (road, also flat sidewalk), which is what \
          the plane fit needs.",
@@ -516,6 +475,7 @@ pub struct EvalArgs {
     pub kitti: Option<PathBuf>,
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Pipeline TOML: its `[depth]` and `[ground]` sections (absent: the defaults).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Split of `stereo2015_to_object.txt` for the stereo/hybrid rows: val, train or all.
@@ -625,10 +585,31 @@ fn label_path(obj: &Path, id: &str) -> PathBuf {
     }
 }
 
-/// Run the evaluation; prints the table and returns the rows.
-pub fn eval(args: &EvalArgs) -> Result<Vec<EvalRow>> {
+/// The plane of one depth frame by a fresh [`Processor`] of `mode` (fresh: no frame falls back on the
+/// last good plane of another).
+fn plane_of(
+    section: &GroundSection,
+    mode: Mode,
+    frame: data::DepthFrameRef<'_>,
+    id: &str,
+) -> Result<crate::GroundOutput> {
+    Processor::new(section, mode)?
+        .process(frame.header, frame.payload)
+        .with_context(|| format!("frame {id}: {mode:?} ground plane"))
+}
+
+/// Run the evaluation on the depth frames of `depth`, with the stage configured by `section` (the
+/// `[ground]` of `args.config`); returns the rows.
+pub fn eval(
+    args: &EvalArgs,
+    section: &GroundSection,
+    depth: &mut dyn DepthFrames,
+) -> Result<Vec<EvalRow>> {
     let kitti = kitti_root(args.kitti.as_deref())?;
-    let cfg = load_config(args.config.as_deref())?;
+    let mut section = section.clone();
+    if args.model.is_some() {
+        section.model.clone_from(&args.model);
+    }
     let obj = kitti.join("object/training");
     let mut rows = Vec::new();
     // LIDAR on 000000-000009: against planes/ and the oracle.
@@ -636,9 +617,8 @@ pub fn eval(args: &EvalArgs) -> Result<Vec<EvalRow>> {
     let mut vs_oracle = EvalRow::new("000000-000009", Mode::Lidar, "oracle");
     for i in 0..10 {
         let id = format!("{i:06}");
-        let frame = data::load_frame(&obj, &id, false, true)?;
-        let mut est = data::estimator_for(cfg, data::unused_mlp(), &frame)?;
-        let out = estimate(&mut est, &frame, Mode::Lidar, None)?;
+        let frame = depth.depth_frame(&obj, &id, Mode::Lidar, None)?;
+        let out = plane_of(&section, Mode::Lidar, frame, &id)?;
         vs_planes.frames += 1;
         vs_planes.fallbacks += usize::from(out.flags & crate::FLAG_FALLBACK != 0);
         let reference = prop3d_kitti::read_plane(&obj.join("planes").join(format!("{id}.txt")))?;
@@ -660,7 +640,6 @@ pub fn eval(args: &EvalArgs) -> Result<Vec<EvalRow>> {
     rows.push(vs_planes);
     rows.push(vs_oracle);
     if !args.lidar_only {
-        let mlp = load_model(args.model.as_deref())?;
         let set = format!("stereo2015 {}", args.split);
         let mut r = Vec::new();
         for mode in [Mode::Stereo, Mode::Hybrid, Mode::Lidar] {
@@ -669,7 +648,6 @@ pub fn eval(args: &EvalArgs) -> Result<Vec<EvalRow>> {
                 r.push(EvalRow::new(&set, mode, "lidar fit"));
             }
         }
-        let mut sgm: Option<StereoDepth> = None;
         let ids: Vec<String> = data::stereo_frames(&kitti)?
             .into_iter()
             .filter(|(_, sp)| args.split == "all" || *sp == args.split)
@@ -682,18 +660,21 @@ pub fn eval(args: &EvalArgs) -> Result<Vec<EvalRow>> {
             );
         }
         for id in ids {
-            let frame = data::load_frame(&obj, &id, true, true)?;
             let oracle = data::oracle_plane(&label_path(&obj, &id), args.min_objects)?;
-            let mut lidar_est = data::estimator_for(cfg, data::unused_mlp(), &frame)?;
-            let lidar_out = estimate(&mut lidar_est, &frame, Mode::Lidar, None)?;
-            let disp = data::stereo_disparity(&frame, &mut sgm)?.to_vec();
+            let lidar_out = plane_of(
+                &section,
+                Mode::Lidar,
+                depth.depth_frame(&obj, &id, Mode::Lidar, None)?,
+                &id,
+            )?;
+            // Stereo and hybrid read the same depth frame (disparity, image and LIDAR points).
+            let frame = depth.depth_frame(&obj, &id, Mode::Hybrid, None)?;
             let mut k = 0;
             for mode in [Mode::Stereo, Mode::Hybrid, Mode::Lidar] {
                 let out = if mode == Mode::Lidar {
                     lidar_out
                 } else {
-                    let mut est = data::estimator_for(cfg, mlp.clone(), &frame)?;
-                    estimate(&mut est, &frame, mode, Some(&disp))?
+                    plane_of(&section, mode, frame, &id)?
                 };
                 let fb = usize::from(out.flags & crate::FLAG_FALLBACK != 0);
                 let row = &mut r[k];

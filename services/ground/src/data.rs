@@ -1,159 +1,77 @@
-//! Offline data plumbing shared by the commands: loading KITTI frames, stereo depth by the depth stage's
-//! SGM, LIDAR-derived ground labels, and the oracle plane from ground-truth boxes.
+//! Offline data plumbing shared by the commands: the depth frames they work on ([`DepthFrames`], made by
+//! the depth stage's processor in `prop3d-pipeline`), LIDAR-derived ground labels, road-mask labels, and
+//! the oracle plane from ground-truth boxes.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context, Result, bail};
-use prop3d_kitti::{Calibration, ObjectLayout, ObjectType};
+use prop3d_frames::{DepthFrame, DepthHeader, PixelFormat};
+use prop3d_kitti::ObjectType;
 
-use crate::estimator::{GroundConfig, GroundEstimator, StereoCamera};
+use crate::estimator::{GroundEstimator, Mode, StereoCamera, StereoInput};
 use crate::mlp::Mlp;
 use crate::plane::{self, Moments};
 
-/// One loaded frame.
-#[derive(Debug)]
-pub struct Frame {
-    pub id: String,
-    pub width: usize,
-    pub height: usize,
-    pub left_rgb: Vec<u8>,
-    pub right_rgb: Option<Vec<u8>>,
-    pub calib: Calibration,
-    /// LIDAR points in the rectified camera frame.
-    pub lidar_rect: Option<Vec<[f32; 4]>>,
+/// One KITTI frame as the depth stage publishes it: the `DepthFrame` header and payload (disparity,
+/// stereo points, LIDAR points in the rectified camera frame, and the left image).
+#[derive(Debug, Clone, Copy)]
+pub struct DepthFrameRef<'a> {
+    pub header: &'a DepthHeader,
+    pub payload: &'a [f32],
 }
 
-impl Frame {
+impl<'a> DepthFrameRef<'a> {
+    /// The validated view of the payload.
+    pub fn view(&self) -> Result<prop3d_frames::DepthView<'a>> {
+        DepthFrame::view(self.header, self.payload).context("depth frame")
+    }
+
+    /// The left camera pair of the frame's calibration.
     pub fn camera(&self) -> Result<StereoCamera> {
-        let (p2, p3, _, _) = self.calib.to_arrays();
-        StereoCamera::from_projections(&p2, &p3)
-            .with_context(|| format!("frame {}: calibration", self.id))
+        StereoCamera::from_projections(&self.header.calib.p2, &self.header.calib.p3)
+            .context("calibration")
     }
-}
 
-/// Split `DIR/ID` into the dataset folder and the frame id.
-pub fn split_frame_arg(frame: &Path) -> Result<(PathBuf, String)> {
-    let id = frame
-        .file_name()
-        .and_then(|s| s.to_str())
-        .with_context(|| format!("--frame {}: expected DIR/ID", frame.display()))?
-        .to_owned();
-    let dir = frame
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."))
-        .to_path_buf();
-    Ok((dir, id))
-}
-
-/// Load a frame of a KITTI object- or road-layout folder. `need_right` / `need_lidar` make the
-/// corresponding file mandatory; otherwise it is loaded when present.
-pub fn load_frame(dir: &Path, id: &str, need_right: bool, need_lidar: bool) -> Result<Frame> {
-    let layout = ObjectLayout::new(dir);
-    let left_path = layout.image_2(id);
-    let left = prop3d_kitti::read_png(&left_path)?;
-    if left.channels != 3 {
-        bail!(
-            "{}: expected an RGB image, got {} channels",
-            left_path.display(),
-            left.channels
-        );
-    }
-    let (width, height) = (left.width as usize, left.height as usize);
-    let right_path = layout.image_3(id);
-    let right_rgb = if need_right || right_path.exists() {
-        let right = prop3d_kitti::read_png(&right_path)?;
-        if right.width != left.width || right.height != left.height || right.channels != 3 {
-            bail!(
-                "{}: {}x{}x{} does not match the left image {}x{}x3",
-                right_path.display(),
-                right.width,
-                right.height,
-                right.channels,
-                width,
-                height
-            );
+    /// The classifier's input: the left image and the disparity map.
+    pub fn stereo_input(&self) -> Result<StereoInput<'a>> {
+        let view = self.view()?;
+        if self.header.width == 0 || view.image.is_empty() {
+            bail!("the depth frame has no disparity map or no left image");
         }
-        Some(right.data)
-    } else {
-        None
-    };
-    let calib = prop3d_kitti::read_object_calib(&layout.calib(id))?;
-    let velo_path = layout.velodyne(id);
-    let lidar_rect = if need_lidar || velo_path.exists() {
-        let velo = prop3d_kitti::read_velodyne(&velo_path)?;
-        let mut rect = vec![[0.0f32; 4]; velo.len()];
-        calib.velo_points_to_rect(&velo, &mut rect);
-        Some(rect)
-    } else {
-        None
-    };
-    Ok(Frame {
-        id: id.to_owned(),
-        width,
-        height,
-        left_rgb: left.data,
-        right_rgb,
-        calib,
-        lidar_rect,
-    })
-}
-
-/// Stereo disparity of the left image with the depth stage's SGM (default configuration).
-#[derive(Debug)]
-pub struct StereoDepth {
-    sgm: prop3d_depth::sgm::Sgm,
-    gl: Vec<u8>,
-    gr: Vec<u8>,
-    pub disparity: Vec<f32>,
-}
-
-impl StereoDepth {
-    pub fn new(width: usize, height: usize) -> Result<Self> {
-        let sgm =
-            prop3d_depth::sgm::Sgm::new(width, height, prop3d_depth::sgm::SgmConfig::default())
-                .context("creating the SGM matcher")?;
-        Ok(Self {
-            sgm,
-            gl: vec![0; width * height],
-            gr: vec![0; width * height],
-            disparity: vec![0.0; width * height],
+        Ok(StereoInput {
+            image: view.image,
+            channels: PixelFormat::from_u32(self.header.image_format)
+                .map_or(3, PixelFormat::channels),
+            disparity: Some(view.disparity),
         })
     }
 
-    pub fn compute(&mut self, left_rgb: &[u8], right_rgb: &[u8]) -> Result<&[f32]> {
-        prop3d_depth::sgm::rgb_to_gray(left_rgb, &mut self.gl).context("left image to grey")?;
-        prop3d_depth::sgm::rgb_to_gray(right_rgb, &mut self.gr).context("right image to grey")?;
-        self.sgm
-            .compute(&self.gl, &self.gr, &mut self.disparity)
-            .context("SGM")?;
-        Ok(&self.disparity)
+    /// The frame's LIDAR points (rectified camera frame, cropped as the depth stage crops them).
+    pub fn lidar_points(&self) -> Result<&'a [[f32; 4]]> {
+        Ok(self.view()?.lidar_points.as_chunks::<4>().0)
     }
 
+    /// The disparity map's (= the image's) size.
     pub fn size(&self) -> (usize, usize) {
-        (self.sgm.width(), self.sgm.height())
+        (self.header.width as usize, self.header.height as usize)
     }
 }
 
-/// Disparity for a frame: SGM, reusing `cache` when the size matches.
-pub fn stereo_disparity<'a>(
-    frame: &Frame,
-    cache: &'a mut Option<StereoDepth>,
-) -> Result<&'a [f32]> {
-    let right = frame
-        .right_rgb
-        .as_ref()
-        .with_context(|| format!("frame {}: no right image (image_3)", frame.id))?;
-    if cache
-        .as_ref()
-        .is_none_or(|c| c.size() != (frame.width, frame.height))
-    {
-        *cache = Some(StereoDepth::new(frame.width, frame.height)?);
-    }
-    let Some(sd) = cache.as_mut() else {
-        bail!("SGM cache")
-    };
-    sd.compute(&frame.left_rgb, right)
+/// Where the offline commands get depth: the depth stage's own output for a KITTI frame. This crate
+/// does not run the depth stage (no stage crate depends on another); `prop3d-pipeline` implements this
+/// with the depth stage's processor and the pipeline's `[depth]` config, so that the road classifier is
+/// trained and evaluated on the depth frames the daemon gets.
+pub trait DepthFrames {
+    /// The depth frame of frame `id` of the KITTI object- or road-layout folder `dir`, in `mode`, carrying
+    /// the left image. With `disparity` (a KITTI disparity PNG, value / 256) that map takes the place of
+    /// the depth stage's stereo matching (development: ground-truth disparity).
+    fn depth_frame(
+        &mut self,
+        dir: &Path,
+        id: &str,
+        mode: Mode,
+        disparity: Option<&Path>,
+    ) -> Result<DepthFrameRef<'_>>;
 }
 
 /// A ground-truth plane: total least squares through the footprints (4 bottom corners) of the labelled
@@ -184,11 +102,10 @@ pub const GROUND_BAND_M: f32 = 0.15;
 
 pub fn lidar_labels(
     est: &mut GroundEstimator,
-    frame: &Frame,
+    lidar: &[[f32; 4]],
     cam: &StereoCamera,
     out: &mut Vec<Option<bool>>,
 ) -> Option<[f32; 4]> {
-    let lidar = frame.lidar_rect.as_ref()?;
     let res = est.process_lidar(0, lidar);
     if res.flags != crate::FLAG_VALID {
         return None;
@@ -280,12 +197,6 @@ pub fn mask_labels(
     }));
 }
 
-/// An estimator with a model that is never used (LIDAR mode and label derivation).
-pub fn estimator_for(cfg: GroundConfig, mlp: Mlp, frame: &Frame) -> Result<GroundEstimator> {
-    GroundEstimator::new(cfg, mlp, frame.width, frame.height)
-        .with_context(|| format!("frame {}: creating the estimator", frame.id))
-}
-
 /// A placeholder network for label derivation and LIDAR mode, where no classification happens.
 pub fn unused_mlp() -> Mlp {
     use crate::features::FEATURE_DIM;
@@ -298,20 +209,6 @@ pub fn unused_mlp() -> Mlp {
         b2: 0.0,
         threshold: 0.5,
     }
-}
-
-/// Find `rel` (e.g. `deploy/models/ground-mlp-v1.json`) in the current directory or an ancestor, then
-/// next to this crate's workspace.
-pub fn find_upwards(rel: &str) -> Option<PathBuf> {
-    let from_cwd = std::env::current_dir()
-        .ok()
-        .and_then(|d| d.ancestors().map(|a| a.join(rel)).find(|p| p.exists()));
-    from_cwd.or_else(|| {
-        Path::new(env!("CARGO_MANIFEST_DIR"))
-            .ancestors()
-            .map(|a| a.join(rel))
-            .find(|p| p.exists())
-    })
 }
 
 /// The frames of `stereo2015_to_object.txt` with their split (`train` / `val`).

@@ -126,27 +126,35 @@ fn lidar_mode_publishes_fallback_then_valid_planes() {
         .expect("daemon exits cleanly");
 }
 
+/// A real frame in stereo mode: its left image and its ground-truth disparity (KITTI stereo 2015,
+/// `disp_occ_0`; this crate does not run the depth stage, whose SGM output `prop3d-pipeline`'s tests
+/// feed to this stage instead), against the LIDAR fit of the same frame.
 #[test]
 fn stereo_mode_pairs_image_and_depth_of_a_real_frame() {
     let Some(kitti) = prop3d_kitti::kitti_root() else {
         eprintln!("shared/data/kitti not found: skipping");
         return;
     };
-    let frame =
-        prop3d_ground::data::load_frame(&kitti.join("object/training"), "000107", true, true)
-            .expect("frame");
-    let mut sgm = None;
-    let disp = prop3d_ground::data::stereo_disparity(&frame, &mut sgm)
-        .expect("sgm")
-        .to_vec();
-    let (p2, p3, r0, tr) = frame.calib.to_arrays();
+    // 007322 = stereo 2015 000046_10, a val-split frame with image_3, velodyne and disp_occ_0.
+    let layout = prop3d_kitti::ObjectLayout::new(kitti.join("object/training"));
+    let id = "007322";
+    let left = prop3d_kitti::read_png(&layout.image_2(id)).expect("image_2");
+    let disp = prop3d_kitti::read_disparity_png(
+        &kitti
+            .join("object/training/disp_occ_0")
+            .join(format!("{id}.png")),
+    )
+    .expect("disp_occ_0");
+    let c = prop3d_kitti::read_object_calib(&layout.calib(id)).expect("calib");
+    let (p2, p3, r0, tr) = c.to_arrays();
     let calib = Calib {
         p2,
         p3,
         r0_rect: r0,
         tr_velo_to_cam: tr,
     };
-    let (w, h) = (frame.width as u32, frame.height as u32);
+    let (w, h) = (left.width, left.height);
+    assert_eq!((disp.width, disp.height), (w, h));
     let prefix = format!("ground-test-stereo-{}", std::process::id());
     let stop = Arc::new(AtomicBool::new(false));
     let daemon = spawn(&prefix, InputMode::Stereo, stop.clone());
@@ -156,8 +164,8 @@ fn stereo_mode_pairs_image_and_depth_of_a_real_frame() {
         .expect("publisher");
     let ground = bus.subscriber(GROUND).expect("subscriber");
     // Wire v2: the depth frame carries the left image the ground stage classifies.
-    let mut payload = disp.clone();
-    prop3d_frames::DepthFrame::append_image(&mut payload, &frame.left_rgb);
+    let mut payload = disp.data.clone();
+    prop3d_frames::DepthFrame::append_image(&mut payload, &left.data);
     let p = plane_of(&ground, 10, || {
         let dh = DepthHeader {
             frame: FrameHeader::new(10, 1000),
@@ -178,13 +186,17 @@ fn stereo_mode_pairs_image_and_depth_of_a_real_frame() {
     });
     assert_eq!(p.flags, GroundPlane::VALID, "{p:?}");
     // Against the LIDAR fit of the same frame.
-    let mut est = prop3d_ground::data::estimator_for(
+    let velo = prop3d_kitti::read_velodyne(&layout.velodyne(id)).expect("velodyne");
+    let mut rect = vec![[0f32; 4]; velo.len()];
+    c.velo_points_to_rect(&velo, &mut rect);
+    let mut est = prop3d_ground::GroundEstimator::new(
         Default::default(),
         prop3d_ground::data::unused_mlp(),
-        &frame,
+        w as usize,
+        h as usize,
     )
     .expect("estimator");
-    let lidar = est.process_lidar(0, frame.lidar_rect.as_deref().expect("lidar"));
+    let lidar = est.process_lidar(0, &rect);
     let plane = [p.normal[0], p.normal[1], p.normal[2], p.offset];
     assert!(
         prop3d_ground::plane::normal_angle_deg(&plane, &lidar.plane) < 2.0,

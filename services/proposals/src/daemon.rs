@@ -97,10 +97,7 @@ pub struct Processor {
 
 impl Processor {
     pub fn new(section: &ProposalsSection, mode: InputMode) -> anyhow::Result<Self> {
-        let cloud = match mode {
-            InputMode::Stereo => CloudKind::Stereo,
-            InputMode::Lidar | InputMode::Hybrid => CloudKind::Lidar,
-        };
+        let cloud = cloud_kind(mode);
         let dir = section.model_dir.clone().unwrap_or_else(default_model_dir);
         let model = ProposalModel::load(&dir, section.variant, cloud)
             .with_context(|| format!("loading the proposal model from {}", dir.display()))?;
@@ -133,20 +130,9 @@ impl Processor {
         payload: &[f32],
         plane: &[prop3d_frames::GroundPlane],
     ) -> Result<usize, Drop> {
-        let view = DepthFrame::view(depth, payload)?;
-        let pts = match self.cloud {
-            CloudKind::Stereo => view.stereo_points,
-            CloudKind::Lidar => view.lidar_points,
-        };
-        let (points, _) = pts.as_chunks::<4>();
+        let (points, cam) = frame_input(depth, payload, self.cloud, self.image)?;
         let gp = plane.first().ok_or(Drop::NoPlane)?;
         let coeffs = [gp.normal[0], gp.normal[1], gp.normal[2], gp.offset];
-        let (w, h) = if depth.width > 0 && depth.height > 0 {
-            (depth.width, depth.height)
-        } else {
-            self.image
-        };
-        let cam = Camera::new(&depth.calib.p2, w, h)?;
         let (n, stats) = self.stage.process(points, coeffs, cam, &mut self.out)?;
         tracing::debug!(
             frame = depth.frame.frame_id,
@@ -159,6 +145,39 @@ impl Processor {
         );
         Ok(n)
     }
+}
+
+/// The cloud a mode scores.
+pub fn cloud_kind(mode: InputMode) -> CloudKind {
+    match mode {
+        InputMode::Stereo => CloudKind::Stereo,
+        InputMode::Lidar | InputMode::Hybrid => CloudKind::Lidar,
+    }
+}
+
+/// What the stage takes from a depth frame: the cloud it scores (the stereo points, or the LIDAR points
+/// in LIDAR and hybrid modes) and the camera its 2D boxes refer to (the disparity map's size, else
+/// `image`, the configured `[proposals] image_width/height`). The offline commands (`prop3d-pipeline`)
+/// call it too, so that training and evaluation give the stage what the daemon gives it.
+pub fn frame_input<'a>(
+    depth: &'a DepthHeader,
+    payload: &'a [f32],
+    cloud: CloudKind,
+    image: (u32, u32),
+) -> Result<(&'a [[f32; 4]], Camera), Drop> {
+    let view = DepthFrame::view(depth, payload)?;
+    let pts = match cloud {
+        CloudKind::Stereo => view.stereo_points,
+        CloudKind::Lidar => view.lidar_points,
+    };
+    let (points, _) = pts.as_chunks::<4>();
+    let (w, h) = if depth.width > 0 && depth.height > 0 {
+        (depth.width, depth.height)
+    } else {
+        image
+    };
+    let cam = Camera::new(&depth.calib.p2, w, h)?;
+    Ok((points, cam))
 }
 
 /// Runs the stage until SIGTERM/SIGINT.

@@ -7,7 +7,9 @@
 //! - [`nms`]: greedy 2D NMS (delta = 0.75); [`stage`]: the per-frame stage (`new` allocates, `process`
 //!   does not).
 //! - Learning (Sec. 3.3): [`templates`] (size clustering), [`priors`] (MLE), [`ssvm`] (structured SVM
-//!   with the 3D-IoU loss); [`model`]: the artefact files under `deploy/models/`.
+//!   with the 3D-IoU loss); [`model`]: the artefact files under `deploy/models/`. The training frames
+//!   come through [`offline::FrameSource`], which `prop3d-pipeline` implements with the depth and ground
+//!   stages' processors: this crate depends on no other stage crate.
 //!
 //! The library knows nothing about iceoryx2: points are `&[[f32; 4]]` in rectified camera coordinates, the
 //! plane is `[f32; 4]`, outputs go to caller-provided slices.

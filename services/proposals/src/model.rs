@@ -336,14 +336,8 @@ impl ProposalModel {
     }
 }
 
-/// `deploy/models` of this repository, found by walking up from the crate directory.
+/// The folder of the proposal model files: the `deploy/models` holding [`TEMPLATES_FILE`], found by the
+/// workspace's one model lookup ([`prop3d_config::models`]).
 pub fn default_model_dir() -> PathBuf {
-    let here = Path::new(env!("CARGO_MANIFEST_DIR"));
-    for dir in here.ancestors() {
-        let d = dir.join("deploy/models");
-        if d.join(TEMPLATES_FILE).is_file() {
-            return d;
-        }
-    }
-    PathBuf::from("deploy/models")
+    prop3d_config::models::model_dir_with(TEMPLATES_FILE)
 }

@@ -7,21 +7,11 @@
 //! either area, so its width is at least `delta * max(w1, w2)`, and it is at most `(w1 + w2)/2 - |dx|`);
 //! [`Nms`] buckets kept boxes so that a query visits only boxes that can pass that test.
 //! [`nms_reference`] is the quadratic oracle.
+//!
+//! The IoU value is `prop3d_geometry::iou2d` (the one definition of the workspace); the hot loop tests
+//! `iou2d(a, b) >= delta` in the division-free form of [`iou_at_least`].
 
 const NONE: u32 = u32::MAX;
-
-/// 2D IoU of `[x1, y1, x2, y2]` boxes (continuous areas).
-#[inline]
-pub fn iou2d(a: &[f32; 4], b: &[f32; 4]) -> f32 {
-    let iw = a[2].min(b[2]) - a[0].max(b[0]);
-    let ih = a[3].min(b[3]) - a[1].max(b[1]);
-    if iw <= 0.0 || ih <= 0.0 {
-        return 0.0;
-    }
-    let i = iw * ih;
-    let u = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - i;
-    if u <= 0.0 { 0.0 } else { i / u }
-}
 
 /// Greedy NMS state for up to `capacity` kept boxes. Allocated once.
 ///
@@ -339,7 +329,9 @@ impl NmsLists {
     }
 }
 
-/// `iou2d(a, b) >= delta` without the division (`I >= delta * U`).
+/// `prop3d_geometry::iou2d(a, b) >= delta` without the division (`I >= delta * U`), for the boxes NMS
+/// is offered (`x2 > x1`, `y2 > y1`, where `iou2d`'s clamping of inverted boxes' areas never applies):
+/// the hot path of NMS, so the same intersection and union as `iou2d` but no division.
 #[inline]
 fn iou_at_least(a: &[f32; 4], b: &[f32; 4], delta: f32) -> bool {
     let iw = a[2].min(b[2]) - a[0].max(b[0]);
@@ -373,6 +365,7 @@ pub fn nms_reference(boxes: &[[f32; 4]], delta: f32, k: usize) -> Vec<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use prop3d_geometry::iou2d;
 
     fn random_boxes(seed: u64, n: usize) -> Vec<[f32; 4]> {
         let mut s = seed;
@@ -422,11 +415,21 @@ mod tests {
     }
 
     #[test]
-    fn iou2d_hand_example() {
+    fn iou_at_least_is_iou2d_at_least() {
         // Two 10x10 boxes offset by 5 in x: intersection 50, union 150.
-        let a = [0.0, 0.0, 10.0, 10.0];
+        let a = [0.0f32, 0.0, 10.0, 10.0];
         let b = [5.0, 0.0, 15.0, 10.0];
         assert!((iou2d(&a, &b) - 1.0 / 3.0).abs() < 1e-6);
-        assert_eq!(iou2d(&a, &[20.0, 20.0, 30.0, 30.0]), 0.0);
+        assert!(iou_at_least(&a, &b, 0.33) && !iou_at_least(&a, &b, 0.34));
+        assert!(!iou_at_least(&a, &[20.0, 20.0, 30.0, 30.0], 0.01));
+        for (i, p) in random_boxes(7, 400).windows(2).enumerate() {
+            for delta in [0.3f32, 0.5, 0.75, 0.9] {
+                let v = iou2d(&p[0], &p[1]);
+                // Same decision away from the threshold's rounding.
+                if (v - delta).abs() > 1e-5 {
+                    assert_eq!(iou_at_least(&p[0], &p[1], delta), v >= delta, "pair {i}");
+                }
+            }
+        }
     }
 }

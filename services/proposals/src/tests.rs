@@ -322,7 +322,7 @@ fn best_proposal_recovers_a_box_on_the_plane() {
         }
         for i in 0..n {
             for j in i + 1..n {
-                assert!(crate::nms::iou2d(&out[i].bbox2d, &out[j].bbox2d) < 0.75);
+                assert!(prop3d_geometry::iou2d(&out[i].bbox2d, &out[j].bbox2d) < 0.75);
             }
         }
     }

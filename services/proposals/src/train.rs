@@ -6,7 +6,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use prop3d_ground::estimator::Mode;
+use prop3d_config::InputMode as Mode;
 use prop3d_kitti::Object;
 
 use prop3d_geometry::{Box3d, box3d_iou};
@@ -17,7 +17,7 @@ use crate::model::{
     CLASS_NAMES, PRIORS_FILE, PriorsFile, ProposalModel, TEMPLATES_FILE, TemplatesFile, Variant,
     Weights, WeightsFile, default_model_dir, write_toml,
 };
-use crate::offline::{FrameLoader, PlaneSource};
+use crate::offline::FrameSource;
 use crate::priors::{gaussian_mle, height_above, height_prior};
 use crate::ssvm::{self, Pair, Problem, SsvmConfig};
 use crate::stage::{CandidateBox, ProposalStage, StageConfig};
@@ -44,6 +44,10 @@ pub struct DataArgs {
     /// Output model folder (default: deploy/models).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Pipeline TOML whose `[depth]` and `[ground]` make the training frames' clouds and planes (as in
+    /// `prop3d run`); absent: the defaults.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
 }
 
 /// Resolved data paths.
@@ -222,8 +226,8 @@ pub struct PriorsArgs {
     pub data: DataArgs,
 }
 
-/// `prop3d train priors`.
-pub fn train_priors(args: &PriorsArgs) -> Result<()> {
+/// `prop3d train priors`; `frames` gives the LIDAR-mode road planes (the pipeline's own: `prop3d-pipeline`).
+pub fn train_priors(args: &PriorsArgs, frames: &mut dyn FrameSource) -> Result<()> {
     let p = args.data.resolve()?;
     let labels = split_labels(&p)?;
     let mut heights: [Vec<f64>; 3] = Default::default();
@@ -240,11 +244,10 @@ pub fn train_priors(args: &PriorsArgs) -> Result<()> {
     // sigma_road: distance of the objects from the plane the ground stage estimates (LIDAR mode) on the
     // split's LIDAR frames.
     let ids = split_lidar_frames(&p)?;
-    let mut loader = FrameLoader::new(Mode::Lidar, PlaneSource::Estimate, None);
     let mut dist = Vec::new();
     let mut used = 0;
     for id in &ids {
-        let f = loader.load(&p.frames, id)?;
+        let f = frames.load(&p.frames, id, Mode::Lidar)?;
         if f.plane_flags & 1 == 0 {
             continue;
         }
@@ -295,7 +298,8 @@ pub fn train_priors(args: &PriorsArgs) -> Result<()> {
     let _ = writeln!(
         card,
         "- sigma_road: {} objects on the {} of {} train-split LIDAR frames where the ground stage's LIDAR fit \
-         was valid (plane = the pipeline's own estimate, not planes/*.txt).",
+         was valid (plane = the pipeline's own estimate: `prop3d-pipeline` runs the depth and ground stages' \
+         processors on the LIDAR cloud, as `prop3d run` does; not planes/*.txt).",
         dist.len(),
         used,
         ids.len()
@@ -373,22 +377,24 @@ fn cand_box3d(c: &CandidateBox) -> Box3d {
 }
 
 impl KittiProblem {
-    /// Loads the frames, scores them once and precomputes the overlaps and targets.
+    /// Loads the frames (in `mode`, from `frames`), scores them once and precomputes the overlaps and
+    /// targets.
     pub fn new(
         mut stage: ProposalStage,
-        loader: &mut FrameLoader,
+        frames: &mut dyn FrameSource,
+        mode: Mode,
         dir: &Path,
         ids: &[String],
         labels: &BTreeMap<String, Vec<Object>>,
         variant: Variant,
     ) -> Result<Self> {
-        let mut frames = Vec::new();
+        let mut kept = Vec::new();
         let (mut skipped, mut used) = (0, 0);
         let spec = stage.grids().spec().clone();
         let d = stage.grids().dims();
         for id in ids {
-            let f = loader.load(dir, id)?;
-            let camera = Camera::new(&f.p2(), f.width, f.height)?;
+            let f = frames.load(dir, id, mode)?;
+            let camera = f.camera;
             stage
                 .score(&f.points, f.plane, camera)
                 .with_context(|| format!("frame {id}: scoring"))?;
@@ -460,7 +466,7 @@ impl KittiProblem {
                 n.dedup_by_key(|e| e.0);
             }
             if !targets.is_empty() {
-                frames.push(TrainFrame {
+                kept.push(TrainFrame {
                     id: id.clone(),
                     points: f.points,
                     plane: f.plane,
@@ -473,7 +479,7 @@ impl KittiProblem {
         let total = stage.candidate_id(0, stage.grids().dims().nx, 0);
         Ok(Self {
             stage,
-            frames,
+            frames: kept,
             near_mask: vec![false; total],
             negatives: 1,
             heap: std::collections::BinaryHeap::new(),
@@ -594,12 +600,13 @@ pub struct WeightsArgs {
     pub negatives: usize,
 }
 
-/// `prop3d train weights`.
-pub fn train_weights(args: &WeightsArgs) -> Result<()> {
+/// `prop3d train weights`; `frames` gives the clouds and planes of `args.mode` (the pipeline's own:
+/// `prop3d-pipeline`).
+pub fn train_weights(args: &WeightsArgs, frames: &mut dyn FrameSource) -> Result<()> {
     let p = args.data.resolve()?;
     let labels = split_labels(&p)?;
     let variant: Variant = args.variant.into();
-    let cloud = crate::cli::cloud_kind(args.mode);
+    let cloud = crate::daemon::cloud_kind(args.mode);
     let layout = prop3d_kitti::ObjectLayout::new(&p.frames);
     let mut ids: Vec<String> = split_lidar_frames(&p)?;
     if args.mode != Mode::Lidar {
@@ -628,9 +635,9 @@ pub fn train_weights(args: &WeightsArgs) -> Result<()> {
         variant,
     );
     let stage = ProposalStage::new(StageConfig::default(), &model, 1242, 376)?;
-    let mut loader = FrameLoader::new(args.mode, PlaneSource::Estimate, None);
     let t0 = std::time::Instant::now();
-    let mut problem = KittiProblem::new(stage, &mut loader, &p.frames, &ids, &labels, variant)?;
+    let mut problem =
+        KittiProblem::new(stage, frames, args.mode, &p.frames, &ids, &labels, variant)?;
     problem.negatives = args.negatives;
     println!(
         "{} frames ({} with targets), {} targets, {} ground-truth boxes skipped, prepared in {:.1} s",
@@ -697,7 +704,8 @@ pub fn train_weights(args: &WeightsArgs) -> Result<()> {
     let _ = writeln!(
         card,
         "- Data: {} train-split frames of `{}` with {} clouds ({} with targets; {} targets, {} boxes \
-         skipped); labels `{}`; planes from the ground stage.",
+         skipped); labels `{}`; clouds and planes as the pipeline computes them (`prop3d-pipeline`: the \
+         depth and ground stages' processors, `[depth]` and `[ground]` of {}).",
         ids.len(),
         p.split.display(),
         match cloud {
@@ -707,7 +715,11 @@ pub fn train_weights(args: &WeightsArgs) -> Result<()> {
         problem.examples(),
         problem.used,
         problem.skipped,
-        p.labels.display()
+        p.labels.display(),
+        args.data
+            .config
+            .as_ref()
+            .map_or("the defaults".to_owned(), |c| format!("`{}`", c.display()))
     );
     if let (Some(a), Some(b)) = (hist.first(), hist.last()) {
         let _ = writeln!(

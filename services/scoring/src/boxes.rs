@@ -1,11 +1,11 @@
-//! The box arithmetic of the scoring stage: the paper's 3D delta parametrisation (Sec. 4.2), the
-//! alpha / rotation_y conversion, context boxes, top-N selection and per-class NMS.
+//! The box arithmetic of the scoring stage: the paper's 3D delta parametrisation (Sec. 4.2), context
+//! boxes, top-N selection and per-class NMS. The 2D IoU and the alpha / rotation_y conversion are
+//! `prop3d_geometry`'s (`iou2d`, `alpha`, `rotation_y_from_alpha`), shared with the other stages.
 //!
 //! Everything here works on caller-owned buffers: no allocation.
 
-use std::f32::consts::PI;
-
 use prop3d_frames::{Detection, Proposal};
+use prop3d_geometry::iou2d;
 
 /// Deltas that would make a size grow by more than e^4 (55x) are clamped (as Fast R-CNN clamps at
 /// ln(1000/16)): a wild regression output must not overflow into an infinite box.
@@ -45,30 +45,6 @@ impl KittiBox {
         let (s, c) = (s.abs(), c.abs());
         [l * c + w * s, h, l * s + w * c]
     }
-}
-
-/// Wraps an angle into (-pi, pi].
-pub fn wrap_angle(a: f32) -> f32 {
-    if !a.is_finite() {
-        return 0.0;
-    }
-    let mut x = a % (2.0 * PI);
-    if x <= -PI {
-        x += 2.0 * PI;
-    } else if x > PI {
-        x -= 2.0 * PI;
-    }
-    x
-}
-
-/// KITTI observation angle: alpha = rotation_y - atan2(x, z), wrapped.
-pub fn alpha_from_rotation_y(rotation_y: f32, location: [f32; 3]) -> f32 {
-    wrap_angle(rotation_y - location[0].atan2(location[2]))
-}
-
-/// The inverse: rotation_y = alpha + atan2(x, z), wrapped.
-pub fn rotation_y_from_alpha(alpha: f32, location: [f32; 3]) -> f32 {
-    wrap_angle(alpha + location[0].atan2(location[2]))
 }
 
 /// Regression targets of box `g` relative to proposal `p`: (tx, ty, tz, th, tw, tl).
@@ -123,17 +99,6 @@ pub fn context_box(b: [f32; 4], factor: f32, width: f32, height: f32) -> [f32; 4
         (cx + hw).clamp(0.0, width - 1.0),
         (cy + hh).clamp(0.0, height - 1.0),
     ]
-}
-
-/// IoU of two x1, y1, x2, y2 boxes (KITTI's continuous convention: area = (x2-x1)(y2-y1)).
-pub fn iou2d(a: &[f32; 4], b: &[f32; 4]) -> f32 {
-    let iw = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
-    let ih = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
-    let inter = iw * ih;
-    let ua = (a[2] - a[0]).max(0.0) * (a[3] - a[1]).max(0.0)
-        + (b[2] - b[0]).max(0.0) * (b[3] - b[1]).max(0.0)
-        - inter;
-    if ua > 0.0 { inter / ua } else { 0.0 }
 }
 
 /// Picks the proposals the network scores: at most `n` in all, the best of each class group in turn
@@ -210,6 +175,7 @@ pub fn nms_per_class(dets: &mut [Detection], iou: f32, max_keep: usize) -> usize
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::f32::consts::PI;
 
     fn car() -> KittiBox {
         KittiBox {
@@ -289,21 +255,21 @@ mod tests {
 
     #[test]
     fn alpha_and_rotation_y_convert_both_ways() {
+        use prop3d_geometry::{alpha, rotation_y_from_alpha, wrap_angle};
         // Straight ahead (x = 0): alpha = rotation_y.
-        assert!((alpha_from_rotation_y(0.5, [0.0, 1.0, 10.0]) - 0.5).abs() < 1e-6);
+        assert!((alpha(0.5f32, 0.0, 10.0) - 0.5).abs() < 1e-6);
         // 45 degrees to the right (x = z): alpha = ry - pi/4.
-        let a = alpha_from_rotation_y(0.0, [10.0, 1.0, 10.0]);
+        let a = alpha(0.0f32, 10.0, 10.0);
         assert!((a + PI / 4.0).abs() < 1e-6, "{a}");
         // Wrapping: ry = 3.0 rad at x = -z gives 3.0 + pi/4 -> wrapped below -pi/2.
-        let a = alpha_from_rotation_y(3.0, [-10.0, 1.0, 10.0]);
+        let a = alpha(3.0f32, -10.0, 10.0);
         assert!((a - (3.0 + PI / 4.0 - 2.0 * PI)).abs() < 1e-5, "{a}");
         for &(ry, x, z) in &[
             (0.3f32, 4.0f32, 12.0f32),
             (-2.9, -7.0, 30.0),
             (3.1, 1.0, 5.0),
         ] {
-            let loc = [x, 1.6, z];
-            let back = rotation_y_from_alpha(alpha_from_rotation_y(ry, loc), loc);
+            let back = rotation_y_from_alpha(alpha(ry, x, z), x, z);
             assert!((wrap_angle(back - ry)).abs() < 1e-5, "{ry} -> {back}");
         }
         assert!((wrap_angle(-PI) - PI).abs() < 1e-6);

@@ -96,24 +96,13 @@ impl Default for ScoringSection {
 }
 
 impl ScoringSection {
-    /// The model file: `model`, else the shipped one.
+    /// The model file: `model`, else the shipped one ([`DEFAULT_MODEL`] found by the workspace's one
+    /// model lookup, [`prop3d_config::models`]).
     pub fn model_path(&self) -> PathBuf {
         self.model
             .clone()
-            .unwrap_or_else(|| default_model_dir().join(DEFAULT_MODEL))
+            .unwrap_or_else(|| prop3d_config::model_path(DEFAULT_MODEL))
     }
-}
-
-/// deploy/models of the source tree this binary was built from (or ./deploy/models).
-pub fn default_model_dir() -> PathBuf {
-    let here = Path::new(env!("CARGO_MANIFEST_DIR"));
-    for dir in here.ancestors() {
-        let d = dir.join("deploy/models");
-        if d.is_dir() {
-            return d;
-        }
-    }
-    PathBuf::from("deploy/models")
 }
 
 /// One frame's left image, copied out of shared memory.

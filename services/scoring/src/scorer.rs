@@ -15,10 +15,7 @@ use prop3d_frames::{Calib, Detection, ObjectClass, Proposal};
 use prop3d_geometry::{Box3d, Calibration};
 use serde::Deserialize;
 
-use crate::boxes::{
-    KittiBox, alpha_from_rotation_y, context_box, decode, nms_per_class, rotation_y_from_alpha,
-    select_top,
-};
+use crate::boxes::{KittiBox, context_box, decode, nms_per_class, select_top};
 use crate::contract::{self, Channels, ContractError, ModelInfo, N_CLASSES, N_DELTAS};
 use crate::image::Resampler;
 use crate::runtime::{self, RuntimeError, SessionOptions};
@@ -473,9 +470,10 @@ impl Scorer {
                 let alpha = if co.is_finite() && si.is_finite() && (co != 0.0 || si != 0.0) {
                     si.atan2(co)
                 } else {
-                    alpha_from_rotation_y(p.rotation_y, b.location)
+                    prop3d_geometry::alpha(p.rotation_y, b.location[0], b.location[2])
                 };
-                let rotation_y = rotation_y_from_alpha(alpha, b.location);
+                let rotation_y =
+                    prop3d_geometry::rotation_y_from_alpha(alpha, b.location[0], b.location[2]);
                 let b3 = Box3d::new(
                     [
                         b.location[0] as f64,
@@ -497,7 +495,7 @@ impl Scorer {
                 self.candidates.push(Detection {
                     class: *class as u32,
                     score,
-                    alpha: alpha_from_rotation_y(rotation_y, b.location),
+                    alpha: prop3d_geometry::alpha(rotation_y, b.location[0], b.location[2]),
                     location: b.location,
                     size: b.size,
                     rotation_y,

@@ -4,7 +4,7 @@
 mod common;
 
 use prop3d_frames::{Detection, DetectionHeader, DetectionSet, FrameHeader, Message};
-use prop3d_scoring::boxes::iou2d;
+use prop3d_geometry::iou2d;
 use prop3d_scoring::contract::Channels;
 use prop3d_scoring::{FrameInput, Scorer, ScoringParams};
 
@@ -58,7 +58,7 @@ fn tiny_rgb_model_scores_a_real_frame() {
         assert!(d.bbox2d[0] >= 0.0 && d.bbox2d[2] <= f.width as f32);
         assert!(d.size.iter().all(|v| *v > 0.0));
         // alpha and rotation_y agree with the location.
-        let a = prop3d_scoring::boxes::alpha_from_rotation_y(d.rotation_y, d.location);
+        let a = prop3d_geometry::alpha(d.rotation_y, d.location[0], d.location[2]);
         assert!((a - d.alpha).abs() < 1e-4);
     }
     // Per-class NMS left no overlapping pair.

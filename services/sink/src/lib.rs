@@ -270,18 +270,6 @@ fn kitti_row(out: &mut String, r: Row<'_>) {
     );
 }
 
-fn alpha_of(ry: f32, loc: &[f32; 3]) -> f32 {
-    let a = ry - loc[0].atan2(loc[2]);
-    // Normalise to (-pi, pi].
-    let two_pi = std::f32::consts::TAU;
-    let a = a - two_pi * ((a + std::f32::consts::PI) / two_pi).floor();
-    if a <= -std::f32::consts::PI {
-        a + two_pi
-    } else {
-        a
-    }
-}
-
 impl ResultRows for ProposalSet {
     fn write_rows(payload: &[Proposal], out: &mut String) {
         for p in payload {
@@ -291,7 +279,7 @@ impl ResultRows for ProposalSet {
                 size: &p.size,
                 loc: &p.location,
                 ry: p.yaw,
-                alpha: alpha_of(p.yaw, &p.location),
+                alpha: prop3d_geometry::alpha(p.yaw, p.location[0], p.location[2]),
                 score: -p.energy,
             };
             kitti_row(out, row);

@@ -44,10 +44,10 @@ pub enum Command {
     /// Ground-plane accuracy against reference planes and the box-bottom oracle.
     GroundEval(prop3d_ground::cli::EvalArgs),
     /// 3D object proposals of a frame (or a list of frames) as KITTI result files.
-    Proposals(prop3d_proposals::cli::Args),
+    Proposals(prop3d_pipeline::proposals::Args),
     /// Detections of a frame (or a split): depth, ground, proposals and CNN scoring in one process,
     /// written as KITTI result files.
-    Detect(crate::detect::DetectArgs),
+    Detect(prop3d_pipeline::detect::DetectArgs),
     /// Learn a model file under deploy/models/.
     #[command(subcommand)]
     Train(TrainCmd),
@@ -164,23 +164,24 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Eval(a) => prop3d_kitti::cli::run(&a).map(|()| ExitCode::SUCCESS),
         Command::Depth(a) => prop3d_depth::cli::run(&a).map(|()| ExitCode::SUCCESS),
         Command::DepthEval(a) => prop3d_depth::cli::run_eval(&a).map(|()| ExitCode::SUCCESS),
-        Command::Ground(a) => prop3d_ground::cli::run(&a).map(|()| ExitCode::SUCCESS),
+        // The offline commands that need more than one stage run through prop3d-pipeline, which composes
+        // the daemons' own processors.
+        Command::Ground(a) => prop3d_pipeline::commands::ground(&a).map(|()| ExitCode::SUCCESS),
         Command::GroundEval(a) => {
-            let rows = prop3d_ground::cli::eval(&a)?;
-            print!("{}", prop3d_ground::cli::eval_table(&rows));
+            print!("{}", prop3d_pipeline::commands::ground_eval(&a)?);
             Ok(ExitCode::SUCCESS)
         }
-        Command::Proposals(a) => prop3d_proposals::cli::run(&a).map(|()| ExitCode::SUCCESS),
-        Command::Detect(a) => crate::detect::run(&a).map(|()| ExitCode::SUCCESS),
+        Command::Proposals(a) => prop3d_pipeline::proposals::run(&a).map(|()| ExitCode::SUCCESS),
+        Command::Detect(a) => prop3d_pipeline::detect::run(&a).map(|()| ExitCode::SUCCESS),
         Command::Train(t) => {
             match t {
                 TrainCmd::Ground(a) => {
-                    let report = prop3d_ground::cli::train(&a)?;
+                    let report = prop3d_pipeline::commands::train_ground(&a)?;
                     println!("{report:?}");
                 }
                 TrainCmd::Templates(a) => prop3d_proposals::train::train_templates(&a)?,
-                TrainCmd::Priors(a) => prop3d_proposals::train::train_priors(&a)?,
-                TrainCmd::Weights(a) => prop3d_proposals::train::train_weights(&a)?,
+                TrainCmd::Priors(a) => prop3d_pipeline::commands::train_priors(&a)?,
+                TrainCmd::Weights(a) => prop3d_pipeline::commands::train_weights(&a)?,
             }
             Ok(ExitCode::SUCCESS)
         }

@@ -6,7 +6,6 @@ use clap::Parser;
 
 mod cli;
 mod compat;
-mod detect;
 mod inprocess;
 mod status;
 mod supervise;

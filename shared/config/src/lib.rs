@@ -11,6 +11,9 @@ use std::path::{Path, PathBuf};
 
 use serde::de::DeserializeOwned;
 
+pub mod models;
+pub use models::{find_model, model_path};
+
 /// The sections a pipeline file may contain.
 pub const SECTIONS: &[&str] = &[
     "pipeline",

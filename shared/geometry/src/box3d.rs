@@ -1,22 +1,42 @@
 //! The KITTI 3D box (bottom-centre location, h/w/l, rotation about the camera y axis) and 2D boxes.
 
 use crate::calib::Calibration;
-use std::f64::consts::PI;
+use crate::scalar::Real;
 
 /// Near plane (metres of camera-2 depth) against which boxes partly behind the camera are clipped before
 /// projection.
 pub const NEAR_PLANE_M: f64 = 0.1;
 
-/// Wraps an angle into `(-pi, pi]`.
-pub fn normalize_angle(a: f64) -> f64 {
+/// Wraps an angle into `(-pi, pi]`, in f32 or f64: the one definition every stage and the evaluation
+/// use. An angle already in range comes back unchanged, bit for bit (`a % 2pi` is exact there, and no
+/// `+ pi ... - pi` round trip rounds it); a non-finite angle comes back as it is.
+#[inline]
+pub fn wrap_angle<T: Real>(a: T) -> T {
     if !a.is_finite() {
         return a;
     }
-    let mut r = (a + PI).rem_euclid(2.0 * PI) - PI;
-    if r <= -PI {
-        r += 2.0 * PI;
+    let x = a % T::TAU;
+    if x <= T::ZERO - T::PI {
+        x + T::TAU
+    } else if x > T::PI {
+        x - T::TAU
+    } else {
+        x
     }
-    r
+}
+
+/// The KITTI observation angle (label column 4) of a box with yaw `rotation_y` at `(x, _, z)`:
+/// `alpha = rotation_y - atan2(x, z)`, wrapped into `(-pi, pi]`. The one definition (the sink's result
+/// rows, the scoring stage, `prop3d proposals` and [`Box3d::alpha`] all call it).
+#[inline]
+pub fn alpha<T: Real>(rotation_y: T, x: T, z: T) -> T {
+    wrap_angle(rotation_y - x.atan2(z))
+}
+
+/// The inverse of [`alpha`]: `rotation_y = alpha + atan2(x, z)`, wrapped.
+#[inline]
+pub fn rotation_y_from_alpha<T: Real>(alpha: T, x: T, z: T) -> T {
+    wrap_angle(alpha + x.atan2(z))
 }
 
 /// An axis-aligned image box `(x1, y1, x2, y2)` in pixels, KITTI `bbox` convention (no +1 on sizes).
@@ -50,7 +70,12 @@ impl Box2d {
 
     /// Area, 0 for an empty or inverted box.
     pub fn area(&self) -> f64 {
-        self.width().max(0.0) * self.height().max(0.0)
+        crate::iou::area2d(&self.to_array())
+    }
+
+    /// As `[x1, y1, x2, y2]`.
+    pub fn to_array(&self) -> [f64; 4] {
+        [self.x1, self.y1, self.x2, self.y2]
     }
 
     /// As `[x1, y1, x2, y2]` in f32 (the wire `bbox2d`).
@@ -97,12 +122,12 @@ impl Box3d {
 
     /// Observation angle `alpha = rotation_y - atan2(x, z)` wrapped into `(-pi, pi]` (KITTI label column 4).
     pub fn alpha(&self) -> f64 {
-        normalize_angle(self.rotation_y - self.location[0].atan2(self.location[2]))
+        alpha(self.rotation_y, self.location[0], self.location[2])
     }
 
     /// `rotation_y` from an observation angle and a location (inverse of [`Self::alpha`]).
     pub fn rotation_y_from_alpha(alpha: f64, location: [f64; 3]) -> f64 {
-        normalize_angle(alpha + location[0].atan2(location[2]))
+        rotation_y_from_alpha(alpha, location[0], location[2])
     }
 
     /// Geometric centre `[x, y - h/2, z]`.
@@ -170,7 +195,7 @@ impl Box3d {
             return None;
         }
         // The local x axis maps to (cos, -sin) in (x, z).
-        let rotation_y = normalize_angle((-dz).atan2(dx));
+        let rotation_y = wrap_angle((-dz).atan2(dx));
         Some(Self::new(bottom, h, w, l, rotation_y))
     }
 
@@ -251,6 +276,7 @@ impl Box3d {
 mod tests {
     use super::*;
     use crate::calib::calib_000000;
+    use std::f64::consts::PI;
 
     #[test]
     fn alpha_matches_label() {
@@ -262,11 +288,36 @@ mod tests {
     }
 
     #[test]
-    fn normalize() {
-        assert!((normalize_angle(3.0 * PI) - PI).abs() < 1e-12);
-        assert!((normalize_angle(-PI) - PI).abs() < 1e-12);
-        assert!((normalize_angle(0.5) - 0.5).abs() < 1e-15);
-        assert!((normalize_angle(-0.5 - 2.0 * PI) + 0.5).abs() < 1e-12);
+    fn wrap() {
+        assert!((wrap_angle(3.0 * PI) - PI).abs() < 1e-12);
+        assert_eq!(wrap_angle(-PI), PI);
+        assert_eq!(wrap_angle(PI), PI);
+        assert_eq!(wrap_angle(0.5), 0.5);
+        assert!((wrap_angle(-0.5 - 2.0 * PI) + 0.5).abs() < 1e-12);
+        assert!(wrap_angle(f64::NAN).is_nan());
+        // f32 as the stages use it: in range, unchanged bit for bit.
+        for a in [-3.1f32, -1.0, 0.0, 0.123_456_7, 2.5, std::f32::consts::PI] {
+            assert_eq!(wrap_angle(a).to_bits(), a.to_bits(), "{a}");
+        }
+        assert!((wrap_angle(3.0 * std::f32::consts::PI) - std::f32::consts::PI).abs() < 1e-5);
+    }
+
+    #[test]
+    fn alpha_f32_and_f64_agree_and_invert() {
+        for (ry, x, z) in [
+            (0.5, 0.0, 10.0),
+            (0.0, 10.0, 10.0),
+            (3.0, -10.0, 10.0),
+            (-3.0, 5.0, 2.0),
+        ] {
+            let a64 = alpha(ry, x, z);
+            let a32 = alpha(ry as f32, x as f32, z as f32);
+            assert!((a64 - f64::from(a32)).abs() < 1e-6, "{ry} {x} {z}");
+            assert!(a64 > -PI && a64 <= PI);
+            let back = rotation_y_from_alpha(a64, x, z);
+            assert!(wrap_angle(back - ry).abs() < 1e-12);
+        }
+        assert!((alpha(0.0f32, 10.0, 10.0) + std::f32::consts::FRAC_PI_4).abs() < 1e-6);
     }
 
     #[test]

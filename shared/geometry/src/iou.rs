@@ -4,24 +4,53 @@
 //! Nothing here allocates: polygons are clipped in fixed-size stack buffers.
 
 use crate::box3d::{Box2d, Box3d};
+use crate::scalar::Real;
 
 /// Most vertices a clipped polygon may have (inputs are limited to [`MAX_POLY`] vertices each).
 const CAP: usize = 2 * MAX_POLY;
 /// Most vertices accepted per input polygon by [`convex_polygon_intersection`].
 pub const MAX_POLY: usize = 16;
 
-/// Intersection area of two image boxes.
-pub fn box2d_intersection(a: &Box2d, b: &Box2d) -> f64 {
-    let iw = a.x2.min(b.x2) - a.x1.max(b.x1);
-    let ih = a.y2.min(b.y2) - a.y1.max(b.y1);
-    if iw <= 0.0 || ih <= 0.0 { 0.0 } else { iw * ih }
+/// Intersection area of two `[x1, y1, x2, y2]` image boxes; 0 when they do not overlap.
+#[inline]
+pub fn intersection2d<T: Real>(a: &[T; 4], b: &[T; 4]) -> T {
+    let iw = a[2].min(b[2]) - a[0].max(b[0]);
+    let ih = a[3].min(b[3]) - a[1].max(b[1]);
+    if iw <= T::ZERO || ih <= T::ZERO {
+        T::ZERO
+    } else {
+        iw * ih
+    }
 }
 
-/// IoU of two image boxes (KITTI devkit `boxoverlap` with the union criterion). 0 if the union is empty.
+/// Area `(x2 - x1)(y2 - y1)` of an `[x1, y1, x2, y2]` box, 0 for an empty or inverted one.
+#[inline]
+pub fn area2d<T: Real>(b: &[T; 4]) -> T {
+    (b[2] - b[0]).max(T::ZERO) * (b[3] - b[1]).max(T::ZERO)
+}
+
+/// IoU of two `[x1, y1, x2, y2]` image boxes (KITTI's continuous convention, no +1 on sizes; the devkit's
+/// `boxoverlap` with the union criterion), in f32 (the wire's `bbox2d`: proposals' NMS, the scoring
+/// stage's NMS) or f64 (the evaluation): the one definition of the 2D IoU. 0 if the union is empty.
+#[inline]
+pub fn iou2d<T: Real>(a: &[T; 4], b: &[T; 4]) -> T {
+    let inter = intersection2d(a, b);
+    let union = area2d(a) + area2d(b) - inter;
+    if union > T::ZERO {
+        inter / union
+    } else {
+        T::ZERO
+    }
+}
+
+/// Intersection area of two image boxes.
+pub fn box2d_intersection(a: &Box2d, b: &Box2d) -> f64 {
+    intersection2d(&a.to_array(), &b.to_array())
+}
+
+/// IoU of two image boxes ([`iou2d`] in f64).
 pub fn box2d_iou(a: &Box2d, b: &Box2d) -> f64 {
-    let inter = box2d_intersection(a, b);
-    let union = a.area() + b.area() - inter;
-    if union > 0.0 { inter / union } else { 0.0 }
+    iou2d(&a.to_array(), &b.to_array())
 }
 
 /// Signed area of a polygon (positive when counter-clockwise in the (x, z) plane as drawn with x right and
@@ -198,6 +227,11 @@ mod tests {
         assert!((box2d_iou(&a, &b) - 50.0 / 150.0).abs() < 1e-12);
         assert_eq!(box2d_iou(&a, &Box2d::new(20.0, 20.0, 30.0, 30.0)), 0.0);
         assert!((box2d_iou(&a, &a) - 1.0).abs() < 1e-12);
+        // The f32 form of the wire boxes: the same value, and 0 for inverted boxes.
+        let (p, q) = ([0.0f32, 0.0, 10.0, 10.0], [5.0f32, 0.0, 15.0, 10.0]);
+        assert!((iou2d(&p, &q) - 1.0 / 3.0).abs() < 1e-6);
+        assert_eq!(iou2d(&p, &[20.0, 20.0, 30.0, 30.0]), 0.0);
+        assert_eq!(iou2d(&p, &[10.0, 10.0, 0.0, 0.0]), 0.0);
     }
 
     #[test]
@@ -312,7 +346,7 @@ mod tests {
                 prop_assert!((a.location[k] - b.location[k]).abs() < 1e-9);
             }
             prop_assert!((a.h - b.h).abs() < 1e-9 && (a.w - b.w).abs() < 1e-9 && (a.l - b.l).abs() < 1e-9);
-            prop_assert!(crate::normalize_angle(a.rotation_y - b.rotation_y).abs() < 1e-9);
+            prop_assert!(crate::wrap_angle(a.rotation_y - b.rotation_y).abs() < 1e-9);
             let c = a.corners();
             let d = b.corners();
             for i in 0..8 {

@@ -14,15 +14,17 @@ mod box3d;
 mod calib;
 mod iou;
 mod plane;
+mod scalar;
 
-pub use box3d::{Box2d, Box3d, normalize_angle};
+pub use box3d::{Box2d, Box3d, alpha, rotation_y_from_alpha, wrap_angle};
 pub use calib::{Calibration, GeometryError};
 pub use iou::{
-    bev_intersection, bev_iou, bev_iou_one_to_many, box2d_intersection, box2d_iou,
+    area2d, bev_intersection, bev_iou, bev_iou_one_to_many, box2d_intersection, box2d_iou,
     box3d_intersection, box3d_iou, box3d_iou_one_to_many, convex_polygon_area,
-    convex_polygon_intersection, vertical_overlap,
+    convex_polygon_intersection, intersection2d, iou2d, vertical_overlap,
 };
 pub use plane::{Plane, fit_plane, fit_plane_weighted};
+pub use scalar::Real;
 
 /// Re-export of the nalgebra version the public types use.
 pub use nalgebra;

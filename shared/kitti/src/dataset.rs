@@ -50,6 +50,22 @@ impl ObjectLayout {
     }
 }
 
+/// Splits a command line's `DIR/ID` (a frame of an object-layout folder, e.g.
+/// `.../object/training/000107`) into the folder and the frame id.
+pub fn split_frame_arg(frame: &Path) -> anyhow::Result<(PathBuf, String)> {
+    let id = frame
+        .file_name()
+        .and_then(|s| s.to_str())
+        .ok_or_else(|| anyhow::anyhow!("--frame {}: expected DIR/ID", frame.display()))?
+        .to_owned();
+    let dir = frame
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."))
+        .to_path_buf();
+    Ok((dir, id))
+}
+
 /// Finds `shared/data/kitti` in `start` or any of its ancestors (the repo sits next to `shared/`), or the
 /// folder named by the `PROP3D_KITTI` environment variable when set.
 pub fn find_kitti_root(start: &Path) -> Option<PathBuf> {

@@ -17,7 +17,7 @@ pub use calib::{
     CalibFile, OdometryCalib, parse_object_calib, read_cam_to_cam_calib, read_object_calib,
     read_odometry_calib,
 };
-pub use dataset::{ObjectLayout, find_kitti_root, kitti_root};
+pub use dataset::{ObjectLayout, find_kitti_root, kitti_root, split_frame_arg};
 pub use error::{KittiError, Result};
 pub use image::{
     Image, ROAD_DONT_CARE, ROAD_NO, ROAD_YES, check_pair, decode_png_into, decode_stereo_pair_into,

@@ -1,5 +1,7 @@
-//! Per-part timing of the stereo path on one real frame (p50 over 50 runs): a quick profile for
-//! development; the criterion bench `benches/ground.rs` is the reported number.
+//! Per-part timing of the ground stage's stereo path on one real frame (its depth frame by the depth
+//! stage's processor; minimum over 50 runs): a quick profile for development; the criterion bench
+//! `benches/ground.rs` is the reported number.
+//! `cargo run --release -p prop3d-pipeline --example ground_timing`
 
 /// Process CPU time (all threads), less sensitive than wall time to other processes on a shared VM.
 struct Instant(f64);
@@ -24,10 +26,12 @@ impl Elapsed {
     }
 }
 
+use prop3d_config::InputMode;
 use prop3d_ground::cli::load_model;
-use prop3d_ground::data::{self, StereoDepth};
+use prop3d_ground::data::DepthFrames;
 use prop3d_ground::slic::Slic;
-use prop3d_ground::{GroundConfig, StereoInput};
+use prop3d_ground::{GroundConfig, GroundEstimator};
+use prop3d_pipeline::{OfflineFrames, PlaneSource, Sections};
 
 fn p50(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -37,22 +41,19 @@ fn p50(mut v: Vec<f64>) -> f64 {
 fn main() -> anyhow::Result<()> {
     let kitti = prop3d_kitti::kitti_root().ok_or_else(|| anyhow::anyhow!("no kitti"))?;
     let obj = kitti.join("object/training");
-    let frame = data::load_frame(&obj, "000035", true, true)?;
+    let mut frames = OfflineFrames::new(Sections::default(), PlaneSource::Estimate);
+    let frame = frames.depth_frame(&obj, "000035", InputMode::Stereo, None)?;
     let cam = frame.camera()?;
-    let mut sgm: Option<StereoDepth> = None;
-    let disp = data::stereo_disparity(&frame, &mut sgm)?.to_vec();
+    let input = frame.stereo_input()?;
+    let (width, height) = frame.size();
+    let (image, disp) = (input.image, input.disparity.unwrap_or_default());
     let cfg = GroundConfig::default();
-    let mut slic = Slic::new(cfg.slic, frame.width, frame.height)?;
-    let mut est = data::estimator_for(cfg, load_model(None)?, &frame)?;
-    let input = StereoInput {
-        image: &frame.left_rgb,
-        channels: 3,
-        disparity: Some(&disp),
-    };
+    let mut slic = Slic::new(cfg.slic, width, height)?;
+    let mut est = GroundEstimator::new(cfg, load_model(None)?, width, height)?;
     let (mut a, mut b, mut c) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..50 {
         let t = Instant::now();
-        slic.segment(&frame.left_rgb, 3, Some(&disp))?;
+        slic.segment(image, 3, Some(disp))?;
         a.push(t.elapsed().as_secs_f64() * 1e3);
         let t = Instant::now();
         est.compute_features(&input, &cam)?;
@@ -73,13 +74,13 @@ fn main() -> anyhow::Result<()> {
                 iterations: it,
                 ..cfg.slic
             },
-            frame.width,
-            frame.height,
+            width,
+            height,
         )?;
         let mut v = Vec::new();
         for _ in 0..30 {
             let t = Instant::now();
-            s.segment(&frame.left_rgb, 3, Some(&disp))?;
+            s.segment(image, 3, Some(disp))?;
             v.push(t.elapsed().as_secs_f64() * 1e3);
         }
         println!("slic iterations {it}: min {:.2} ms", p50(v));

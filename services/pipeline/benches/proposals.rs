@@ -1,39 +1,22 @@
-//! Criterion benches of the proposal stage on a real KITTI frame (000001, LIDAR cloud cropped to the
-//! image, plane from planes/000001.txt so that the bench measures this stage alone):
+//! Criterion benches of the proposal stage on a real KITTI frame (000001, the depth stage's LIDAR cloud,
+//! plane from planes/000001.txt so that the bench measures this stage alone):
 //! grids + accumulators, + scoring, and the whole stage (grids, scoring, ranking, NMS; K = 2000 per class).
 //!
-//! `cargo bench -p prop3d-proposals --bench stage`
-
-use std::path::PathBuf;
+//! `cargo bench -p prop3d-pipeline --bench proposals`
 
 use criterion::{Criterion, criterion_group, criterion_main};
+use prop3d_config::InputMode;
 use prop3d_frames::Proposal;
+use prop3d_pipeline::{OfflineFrames, PlaneSource, Sections};
 use prop3d_proposals::model::CloudKind;
-use prop3d_proposals::offline::crop_to_image;
-use prop3d_proposals::{Camera, ProposalModel, ProposalStage, StageConfig, Variant};
+use prop3d_proposals::offline::{FrameSource, LoadedFrame};
+use prop3d_proposals::{ProposalModel, ProposalStage, StageConfig, Variant};
 
-struct Frame {
-    points: Vec<[f32; 4]>,
-    plane: [f32; 4],
-    camera: Camera,
-}
-
-fn load(id: &str) -> Option<Frame> {
-    let root: PathBuf = prop3d_kitti::kitti_root()?.join("object/training");
-    let layout = prop3d_kitti::ObjectLayout::new(&root);
-    let calib = prop3d_kitti::read_object_calib(&layout.calib(id)).ok()?;
-    let velo = prop3d_kitti::read_velodyne(&layout.velodyne(id)).ok()?;
-    let mut rect = vec![[0f32; 4]; velo.len()];
-    calib.velo_points_to_rect(&velo, &mut rect);
-    let (w, h) = (1242, 375);
-    let points = crop_to_image(&calib, &rect, w, h);
-    let p = prop3d_kitti::read_plane(&layout.planes(id)).ok()?;
-    let camera = Camera::new(&calib.to_arrays().0, w, h).ok()?;
-    Some(Frame {
-        points,
-        plane: p.map(|v| v as f32),
-        camera,
-    })
+fn load(id: &str) -> Option<LoadedFrame> {
+    let root = prop3d_kitti::kitti_root()?.join("object/training");
+    OfflineFrames::new(Sections::default(), PlaneSource::File)
+        .load(&root, id, InputMode::Lidar)
+        .ok()
 }
 
 fn bench(c: &mut Criterion) {

@@ -5,9 +5,10 @@
 
 use std::path::PathBuf;
 
-use prop3d_ground::estimator::Mode;
-use prop3d_proposals::cli::{Args, VariantArg, run};
-use prop3d_proposals::offline::PlaneSource;
+use prop3d_config::InputMode as Mode;
+use prop3d_pipeline::PlaneSource;
+use prop3d_pipeline::proposals::{Args, run};
+use prop3d_proposals::cli::VariantArg;
 
 fn kitti() -> Option<PathBuf> {
     let k = prop3d_kitti::kitti_root();

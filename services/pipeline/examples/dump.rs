@@ -1,19 +1,21 @@
-//! Regression dump of the stage's exact output: every proposal of every frame with its floats as bit
-//! patterns, so that two builds can be compared with `cmp` (the KITTI text files round the floats).
-//! The clouds, planes and cameras are cached on first use (`CACHE/ID.<mode>.bin`), so that a change in
-//! another stage (stereo depth, ground) does not show up as a change here.
+//! Regression dump of the proposal stage's exact output: every proposal of every frame with its floats as
+//! bit patterns, so that two builds can be compared with `cmp` (the KITTI text files round the floats).
+//! The clouds, planes and cameras (the pipeline's: depth and ground stages' processors) are cached on
+//! first use (`CACHE/ID.<mode>.bin`), so that a change in another stage (stereo depth, ground) does not
+//! show up as a change here; an empty CACHE shows the whole pipeline's change.
 //!
-//! `cargo run --release -p prop3d-proposals --example dump -- MODE IDS CACHE OUT [class-independent]`
+//! `cargo run --release -p prop3d-pipeline --example dump -- MODE IDS CACHE OUT [class-independent]`
 //! (MODE: lidar or stereo; IDS: a file of frame ids; OUT: `OUT/ID.txt`, one proposal per line).
 
 use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::{Context, Result};
+use prop3d_config::InputMode as Mode;
 use prop3d_frames::Proposal;
-use prop3d_ground::estimator::Mode;
-use prop3d_proposals::cli::cloud_kind;
-use prop3d_proposals::offline::{FrameLoader, PlaneSource};
+use prop3d_pipeline::{OfflineFrames, PlaneSource, Sections};
+use prop3d_proposals::daemon::cloud_kind;
+use prop3d_proposals::offline::FrameSource;
 use prop3d_proposals::{Camera, ProposalModel, ProposalStage, StageConfig, Variant};
 
 struct Cached {
@@ -107,17 +109,17 @@ fn main() -> Result<()> {
     };
     let mut stage = ProposalStage::new(cfg, &model, 1242, 376)?;
     let mut out = vec![Proposal::default(); stage.max_output()];
-    let mut loader = FrameLoader::new(mode, PlaneSource::Estimate, None);
+    let mut frames = OfflineFrames::new(Sections::default(), PlaneSource::Estimate);
     for id in &ids {
         let path = cache.join(format!("{id}.{}.bin", args[1]));
         let c = match load_cached(&path) {
             Some(c) => c,
             None => {
-                let f = loader.load(&root, id)?;
+                let f = frames.load(&root, id, mode)?;
                 let c = Cached {
-                    p2: f.p2(),
-                    width: f.width,
-                    height: f.height,
+                    p2: f.camera.p2.map(f64::from),
+                    width: f.camera.width,
+                    height: f.camera.height,
                     plane: f.plane,
                     points: f.points,
                 };

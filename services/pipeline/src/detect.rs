@@ -1,21 +1,21 @@
 //! `prop3d detect`: depth -> ground -> proposals -> scoring on KITTI frames in one process, written as
 //! KITTI result files for `prop3d eval`.
 //!
-//! It runs the same libraries the stage processes run: the proposal stage's offline loader (SGM depth
-//! or the LIDAR cloud, and the ground stage's plane), `ProposalStage`, and the scoring stage's `Scorer`.
+//! It runs the processors the stage daemons run, composed by [`Pipeline`]: the depth stage's
+//! `DepthProcessor` (SGM depth or the LIDAR cloud, with the `[depth]` config), the ground stage's
+//! `Processor` (the road plane), the proposal stage's `Processor`, and the scoring stage's `Scorer` on the
+//! image and disparity the depth frame carries.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use prop3d_frames::{Calib, Detection, Proposal};
-use prop3d_ground::estimator::Mode;
-use prop3d_proposals::grid::Camera;
-use prop3d_proposals::model::{ProposalModel, default_model_dir};
-use prop3d_proposals::offline::{FrameLoader, PlaneSource};
-use prop3d_proposals::stage::{ProposalStage, StageConfig};
-use prop3d_scoring::{FrameInput, Scorer, ScoringParams};
+use prop3d_config::InputMode as Mode;
 use prop3d_telemetry::LatencyRecorder;
+
+use crate::compose::{Pipeline, Stages};
+use crate::config::Sections;
+use crate::frame::{FrameReader, Images};
+use crate::offline::PlaneSource;
 
 #[derive(clap::Args, Debug)]
 pub struct DetectArgs {
@@ -72,12 +72,17 @@ pub struct DetectArgs {
     /// ONNX Runtime intra-op threads.
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Pipeline TOML: its `[depth]`, `[ground]`, `[proposals]` and `[scoring]` sections configure the
+    /// stages as in `prop3d run`, and the flags above override them; absent: the defaults (with the
+    /// shipped RGB model).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
 }
 
 fn frames(a: &DetectArgs) -> Result<(PathBuf, Vec<String>)> {
     match (&a.frame, &a.split, &a.data) {
         (Some(f), None, None) => {
-            let (dir, id) = prop3d_ground::data::split_frame_arg(f)?;
+            let (dir, id) = prop3d_kitti::split_frame_arg(f)?;
             Ok((dir, vec![id]))
         }
         (None, Some(split), Some(data)) => Ok((
@@ -117,7 +122,9 @@ pub fn run(a: &DetectArgs) -> Result<()> {
     if let Some(p) = &a.proposals_out {
         std::fs::create_dir_all(p).with_context(|| format!("creating {}", p.display()))?;
     }
-    let mut params = ScoringParams::default();
+    // Without a file: the scorer's own defaults (not the demo's `[scoring]` of default.toml).
+    let mut sections = Sections::load(a.config.as_deref())?;
+    let params = &mut sections.scoring.params;
     if let Some(n) = a.top_n {
         params.top_n = n;
     }
@@ -138,30 +145,30 @@ pub fn run(a: &DetectArgs) -> Result<()> {
             prop3d_scoring::scorer::Box2dSource::Proposal
         };
     }
-    let model_path = a.model.clone().unwrap_or_else(|| {
-        prop3d_scoring::daemon::default_model_dir().join(prop3d_scoring::daemon::DEFAULT_MODEL)
-    });
-    let mut scorer = Scorer::load(&model_path, &params, None)?;
-    println!(
-        "model {} ({}, {}), upscale {}, top {} proposals",
-        model_path.display(),
-        scorer.info().channels.as_str(),
-        scorer.info().version,
-        params.upscale,
-        params.top_n
+    if a.model.is_some() {
+        sections.scoring.model.clone_from(&a.model);
+    }
+    sections.proposals.k = a.k;
+    let model_path = sections.scoring.model_path();
+    let (upscale, top_n) = (
+        sections.scoring.params.upscale,
+        sections.scoring.params.top_n,
     );
-    let cfg = StageConfig {
-        k: a.k,
-        ..StageConfig::default()
+    let stages = Stages {
+        ground: a.plane == PlaneSource::Estimate,
+        ..Stages::ALL
     };
-    let cloud = prop3d_proposals::cli::cloud_kind(a.mode);
-    let model_dir = default_model_dir();
-    let pmodel = ProposalModel::load(&model_dir, cfg.variant, cloud)
-        .with_context(|| format!("loading the proposal model from {}", model_dir.display()))?;
-    let mut loader = FrameLoader::new(a.mode, a.plane, None);
-    let mut stage: Option<ProposalStage> = None;
-    let mut props: Vec<Proposal> = Vec::new();
-    let mut dets: Vec<Detection> = Vec::new();
+    let mut pipeline = Pipeline::new(&sections, a.mode, stages)?;
+    {
+        let scorer = pipeline.scorer_mut().context("scoring stage")?;
+        println!(
+            "model {} ({}, {}), upscale {upscale}, top {top_n} proposals",
+            model_path.display(),
+            scorer.info().channels.as_str(),
+            scorer.info().version,
+        );
+    }
+    let mut reader = FrameReader::new();
     let sweep: Vec<Option<usize>> = if a.top_n_sweep.is_empty() {
         vec![None]
     } else {
@@ -182,54 +189,34 @@ pub fn run(a: &DetectArgs) -> Result<()> {
         .collect();
     let mut text = String::new();
     for id in &ids {
-        let f = loader.load(&dir, id)?;
-        if stage.is_none() {
-            let s = ProposalStage::new(cfg.clone(), &pmodel, f.width.max(1242), f.height.max(376))
-                .context("creating the proposal stage")?;
-            props = vec![Proposal::default(); s.max_output()];
-            stage = Some(s);
-        }
-        let Some(st) = stage.as_mut() else {
-            bail!("stage not created")
-        };
-        let cam = Camera::new(&f.p2(), f.width, f.height)
-            .with_context(|| format!("frame {id}: camera"))?;
-        let t0 = Instant::now();
-        let (n, _) = st
-            .process(&f.points, f.plane, cam, &mut props)
-            .with_context(|| format!("frame {id}: proposals"))?;
-        t_prop.record(t0.elapsed().as_nanos() as u64);
-        let layout = prop3d_kitti::ObjectLayout::new(&dir);
-        let img = prop3d_kitti::read_png(&layout.image_2(id))
-            .with_context(|| format!("frame {id}: left image"))?;
-        let (p2, p3, r0_rect, tr_velo_to_cam) = f.calib.to_arrays();
-        let calib = Calib {
-            p2,
-            p3,
-            r0_rect,
-            tr_velo_to_cam,
-        };
-        let input = FrameInput {
-            pixels: &img.data,
-            width: img.width,
-            height: img.height,
-            channels: img.channels as usize,
-            calib: &calib,
-            disparity: f.disparity.as_deref(),
-            plane: Some(f.plane),
-        };
+        let input = reader.read_object(
+            &dir,
+            id,
+            Images::for_mode(a.mode, stages.image_after_depth()),
+            a.mode != Mode::Stereo,
+        )?;
+        let plane = a.plane.fixed(&dir, id)?;
+        let t = pipeline
+            .process(&input, plane)
+            .with_context(|| format!("frame {id}"))?;
+        t_prop.record(t.proposals_ns);
+        let n = pipeline.proposals().len();
         for (k, top) in sweep.iter().enumerate() {
             if let Some(topn) = top {
-                scorer.set_top_n(*topn)?;
+                pipeline
+                    .scorer_mut()
+                    .context("scoring stage")?
+                    .set_top_n(*topn)?;
             }
-            let t1 = Instant::now();
-            let s = scorer
-                .score(&input, &props[..n], &mut dets)
+            let t1 = std::time::Instant::now();
+            let s = pipeline
+                .score()
                 .with_context(|| format!("frame {id}: scoring"))?;
             t_score[k].record(t1.elapsed().as_nanos() as u64);
             t_infer[k].record((s.infer_ms * 1e6) as u64);
+            let dets = pipeline.detections();
             text.clear();
-            prop3d_sink::detection_rows(&dets, &mut text);
+            prop3d_sink::detection_rows(dets, &mut text);
             let dir = match top {
                 Some(topn) => a.out.join(format!("n{topn}")),
                 None => a.out.clone(),
@@ -248,7 +235,7 @@ pub fn run(a: &DetectArgs) -> Result<()> {
         }
         if let Some(pdir) = &a.proposals_out {
             text.clear();
-            prop3d_sink::proposal_rows(&props[..n], &mut text);
+            prop3d_sink::proposal_rows(pipeline.proposals(), &mut text);
             let p = pdir.join(format!("{id}.txt"));
             std::fs::write(&p, &text).with_context(|| format!("writing {}", p.display()))?;
         }

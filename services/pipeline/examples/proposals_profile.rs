@@ -1,10 +1,13 @@
-//! Phase timings of the stage on one real frame, minimum over repetitions (robust on a busy machine),
-//! and the p50 / max of the whole stage:
-//! `cargo run --release -p prop3d-proposals --example profile -- [ID] [REPS]`.
+//! Phase timings of the proposal stage on one real frame, minimum over repetitions (robust on a busy
+//! machine), and the p50 / max of the whole stage. The cloud is the depth stage's LIDAR cloud (its
+//! processor, default `[depth]`), the plane `planes/ID.txt`, so that only this stage is timed:
+//! `cargo run --release -p prop3d-pipeline --example proposals_profile -- [ID] [REPS]`.
 
+use prop3d_config::InputMode;
 use prop3d_frames::Proposal;
-use prop3d_proposals::offline::crop_to_image;
-use prop3d_proposals::{Camera, ProposalModel, ProposalStage, StageConfig, Variant};
+use prop3d_pipeline::{OfflineFrames, PlaneSource, Sections};
+use prop3d_proposals::offline::FrameSource;
+use prop3d_proposals::{ProposalModel, ProposalStage, StageConfig, Variant};
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -13,14 +16,12 @@ fn main() -> anyhow::Result<()> {
     let root = prop3d_kitti::kitti_root()
         .ok_or_else(|| anyhow::anyhow!("no kitti"))?
         .join("object/training");
-    let layout = prop3d_kitti::ObjectLayout::new(&root);
-    let calib = prop3d_kitti::read_object_calib(&layout.calib(id))?;
-    let velo = prop3d_kitti::read_velodyne(&layout.velodyne(id))?;
-    let mut rect = vec![[0f32; 4]; velo.len()];
-    calib.velo_points_to_rect(&velo, &mut rect);
-    let points = crop_to_image(&calib, &rect, 1242, 375);
-    let plane = prop3d_kitti::read_plane(&layout.planes(id))?.map(|v| v as f32);
-    let cam = Camera::new(&calib.to_arrays().0, 1242, 375)?;
+    let f = OfflineFrames::new(Sections::default(), PlaneSource::File).load(
+        &root,
+        id,
+        InputMode::Lidar,
+    )?;
+    let (points, plane, cam) = (f.points, f.plane, f.camera);
     let model = ProposalModel::load(
         &prop3d_proposals::model::default_model_dir(),
         Variant::ClassDependent,

@@ -1,9 +1,11 @@
-//! The offline commands on real KITTI files (skipped with a message when the data is absent).
+//! The ground stage's offline commands on real KITTI files, with the depth stage's processor making their
+//! depth frames (skipped with a message when the data is absent).
 
 use std::path::PathBuf;
 
-use prop3d_ground::cli::{self, Args, TrainArgs};
+use prop3d_ground::cli::{Args, TrainArgs};
 use prop3d_ground::{Mode, plane};
+use prop3d_pipeline::commands as cli;
 
 fn kitti() -> Option<PathBuf> {
     let k = prop3d_kitti::kitti_root();
@@ -35,7 +37,7 @@ fn lidar_mode_writes_a_kitti_plane_close_to_the_reference() {
     let obj = k.join("object/training");
     // 000000 is a train-split frame (the regions were tuned on it; the val frames are in docs/evaluation.md).
     let out = dir.path().join("plane.txt");
-    cli::run(&args(obj.join("000000"), Mode::Lidar, out.clone())).expect("run");
+    cli::ground(&args(obj.join("000000"), Mode::Lidar, out.clone())).expect("run");
     let got = to_f32(prop3d_kitti::read_plane(&out).expect("our file parses as a KITTI plane"));
     let reference =
         to_f32(prop3d_kitti::read_plane(&obj.join("planes/000000.txt")).expect("reference"));
@@ -51,7 +53,7 @@ fn stereo_and_hybrid_modes_agree_with_the_lidar_fit() {
     let mut planes = Vec::new();
     for mode in [Mode::Lidar, Mode::Stereo, Mode::Hybrid] {
         let out = dir.path().join(format!("{mode:?}.txt"));
-        cli::run(&args(frame.clone(), mode, out.clone())).expect("run");
+        cli::ground(&args(frame.clone(), mode, out.clone())).expect("run");
         planes.push(to_f32(prop3d_kitti::read_plane(&out).expect("plane file")));
     }
     for p in &planes[1..] {
@@ -68,7 +70,7 @@ fn stereo_and_hybrid_modes_agree_with_the_lidar_fit() {
 fn missing_frame_is_an_error_naming_the_file() {
     let Some(k) = kitti() else { return };
     let dir = tempfile::tempdir().expect("tempdir");
-    let e = cli::run(&args(
+    let e = cli::ground(&args(
         k.join("object/training/999999"),
         Mode::Lidar,
         dir.path().join("p.txt"),
@@ -92,7 +94,7 @@ fn training_smoke_run_writes_a_loadable_model_and_card() {
         limit: Some(1),
         config: None,
     };
-    let report = cli::train(&a).expect("train");
+    let report = cli::train_ground(&a).expect("train");
     assert!(report.train.y.len() > 1000 && report.held_out.y.len() > 100);
     assert!(
         report.held_out_accuracy > 0.7,
