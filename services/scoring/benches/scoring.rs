@@ -71,13 +71,14 @@ fn frame(n: usize) -> Frame {
 }
 
 fn model() -> PathBuf {
-    let shipped =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/models/scoring-rgb-v1.onnx");
-    if shipped.is_file() {
-        shipped
-    } else {
-        eprintln!("deploy/models/scoring-rgb-v1.onnx is absent: benchmarking the tiny test model");
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/tiny-rgb.onnx")
+    match prop3d_config::find_model(prop3d_scoring::daemon::DEFAULT_MODEL) {
+        Some(shipped) => shipped,
+        None => {
+            eprintln!(
+                "deploy/models/scoring-rgb-v1.onnx is absent: benchmarking the tiny test model"
+            );
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/tiny-rgb.onnx")
+        }
     }
 }
 
