@@ -156,15 +156,12 @@ impl Processor {
     }
 }
 
-/// The RANSAC seed of a frame: its dataset sample when it has one, so that a replay gives the same
-/// planes every time (and the same as `prop3d ground` on that sample); the frame id of a live frame.
-/// Frame ids come from the clock at the source's start, which made every replay differ.
-pub fn ransac_seed(frame: &prop3d_frames::FrameHeader) -> u64 {
-    if frame.sample_id == prop3d_frames::FrameHeader::LIVE {
-        frame.frame_id
-    } else {
-        frame.sample_id
-    }
+/// The RANSAC seed of a frame: one constant, as the offline commands have always used (their frames have
+/// frame id 0), so that a frame gives the same plane in the running pipeline, in a replay and in `prop3d
+/// ground` / training. The frame id the daemon used before comes from the clock at the source's start,
+/// which made no two replays alike. The sample points differ from frame to frame anyway.
+pub fn ransac_seed(_frame: &prop3d_frames::FrameHeader) -> u64 {
+    0
 }
 
 /// The wire record of one result.

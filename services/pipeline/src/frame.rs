@@ -61,8 +61,8 @@ impl FrameReader {
 
     /// Frame `id` of the KITTI object-layout folder `dir` (`image_2`, `image_3`, `velodyne`, `calib`; the
     /// KITTI road layout has the same names). `lidar`: read the Velodyne scan. The frame header has
-    /// frame id 0: the ground stage seeds its RANSAC with the frame id, so an offline plane does not
-    /// depend on where its frame is in a list.
+    /// frame id 0 (the ground stage seeds its RANSAC with a constant, online as offline, so a plane
+    /// does not depend on where its frame is in a list).
     pub fn read_object(
         &mut self,
         dir: &Path,
