@@ -216,6 +216,8 @@ pub fn effective_config(a: &RunArgs) -> anyhow::Result<(toml::Table, PathBuf)> {
     let mut sink = section(&mut table, "sink")?;
     let mut pipeline = section(&mut table, "pipeline")?;
     let mut scoring = section(&mut table, "scoring")?;
+    let mut ground = section(&mut table, "ground")?;
+    let mut proposals = section(&mut table, "proposals")?;
     let abs = |v: &mut toml::Table, key: &str| {
         if let Some(toml::Value::String(s)) = v.get(key) {
             let p = Path::new(s);
@@ -230,6 +232,9 @@ pub fn effective_config(a: &RunArgs) -> anyhow::Result<(toml::Table, PathBuf)> {
     abs(&mut sink, "output");
     abs(&mut scoring, "model");
     abs(&mut scoring, "ort_library");
+    // Model files relative to the config file, as the offline commands read them.
+    abs(&mut ground, "model");
+    abs(&mut proposals, "model_dir");
     let path_value = |p: &Path| {
         let p = if p.is_relative() {
             std::env::current_dir().unwrap_or_default().join(p)
@@ -267,8 +272,14 @@ pub fn effective_config(a: &RunArgs) -> anyhow::Result<(toml::Table, PathBuf)> {
     table.insert("pipeline".into(), toml::Value::Table(pipeline));
     table.insert("source".into(), toml::Value::Table(source));
     table.insert("sink".into(), toml::Value::Table(sink));
-    if !scoring.is_empty() {
-        table.insert("scoring".into(), toml::Value::Table(scoring));
+    for (name, t) in [
+        ("scoring", scoring),
+        ("ground", ground),
+        ("proposals", proposals),
+    ] {
+        if !t.is_empty() {
+            table.insert(name.into(), toml::Value::Table(t));
+        }
     }
     Ok((table, base))
 }
@@ -1200,4 +1211,59 @@ fn run_exit_code(ledger: &prop3d_frames::LedgerCounts, interrupted: bool) -> Exi
         return ExitCode::FAILURE;
     }
     ExitCode::SUCCESS
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        run: RunArgs,
+    }
+
+    /// Every path a stage reads is made absolute against the config file's folder in the effective
+    /// config that the stages get (they run with another working directory's view of the file).
+    #[test]
+    fn the_effective_config_resolves_model_paths_against_the_config_file() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let cfg = dir.path().join("p.toml");
+        std::fs::write(
+            &cfg,
+            "[pipeline]\nstages = [\"source\", \"sink\"]\n[source]\ndataset = \"data\"\n\
+             [ground]\nmodel = \"m/road.json\"\n[proposals]\nmodel_dir = \"m\"\n\
+             [scoring]\nmodel = \"/abs/s.onnx\"\n",
+        )
+        .expect("config");
+        let cli = Cli::parse_from(["prop3d", "--config", cfg.to_str().expect("utf8")]);
+        let (t, _) = effective_config(&cli.run).expect("effective");
+        let get = |s: &str, k: &str| t[s][k].as_str().expect("string").to_string();
+        let base = dir
+            .path()
+            .canonicalize()
+            .unwrap_or(dir.path().to_path_buf());
+        for (s, k, rel) in [
+            ("source", "dataset", "data"),
+            ("ground", "model", "m/road.json"),
+            ("proposals", "model_dir", "m"),
+        ] {
+            let v = get(s, k);
+            assert!(
+                Path::new(&v).is_absolute() && v.ends_with(rel),
+                "[{s}] {k} = {v}"
+            );
+            assert!(
+                v.starts_with(&*base.to_string_lossy())
+                    || v.starts_with(&*dir.path().to_string_lossy()),
+                "{v}"
+            );
+        }
+        assert_eq!(
+            get("scoring", "model"),
+            "/abs/s.onnx",
+            "absolute paths stay"
+        );
+    }
 }
