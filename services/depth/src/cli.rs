@@ -1,11 +1,13 @@
-//! Offline commands: `prop3d depth` (one pair -> KITTI disparity PNG + point clouds) and `prop3d
+//! Offline commands: `prop3d depth` (one frame through the depth stage's processor -> KITTI disparity PNG
+//! + point clouds) and `prop3d
 //! depth-eval` (D1 / density on the KITTI frames with ground-truth disparity).
 
-use crate::cloud::{LidarProjector, StereoProjector};
 use crate::config::{DepthConfig, Mode};
 use crate::eval::{D1Counts, d1_counts};
 use crate::sgm::{INVALID_DISP, Sgm, SgmConfig, rgb_to_gray};
+use crate::stage::{DepthInput, DepthProcessor};
 use anyhow::{Context, bail};
+use prop3d_frames::{Calib, FrameHeader, LidarHeader, LidarPoint, PixelFormat, StereoHeader};
 use prop3d_geometry::Calibration;
 use prop3d_kitti::Image;
 use std::io::Write;
@@ -100,9 +102,29 @@ pub fn write_cloud(path: &Path, pts: &[[f32; 4]]) -> anyhow::Result<()> {
 }
 
 /// Runs `prop3d depth`.
+/// Reads a PNG as the source publishes it: its bytes (grey or RGB), width, height and pixel format.
+fn read_image(path: &Path) -> anyhow::Result<(Vec<u8>, u32, u32, PixelFormat)> {
+    let img = prop3d_kitti::read_png(path)?;
+    let format = match img.channels {
+        1 => PixelFormat::Gray8,
+        3 => PixelFormat::Rgb8,
+        c => bail!("image {}: {c} channels, expected 1 or 3", path.display()),
+    };
+    Ok((img.data, img.width, img.height, format))
+}
+
+/// `prop3d depth`: the depth stage's own processor ([`DepthProcessor`], as the daemon runs it) on one
+/// frame, and its depth frame written out as a KITTI disparity PNG and point clouds.
 pub fn run(args: &Args) -> anyhow::Result<()> {
     let cfg = load_config(args.config.as_deref())?;
-    let calib = read_any_calib(&args.calib)?;
+    let calibration = read_any_calib(&args.calib)?;
+    let (p2, p3, r0_rect, tr_velo_to_cam) = calibration.to_arrays();
+    let calib = Calib {
+        p2,
+        p3,
+        r0_rect,
+        tr_velo_to_cam,
+    };
     let have_images = args.left.is_some() || args.right.is_some();
     let mode = args
         .mode
@@ -112,65 +134,100 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             (false, true) => Mode::Lidar,
             _ => Mode::Stereo,
         });
-    let mut size = None;
+    let frame = FrameHeader::new(0, 0);
+    let mut pair = Vec::new();
+    let mut stereo = None;
     if mode != Mode::Lidar {
         let (Some(l), Some(r)) = (&args.left, &args.right) else {
             bail!("{mode:?} mode needs --left and --right");
         };
-        let (left, w, h) = read_gray(l)?;
-        let (right, rw, rh) = read_gray(r)?;
-        if (w, h) != (rw, rh) {
+        let (left, w, h, format) = read_image(l)?;
+        let (right, rw, rh, rformat) = read_image(r)?;
+        if (w, h, format) != (rw, rh, rformat) {
             bail!(
-                "left {} is {w}x{h} but right {} is {rw}x{rh}",
+                "left {} is {w}x{h} {format:?} but right {} is {rw}x{rh} {rformat:?}",
                 l.display(),
                 r.display()
             );
         }
-        size = Some((w, h));
-        let mut sgm = Sgm::new(w, h, cfg.sgm.clone()).context("sgm config")?;
-        let mut disp = vec![INVALID_DISP; w * h];
-        let t0 = Instant::now();
-        sgm.compute(&left, &right, &mut disp).context("sgm")?;
-        let ms = t0.elapsed().as_secs_f64() * 1e3;
-        let valid = disp.iter().filter(|&&d| d > 0.0).count();
+        pair = left;
+        pair.extend_from_slice(&right);
+        stereo = Some(StereoHeader {
+            frame,
+            width: w,
+            height: h,
+            format: format as u32,
+            views: 2,
+            calib,
+        });
+    }
+    let mut points = Vec::new();
+    let mut lidar = None;
+    if mode != Mode::Stereo {
+        let Some(v) = &args.velodyne else {
+            bail!("{mode:?} mode needs --velodyne");
+        };
+        points = prop3d_kitti::read_velodyne(v)?
+            .iter()
+            .map(|p| LidarPoint {
+                x: p[0],
+                y: p[1],
+                z: p[2],
+                reflectance: p[3],
+            })
+            .collect();
+        lidar = Some(LidarHeader {
+            frame,
+            n_points: points.len() as u32,
+            _reserved: 0,
+            calib,
+        });
+    }
+    let input = DepthInput {
+        stereo: stereo.as_ref().map(|h| (h, &pair[..])),
+        lidar: lidar.as_ref().map(|h| (h, &points[..])),
+    };
+    let mut processor = DepthProcessor::new(cfg.clone(), mode).context("[depth]")?;
+    let mut payload = Vec::new();
+    let t0 = Instant::now();
+    let header = processor
+        .frame_into(frame, &input, &mut payload)
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let ms = t0.elapsed().as_secs_f64() * 1e3;
+    let view = prop3d_frames::DepthFrame::view(&header, &payload)?;
+    let (stereo_pts, _) = view.stereo_points.as_chunks::<4>();
+    let (lidar_pts, _) = view.lidar_points.as_chunks::<4>();
+    if mode != Mode::Lidar {
+        let (w, h) = (header.width as usize, header.height as usize);
+        let valid = view.disparity.iter().filter(|&&d| d > 0.0).count();
         println!(
-            "disparity {w}x{h}, {} disparities, {:?}: {:.1} ms, {:.1}% valid",
+            "disparity {w}x{h}, {} disparities, {:?}: {:.1} ms (the depth stage's whole frame), {:.1}% valid",
             cfg.sgm.num_disparities,
-            sgm.isa(),
+            processor.isa(),
             ms,
-            100.0 * valid as f64 / (w * h) as f64
+            100.0 * valid as f64 / (w * h).max(1) as f64
         );
         if let Some(out) = &args.out {
             let img = Image {
                 width: w as u32,
                 height: h as u32,
                 channels: 1,
-                data: disp.clone(),
+                data: view.disparity.to_vec(),
             };
             prop3d_kitti::write_disparity_png(out, &img)?;
             println!("wrote {}", out.display());
         }
         if let Some(path) = &args.cloud {
-            let proj = StereoProjector::new(&calib);
-            let mut pts = vec![[0f32; 4]; w * h];
-            let n = proj.project(&disp, w, Some(&left), &cfg.cloud, &mut pts);
-            write_cloud(path, &pts[..n])?;
-            println!("wrote {} ({n} stereo points)", path.display());
+            write_cloud(path, stereo_pts)?;
+            println!(
+                "wrote {} ({} stereo points)",
+                path.display(),
+                stereo_pts.len()
+            );
         }
     }
     if mode != Mode::Stereo {
-        let Some(v) = &args.velodyne else {
-            bail!("{mode:?} mode needs --velodyne");
-        };
-        let scan = prop3d_kitti::read_velodyne(v)?;
-        // Without images the field of view is the calibration's nominal KITTI image size.
-        let (w, h) = size.unwrap_or((
-            cfg.width.min(crate::config::INITIAL_SIZE.0) as usize,
-            cfg.height.min(crate::config::INITIAL_SIZE.1) as usize,
-        ));
-        let proj = LidarProjector::new(&calib);
-        let mut pts = vec![[0f32; 4]; scan.len()];
-        let n = proj.project(&scan, w, h, &cfg.cloud, &mut pts);
+        let n = lidar_pts.len();
         let out = if mode == Mode::Lidar {
             &args.cloud
         } else {
@@ -178,16 +235,16 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         };
         match out {
             Some(path) => {
-                write_cloud(path, &pts[..n])?;
+                write_cloud(path, lidar_pts)?;
                 println!(
                     "wrote {} ({n} of {} LIDAR points)",
                     path.display(),
-                    scan.len()
+                    points.len()
                 );
             }
             None => println!(
                 "{n} of {} LIDAR points in view (no output path)",
-                scan.len()
+                points.len()
             ),
         }
     }
