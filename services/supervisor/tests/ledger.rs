@@ -12,7 +12,7 @@ use std::process::{Child, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use common::{prefix, prop3d, signal};
+use common::{Counts, last_counts, prefix, prop3d, signal};
 
 static SERIAL: Mutex<()> = Mutex::new(());
 
@@ -137,40 +137,6 @@ impl Pipeline {
         let err = self.stderr.take().map(|h| h.join().unwrap_or_default());
         let lines = std::mem::take(&mut *self.lines.lock().unwrap_or_else(|e| e.into_inner()));
         (ok, lines, err.unwrap_or_default())
-    }
-}
-
-/// The counts of the last `frames:` line: published, received, skipped, lost, rejected, in flight.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct Counts {
-    published: u64,
-    received: u64,
-    skipped: u64,
-    lost: u64,
-    rejected: u64,
-    in_flight: u64,
-}
-
-fn last_counts(lines: &[String]) -> Counts {
-    let line = lines
-        .iter()
-        .rev()
-        .find(|l| l.starts_with("frames: published"))
-        .expect("a summary line");
-    let num = |key: &str| -> u64 {
-        line.split(key)
-            .nth(1)
-            .and_then(|r| r.trim_start().split([',', ' ']).next())
-            .and_then(|n| n.parse().ok())
-            .unwrap_or(0)
-    };
-    Counts {
-        published: num("published"),
-        received: num("received"),
-        skipped: num("skipped"),
-        lost: num("lost"),
-        rejected: num("rejected"),
-        in_flight: num("in flight"),
     }
 }
 

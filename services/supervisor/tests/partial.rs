@@ -5,31 +5,10 @@
 mod common;
 
 use std::io::Read;
-use std::path::Path;
-use std::process::{Child, Stdio};
-use std::time::{Duration, Instant};
+use std::process::Stdio;
+use std::time::Duration;
 
-use common::{Guard, prefix, prop3d, status_json, wait_for};
-
-fn object_sample() -> String {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/sample/kitti/object");
-    format!("{:?}", p.to_string_lossy())
-}
-
-fn wait_at_most(child: &mut Child, timeout: Duration, what: &str) -> std::process::ExitStatus {
-    let end = Instant::now() + timeout;
-    loop {
-        if let Some(st) = child.try_wait().expect("try_wait") {
-            return st;
-        }
-        if Instant::now() > end {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("{what} did not end within {timeout:?}");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
+use common::{Guard, object_sample, prefix, prop3d, status_json, wait_at_most, wait_for};
 
 #[test]
 fn stage_lists_are_known_stages_once_each_in_pipeline_order() {
