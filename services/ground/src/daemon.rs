@@ -121,7 +121,7 @@ impl Processor {
     ) -> Result<GroundOutput, Drop> {
         let view = DepthFrame::view(depth, payload).map_err(Drop::Depth)?;
         let (points, _) = view.lidar_points.as_chunks::<4>();
-        Ok(self.est.process_lidar(ransac_seed(&depth.frame), points))
+        Ok(self.est.process_lidar(RANSAC_SEED, points))
     }
 
     /// Any mode: the depth frame, which carries the left image in stereo and hybrid modes (wire v2).
@@ -145,24 +145,21 @@ impl Processor {
             channels,
             disparity: Some(dv.disparity),
         };
-        let id = ransac_seed(&depth.frame);
         Ok(match self.mode {
             Mode::Hybrid => {
                 let (points, _) = dv.lidar_points.as_chunks::<4>();
-                self.est.process_hybrid(id, &input, &cam, points)?
+                self.est.process_hybrid(RANSAC_SEED, &input, &cam, points)?
             }
-            _ => self.est.process_stereo(id, &input, &cam)?,
+            _ => self.est.process_stereo(RANSAC_SEED, &input, &cam)?,
         })
     }
 }
 
-/// The RANSAC seed of a frame: one constant, as the offline commands have always used (their frames have
+/// The RANSAC seed of every frame: one constant, as the offline commands have always used (their frames have
 /// frame id 0), so that a frame gives the same plane in the running pipeline, in a replay and in `prop3d
 /// ground` / training. The frame id the daemon used before comes from the clock at the source's start,
 /// which made no two replays alike. The sample points differ from frame to frame anyway.
-pub fn ransac_seed(_frame: &prop3d_frames::FrameHeader) -> u64 {
-    0
-}
+pub const RANSAC_SEED: u64 = 0;
 
 /// The wire record of one result.
 pub fn to_wire(out: &GroundOutput) -> GroundPlane {
