@@ -123,7 +123,7 @@ impl Default for SessionOptions {
         Self {
             threads: 2,
             cuda: true,
-            spin: true,
+            spin: false,
         }
     }
 }

@@ -67,7 +67,7 @@ impl Default for ScoringParams {
             max_detections: 100,
             threads: 2,
             cuda: true,
-            spin: true,
+            spin: false,
             box2d: Box2dSource::Proposal,
         }
     }

@@ -41,6 +41,15 @@ pub enum Layout {
     Odometry,
 }
 
+/// `[source] max_in_flight` by default: two frames in flight let the stages work on two frames at once
+/// (pipelining across the two cores of the reference machine) while no frame is started that would be
+/// dropped later (docs/benchmarks.md, "Admission at the source").
+pub const DEFAULT_MAX_IN_FLIGHT: u64 = 2;
+
+/// How long the admission bound waits for the sink to account for a frame before it lets one more frame
+/// in anyway (a sink that restarted, or a frame lost in a crash that the sink has not settled yet).
+const ADMISSION_STALL_NS: u64 = 2_000_000_000;
+
 /// `[source]` of a pipeline file.
 #[derive(Debug, Clone, PartialEq, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -66,6 +75,13 @@ pub struct SourceConfig {
     pub lockstep: bool,
     /// Lockstep: the longest wait for the sink before the source goes on (a frame lost in a crash).
     pub lockstep_timeout_s: f64,
+    /// Admission bound: a frame enters the pipeline only while fewer than this many earlier frames are
+    /// still in flight (published, not yet accounted for by the sink); a frame that arrives while the
+    /// pipeline is full is skipped at the source, before it is decoded, and counted. So no stage works on
+    /// a frame that a slower stage downstream would drop, and the CPU goes to frames that are delivered.
+    /// 0: no bound (every frame enters; stages skip by newest-wins). Off without a sink in
+    /// `[pipeline] stages` (half a pipeline: nobody accounts for frames here).
+    pub max_in_flight: u64,
 }
 
 impl Default for SourceConfig {
@@ -81,6 +97,7 @@ impl Default for SourceConfig {
             max_frames: 0,
             lockstep: false,
             lockstep_timeout_s: 30.0,
+            max_in_flight: DEFAULT_MAX_IN_FLIGHT,
         }
     }
 }
@@ -243,8 +260,12 @@ pub struct Source {
     next_frame_id: u64,
     /// Where the replay stands, kept across restarts of the source.
     pos: Position,
-    /// Lockstep: the sink's answers.
+    /// Lockstep and the admission bound: the sink's answers.
     ledger_sub: Option<prop3d_bus::Sub<prop3d_frames::LedgerMsg>>,
+    /// Every source frame below this is accounted for by the sink (as far as it has said).
+    accounted_end: u64,
+    /// When `accounted_end` last moved (or the bound last let a frame in on a stall), CLOCK_MONOTONIC ns.
+    accounted_moved_ns: u64,
     /// Calibration cache for the odometry layout (one file for the whole sequence).
     calib_cache: Option<(PathBuf, Calib)>,
 }
@@ -274,7 +295,7 @@ impl Source {
         };
         let stats = StatsReporter::new(bus, StageId::Source, instance)?;
         let pos = Position::open(&prop3d_config::run_dir(bus.prefix()))?;
-        let ledger_sub = if cfg.lockstep {
+        let ledger_sub = if cfg.lockstep || cfg.max_in_flight > 0 {
             Some(bus.subscriber(prop3d_bus::LEDGER)?)
         } else {
             None
@@ -290,6 +311,8 @@ impl Source {
             scratch: Vec::with_capacity(130_000 * 16),
             next_frame_id: now_ns() / 1000,
             calib_cache: None,
+            accounted_end: pos.seq,
+            accounted_moved_ns: now_ns(),
             pos,
             ledger_sub,
         })
@@ -476,6 +499,27 @@ impl Source {
             // Saved before the frame goes out: a kill in between loses this number (the sink counts it
             // lost) but never publishes one twice.
             self.pos.advance();
+            if !self.cfg.lockstep && !self.admit(seq) {
+                // The pipeline is full: this frame is skipped here, not decoded.
+                self.stats.stats_mut().skipped += 1;
+                let entries = [
+                    LedgerEntry {
+                        first_seq: seq,
+                        end_seq: seq + 1,
+                        kind: LedgerKind::Published as u32,
+                        stage: StageId::Source as u32,
+                    },
+                    LedgerEntry {
+                        first_seq: seq,
+                        end_seq: seq + 1,
+                        kind: LedgerKind::Skipped as u32,
+                        stage: StageId::Source as u32,
+                    },
+                ];
+                self.stats.send_ledger(&entries, 0);
+                self.stats.maybe_publish(false);
+                continue;
+            }
             let started = now_ns();
             let result = self.publish_frame(i, seq);
             let mut entries = [LedgerEntry {
@@ -516,10 +560,48 @@ impl Source {
         Ok(published)
     }
 
+    /// The admission bound: whether frame `seq` may enter (fewer than `max_in_flight` earlier frames in
+    /// flight). Reads the sink's `Accounted` reports that arrived meanwhile; never blocks.
+    fn admit(&mut self, seq: u64) -> bool {
+        let w = self.cfg.max_in_flight;
+        let Some(sub) = &self.ledger_sub else {
+            return true;
+        };
+        if w == 0 {
+            return true;
+        }
+        while let Ok(Some(r)) = sub.receive() {
+            if r.header().stage != StageId::Sink as u32 {
+                continue;
+            }
+            for e in r.payload() {
+                if e.kind == LedgerKind::Accounted as u32 && e.end_seq > self.accounted_end {
+                    self.accounted_end = e.end_seq;
+                    self.accounted_moved_ns = now_ns();
+                }
+            }
+        }
+        if seq < self.accounted_end.saturating_add(w) {
+            return true;
+        }
+        let now = now_ns();
+        if now.saturating_sub(self.accounted_moved_ns) > ADMISSION_STALL_NS {
+            // No word from the sink for a while: let one more frame in rather than starve.
+            tracing::debug!(
+                seq,
+                accounted = self.accounted_end,
+                "admission: the sink is silent; admitting"
+            );
+            self.accounted_moved_ns = now;
+            return true;
+        }
+        false
+    }
+
     /// Lockstep: waits until the sink has accounted for source frame `seq` (delivered or dropped), up to
     /// `lockstep_timeout_s`. Returns `false` on shutdown. Without lockstep: returns at once.
     fn wait_for_sink(&mut self, seq: u64) -> bool {
-        let Some(sub) = &self.ledger_sub else {
+        let Some(sub) = self.ledger_sub.as_ref().filter(|_| self.cfg.lockstep) else {
             return true;
         };
         let deadline = now_ns() + (self.cfg.lockstep_timeout_s * 1e9) as u64;
@@ -681,6 +763,10 @@ pub fn resolve_config(
     }
     if o.lockstep {
         cfg.lockstep = true;
+    }
+    if !pipeline.stages.iter().any(|s| s == "sink") {
+        // Half a pipeline: no sink here accounts for frames, so there is nothing to bound by.
+        cfg.max_in_flight = 0;
     }
     if !(cfg.lockstep_timeout_s > 0.0 && cfg.lockstep_timeout_s.is_finite()) {
         return Err(file

@@ -30,6 +30,10 @@ pub enum Command {
     /// new one is ready. Downstream drops the duplicate frame ids meanwhile. `swap scoring --model F`
     /// instead loads a new ONNX model inside the running scoring stage, beside the serving one.
     Swap(SwapArgs),
+    /// Benchmark the pipeline on this machine: the split pipeline at each of `--rates` (and the processors
+    /// in one process with `--in-process`) for `--duration` seconds each; prints latency, the ledger and
+    /// CPU per stage per delivered frame, and writes bench.json and SVG plots into `--out`.
+    Bench(crate::bench::BenchArgs),
     /// Run one stage process (what `prop3d run` spawns; systemd units may use it too).
     #[command(hide = true)]
     Stage(StageCmd),
@@ -164,6 +168,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Run(a) if a.in_process => crate::inprocess::run(&a),
         Command::Run(a) => crate::supervise::run(&a),
+        Command::Bench(a) => crate::bench::run(&a),
         Command::Status(a) => crate::status::run(&a),
         Command::Top(a) => crate::status::top(&a),
         Command::Swap(a) => crate::supervise::request_swap(&a),

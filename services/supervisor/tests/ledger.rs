@@ -170,7 +170,9 @@ fn at_rate_max_frames_keep_reaching_the_sink_and_every_frame_is_accounted_for() 
     let _one = serial();
     let dir = tempfile::tempdir().expect("tmp");
     let p = prefix("max");
-    let pipeline = Pipeline::start(dir.path(), &p, &full_stereo("max"), &[]);
+    // Without the admission bound, so that the stages' newest-wins and joins are what keeps it live.
+    let config = full_stereo("max").replace("loop = true\n", "loop = true\nmax_in_flight = 0\n");
+    let pipeline = Pipeline::start(dir.path(), &p, &config, &[]);
     pipeline.wait_delivered(1, Duration::from_secs(120));
     let mut windows = Vec::new();
     for _ in 0..4 {
@@ -201,6 +203,69 @@ fn at_rate_max_frames_keep_reaching_the_sink_and_every_frame_is_accounted_for() 
     assert!(
         lines.iter().any(|l| l.contains("stage ground")),
         "{lines:?}"
+    );
+}
+
+/// The admission bound (`[source] max_in_flight`): at 20 Hz (faster than this pipeline) with one frame in
+/// flight, the frames
+/// that arrive while the pipeline is busy are skipped at the source, so the stages downstream skip
+/// (almost) nothing: no work is spent on a frame that would be dropped later. Frames keep flowing and the
+/// ledger balances, the source's skips included. With the bound off (`max_in_flight = 0`) the same
+/// pipeline skips downstream, which shows that the test tells the two apart.
+#[test]
+fn the_admission_bound_skips_at_the_source_not_downstream() {
+    let _one = serial();
+    let skips = |w: u64| {
+        let dir = tempfile::tempdir().expect("tmp");
+        let p = prefix(&format!("admit{w}"));
+        let config = full_stereo("20").replace(
+            "loop = true\n",
+            &format!("loop = true\nmax_in_flight = {w}\n"),
+        );
+        let pipeline = Pipeline::start(dir.path(), &p, &config, &[]);
+        pipeline.wait_delivered(3, Duration::from_secs(120));
+        let before = pipeline.delivered();
+        std::thread::sleep(Duration::from_secs(8));
+        assert!(
+            pipeline.delivered() > before,
+            "frames stopped reaching the sink (max_in_flight {w})"
+        );
+        let status = pipeline.status().expect("status.json");
+        let (ok, lines, err) = pipeline.stop();
+        assert!(ok, "the supervisor did not exit 0\n{err}");
+        let c = last_counts(&lines);
+        eprintln!("max_in_flight {w}: ledger at the end: {c:?}");
+        assert_identity(c, &err);
+        let skipped = |stage: &str| {
+            status["stages"]
+                .as_array()
+                .and_then(|a| a.iter().find(|x| x["name"] == stage))
+                .and_then(|x| x["skipped"].as_u64())
+                .unwrap_or_else(|| panic!("no {stage} in {status}"))
+        };
+        let downstream: u64 = ["depth", "ground", "proposals", "scoring"]
+            .iter()
+            .map(|s| skipped(s))
+            .sum();
+        (skipped("source"), downstream)
+    };
+    let (source, downstream) = skips(1);
+    eprintln!("max_in_flight 1: skipped at the source {source}, downstream {downstream}");
+    assert!(
+        source > 0,
+        "faster than the pipeline, the bound must skip at the source"
+    );
+    // A frame let in when the sink was silent for 2 s (a slow first frame) may still meet a busy stage.
+    assert!(
+        downstream * 4 <= source,
+        "with one frame in flight the stages must not skip: source {source}, downstream {downstream}"
+    );
+    let (source, downstream) = skips(0);
+    eprintln!("max_in_flight 0: skipped at the source {source}, downstream {downstream}");
+    assert_eq!(source, 0, "without the bound the source skips nothing");
+    assert!(
+        downstream > 0,
+        "without the bound newest-wins skips downstream"
     );
 }
 

@@ -238,3 +238,87 @@ fn detect_writes_kitti_results_for_a_frame_and_names_what_is_missing() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("nope.onnx"));
 }
+
+/// `prop3d bench`: one split run and the in-process run on the embedded sample, short. The JSON has both
+/// runs with their ledger (balanced), latency and the CPU of each stage process, and the plots are SVG.
+/// No time is asserted: only that the benchmark measured something and wrote it down.
+#[test]
+fn bench_measures_the_split_and_the_in_process_pipeline_and_writes_json_and_plots() {
+    let run_dir = tempfile::tempdir().expect("tmp");
+    let out = run_dir.path().join("bench");
+    let o = run_to_end(
+        &[
+            "bench",
+            "--rates",
+            "5",
+            "--duration",
+            "12",
+            "--in-process",
+            "--out",
+            out.to_str().expect("utf8"),
+            "--label",
+            "test",
+        ],
+        run_dir.path(),
+    );
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("bench.json")).expect("bench.json"))
+            .expect("valid JSON");
+    let runs = json["runs"].as_array().expect("runs");
+    assert_eq!(runs.len(), 2, "{json}");
+    let split = &runs[0];
+    assert_eq!(split["kind"], "split");
+    let l = &split["ledger"];
+    let n = |v: &serde_json::Value| v.as_u64().expect("count");
+    assert!(n(&l["received"]) > 0, "nothing delivered: {stdout}");
+    assert_eq!(
+        n(&l["published"]),
+        n(&l["received"]) + n(&l["skipped"]) + n(&l["lost"]) + n(&l["rejected"]),
+        "{l}"
+    );
+    let stages = split["stages"].as_array().expect("stages");
+    for name in ["source", "depth", "ground", "proposals", "scoring", "sink"] {
+        let s = stages
+            .iter()
+            .find(|s| s["name"] == name)
+            .unwrap_or_else(|| panic!("no {name} in {stages:?}"));
+        assert!(s["cpu_ms"].as_f64().expect("cpu") >= 0.0);
+        if name == "depth" {
+            assert!(s["cpu_ms_per_frame"].as_f64().expect("cpu") > 0.0, "{s}");
+            assert!(s["busy_ms"]["n"].as_u64().expect("n") > 0, "{s}");
+        }
+    }
+    assert!(split["e2e_ms"]["p50"].as_f64().expect("p50") > 0.0);
+    assert_eq!(runs[1]["kind"], "in-process");
+    assert!(n(&runs[1]["ledger"]["received"]) > 0, "{}", runs[1]);
+    for f in [
+        "split-5-latency.svg",
+        "split-5-cpu.svg",
+        "in-process-max-latency.svg",
+    ] {
+        let svg = std::fs::read_to_string(out.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        assert!(
+            svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"),
+            "{f}"
+        );
+    }
+    assert!(stdout.contains("CPU per delivered frame"), "{stdout}");
+}
+
+#[test]
+fn bench_refuses_a_bad_rate_by_name() {
+    let run_dir = tempfile::tempdir().expect("tmp");
+    let o = run_to_end(
+        &["bench", "--rates", "3,fast", "--duration", "1"],
+        run_dir.path(),
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("\"fast\""), "{err}");
+}
