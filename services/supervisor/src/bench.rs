@@ -51,6 +51,10 @@ pub struct BenchArgs {
     /// Directory for bench.json and the plots.
     #[arg(long, default_value = "bench-out")]
     pub out: PathBuf,
+    /// The `prop3d` executable whose pipeline is measured (default: this one), to compare an older
+    /// build side by side in the same minutes.
+    #[arg(long)]
+    pub bin: Option<PathBuf>,
     /// A name for this set of runs (in the JSON and the plot titles), e.g. the build or the machine.
     #[arg(long, default_value = "")]
     pub label: String,
@@ -311,7 +315,10 @@ fn spawn_run(
     run_dir: &Path,
     log: &Path,
 ) -> anyhow::Result<Child> {
-    let exe = std::env::current_exe().context("locating the prop3d executable")?;
+    let exe = match &a.bin {
+        Some(b) => b.clone(),
+        None => std::env::current_exe().context("locating the prop3d executable")?,
+    };
     let mut cmd = Command::new(exe);
     cmd.arg("run").arg("--loop");
     if in_process {
