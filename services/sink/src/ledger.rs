@@ -89,12 +89,8 @@ impl Ledger {
     /// is written back to it.
     pub fn open(path: &Path) -> std::io::Result<Self> {
         let mut l = Self::in_memory();
-        let file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(path)?;
+        // Never through a symbolic link, and only a file of this user's (the run directory's rules).
+        let file = prop3d_config::rundir::open_state(path)?;
         let mut buf = vec![0u8; FILE_LEN];
         if file.read_exact_at(&mut buf, 0).is_ok() {
             l.restore(&buf);

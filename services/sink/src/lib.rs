@@ -385,7 +385,8 @@ fn run_typed<M: Message>(
     let mut stats = StatsReporter::new(bus, StageId::Sink, instance)?;
     let mut report = Report::new();
     let dir = prop3d_config::run_dir(bus.prefix());
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    // Created 0750, or checked to be this user's alone (a systemd stage unit makes it itself).
+    prop3d_config::rundir::ensure(&dir)?;
     let ledger_path = dir.join("ledger.state");
     report.ledger = Ledger::open(&ledger_path)
         .with_context(|| format!("opening the ledger {}", ledger_path.display()))?;

@@ -29,8 +29,12 @@ use prop3d_frames::{
 use prop3d_kitti::KittiError;
 use prop3d_stage::StatsReporter;
 
-/// The sample that ships in the repository (KITTI odometry sequence 00, first 5 frames).
-pub const EMBEDDED_SAMPLE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/sample/kitti");
+/// The sample that ships with prop3d (KITTI odometry sequence 00, first 5 frames; object frame
+/// 000107): `sample/kitti` of the data folder (`<prefix>/share/prop3d` when installed, the repository's
+/// `deploy/` otherwise; see [`prop3d_config::models`]).
+pub fn embedded_sample() -> PathBuf {
+    prop3d_config::models::data_path("sample/kitti")
+}
 
 /// Dataset layouts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, clap::ValueEnum)]
@@ -71,7 +75,7 @@ pub struct SourceConfig {
 impl Default for SourceConfig {
     fn default() -> Self {
         Self {
-            dataset: PathBuf::from(EMBEDDED_SAMPLE).join("odometry"),
+            dataset: embedded_sample().join("odometry"),
             layout: Layout::Odometry,
             split: "training".into(),
             sequence: "00".into(),
@@ -567,14 +571,11 @@ struct Position {
 impl Position {
     fn open(dir: &Path) -> anyhow::Result<Self> {
         use std::os::unix::fs::FileExt;
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        // Created 0750, or checked to be this user's alone (a systemd stage unit makes it itself).
+        prop3d_config::rundir::ensure(dir)?;
         let path = dir.join("source.state");
-        let file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(&path)
+        // Never through a symbolic link, and only a file of this user's.
+        let file = prop3d_config::rundir::open_state(&path)
             .with_context(|| format!("opening {}", path.display()))?;
         let mut buf = [0u8; 24];
         let (mut seq, mut index) = (0, 0);

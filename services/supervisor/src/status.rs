@@ -114,12 +114,11 @@ impl From<prop3d_frames::LedgerCounts> for Ledger {
 }
 
 impl Status {
-    /// Writes `status.json` atomically (write, then rename).
+    /// Writes `status.json` atomically (a temporary file that no symbolic link can redirect, then a
+    /// rename), 0640: the operators' group may read it.
     pub fn write(&self, dir: &Path) -> std::io::Result<()> {
-        let tmp = dir.join("status.json.tmp");
         let json = serde_json::to_vec_pretty(self).map_err(std::io::Error::other)?;
-        std::fs::write(&tmp, json)?;
-        std::fs::rename(&tmp, dir.join("status.json"))
+        prop3d_config::rundir::write_file(dir, "status.json", &json, 0o640)
     }
 }
 

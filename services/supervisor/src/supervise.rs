@@ -19,7 +19,7 @@
 //!   ([`check_private`]); the run directory is private to the supervisor's user (0700).
 
 use std::collections::BTreeMap;
-use std::os::unix::fs::{DirBuilderExt, MetadataExt, OpenOptionsExt, PermissionsExt};
+use std::os::unix::fs::MetadataExt;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitCode, ExitStatus};
@@ -35,8 +35,11 @@ use crate::status::{StageStatus, Status, run_dir};
 
 /// The pipeline `prop3d run` runs without `--config` (deploy/config/default.toml, built in).
 pub const EMBEDDED_CONFIG: &str = include_str!("../../../deploy/config/default.toml");
-/// Where its relative paths point from: the config folder of this source tree.
-pub const EMBEDDED_CONFIG_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/config");
+/// Where its relative paths point from: the `config/` folder of the data folder (`<prefix>/share/prop3d`
+/// when installed, the repository's `deploy/` otherwise), where the same file is.
+pub fn embedded_config_dir() -> PathBuf {
+    prop3d_config::models::data_path("config")
+}
 
 /// How a stage's process is started: the config file it reads and, for an external stage, the command
 /// that runs in place of the built-in one. A restart starts the same again.
@@ -128,45 +131,6 @@ fn not_private(meta: &std::fs::Metadata, what: &str) -> Option<String> {
     }
 }
 
-/// Creates the run directory private to this user (0700), or takes an existing one of this user's and
-/// makes it private. Another user's, or a symbolic link, is refused: whoever can write in it could ask
-/// this supervisor to run their command (`swap.request`) or change what its stages read.
-fn make_run_dir(dir: &Path) -> anyhow::Result<()> {
-    if let Some(parent) = dir.parent() {
-        std::fs::create_dir_all(parent)
-            .with_context(|| format!("creating {}", parent.display()))?;
-    }
-    match std::fs::DirBuilder::new().mode(0o700).create(dir) {
-        Ok(()) => {}
-        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
-        Err(e) => return Err(e).with_context(|| format!("creating {}", dir.display())),
-    }
-    let meta = std::fs::symlink_metadata(dir).with_context(|| format!("{}", dir.display()))?;
-    // SAFETY: geteuid has no preconditions.
-    let me = unsafe { libc::geteuid() };
-    if !meta.is_dir() {
-        bail!(
-            "the run directory {} is not a directory (a symbolic link?); remove it or choose another \
-             --bus-prefix or PROP3D_RUN_DIR",
-            dir.display()
-        );
-    }
-    if meta.uid() != me {
-        bail!(
-            "the run directory {} belongs to uid {}, not to this user (uid {me}): another user's \
-             pipeline; choose another --bus-prefix or PROP3D_RUN_DIR",
-            dir.display(),
-            meta.uid()
-        );
-    }
-    if meta.mode() & 0o077 != 0 {
-        std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))
-            .with_context(|| format!("making {} private (0700)", dir.display()))?;
-        tracing::info!(dir = %dir.display(), "made the run directory private (0700)");
-    }
-    Ok(())
-}
-
 /// One supervised stage.
 #[derive(Debug)]
 struct Stage {
@@ -191,18 +155,17 @@ pub fn effective_config(a: &RunArgs) -> anyhow::Result<(toml::Table, PathBuf)> {
                 .with_context(|| format!("reading {}", path.display()))?;
             let table: toml::Table =
                 toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-            let base = path
-                .parent()
-                .map(Path::to_path_buf)
-                .unwrap_or_default()
-                .canonicalize()
-                .unwrap_or_default();
+            let base = match path.parent() {
+                Some(p) if !p.as_os_str().is_empty() => p,
+                _ => Path::new("."),
+            };
+            let base = base.canonicalize().unwrap_or_else(|_| base.to_path_buf());
             (table, base)
         }
         None => {
             let table: toml::Table =
                 toml::from_str(EMBEDDED_CONFIG).context("parsing the embedded default config")?;
-            (table, PathBuf::from(EMBEDDED_CONFIG_DIR))
+            (table, embedded_config_dir())
         }
     };
     let section = |t: &mut toml::Table, name: &str| -> anyhow::Result<toml::Table> {
@@ -212,29 +175,17 @@ pub fn effective_config(a: &RunArgs) -> anyhow::Result<(toml::Table, PathBuf)> {
             Some(_) => bail!("[{name}] is not a table"),
         }
     };
+    // Data the pipeline reads (the dataset, the model files): next to the config file, else in the data
+    // folder (`<prefix>/share/prop3d` when installed), so that an installed `etc/prop3d/pipeline.toml`
+    // can name `models/...` and `sample/...`. What it writes, and the library it loads (code), only
+    // against the config file's folder.
+    prop3d_config::resolve_paths(&mut table, &base);
     let mut source = section(&mut table, "source")?;
     let mut sink = section(&mut table, "sink")?;
     let mut pipeline = section(&mut table, "pipeline")?;
-    let mut scoring = section(&mut table, "scoring")?;
-    let mut ground = section(&mut table, "ground")?;
-    let mut proposals = section(&mut table, "proposals")?;
-    let abs = |v: &mut toml::Table, key: &str| {
-        if let Some(toml::Value::String(s)) = v.get(key) {
-            let p = Path::new(s);
-            if p.is_relative() {
-                let joined = base.join(p).to_string_lossy().into_owned();
-                v.insert(key.into(), toml::Value::String(joined));
-            }
-        }
-    };
-    abs(&mut source, "dataset");
-    abs(&mut source, "ids");
-    abs(&mut sink, "output");
-    abs(&mut scoring, "model");
-    abs(&mut scoring, "ort_library");
-    // Model files relative to the config file, as the offline commands read them.
-    abs(&mut ground, "model");
-    abs(&mut proposals, "model_dir");
+    let scoring = section(&mut table, "scoring")?;
+    let ground = section(&mut table, "ground")?;
+    let proposals = section(&mut table, "proposals")?;
     let path_value = |p: &Path| {
         let p = if p.is_relative() {
             std::env::current_dir().unwrap_or_default().join(p)
@@ -403,7 +354,9 @@ fn spawn(name: &str, launch: &Launch, prefix: &str) -> anyhow::Result<Child> {
             cmd
         }
     };
-    cmd.env(prop3d_bus::PREFIX_ENV, prefix)
+    // The unit's readiness is the supervisor's to declare (NotifyAccess=main would ignore a stage's).
+    cmd.env_remove(prop3d_stage::systemd::NOTIFY_SOCKET_ENV)
+        .env(prop3d_bus::PREFIX_ENV, prefix)
         .env("PROP3D_CONFIG", config)
         .env("PROP3D_INSTANCE", name)
         .env("PROP3D_STAGE", name);
@@ -613,9 +566,9 @@ fn write_status(
     }
 }
 
-/// A swap asked for by `prop3d swap`, in `swap.request`: `<stage>\n<config path or empty>\n`, then
-/// optionally `exec <command>\n` and `cwd <folder>\n` (a supervisor from before `--exec` reads the first
-/// two lines only).
+/// A swap asked for by `prop3d swap`, in `control/swap.request`: `<stage>\n<config path or empty>\n`,
+/// then optionally `exec <command>\n`, `cwd <folder>\n` and `id <request id>\n` (a supervisor from
+/// before `--exec` reads the first two lines only).
 #[derive(Debug)]
 struct SwapRequest {
     stage: String,
@@ -624,56 +577,140 @@ struct SwapRequest {
     exec: Option<String>,
     /// Where `prop3d swap` ran (the command's working directory).
     cwd: Option<PathBuf>,
-    /// Why the request may not name a command (another user could have written it), if so.
-    untrusted: Option<String>,
+    /// Echoed as the first line of the answer, so that a requester knows the answer is its own.
+    id: Option<String>,
+    /// Who wrote it (the owner of the file that was read), or why it is refused as a whole.
+    from: Result<prop3d_config::rundir::Requester, String>,
+    /// The path it was read from, for errors.
+    path: PathBuf,
 }
+
+/// The largest request read (a few paths and a command line).
+const MAX_REQUEST_BYTES: u64 = 64 << 10;
 
 fn take_swap_request(dir: &Path) -> Option<SwapRequest> {
     use std::io::Read;
-    let path = dir.join("swap.request");
-    let mut file = std::fs::File::open(&path).ok()?;
-    // Judged by the file that was read (fstat), not by whatever has the name afterwards.
-    let meta = file.metadata();
+    let path = dir
+        .join(prop3d_config::rundir::CONTROL_DIR)
+        .join("swap.request");
+    // No symbolic link is followed and a FIFO does not block; the request is judged by the file that
+    // was read (fstat), not by whatever has the name afterwards.
+    let file = match prop3d_config::rundir::open_request(&path) {
+        Ok(f) => f,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return None,
+        Err(e) => {
+            let _ = std::fs::remove_file(&path);
+            tracing::warn!(path = %path.display(), "swap request not read: {e}");
+            return None;
+        }
+    };
+    let from = file
+        .metadata()
+        .map_err(|e| e.to_string())
+        .and_then(|m| prop3d_config::rundir::requester(&m));
     let mut text = String::new();
-    let read = file.read_to_string(&mut text);
+    let read = if from.is_ok() {
+        file.take(MAX_REQUEST_BYTES).read_to_string(&mut text)
+    } else {
+        Ok(0)
+    };
     let _ = std::fs::remove_file(&path);
     read.ok()?;
     let mut lines = text.lines();
-    let stage = lines.next()?.trim().to_string();
+    let stage = lines.next().unwrap_or_default().trim().to_string();
     let config = lines
         .next()
         .map(str::trim)
         .filter(|c| !c.is_empty())
         .map(PathBuf::from);
-    let (mut exec, mut cwd) = (None, None);
+    let (mut exec, mut cwd, mut id) = (None, None, None);
     for line in lines {
         if let Some(c) = line.strip_prefix("exec ") {
             exec = Some(c.to_string());
         } else if let Some(d) = line.strip_prefix("cwd ") {
             cwd = Some(PathBuf::from(d));
+        } else if let Some(i) = line.strip_prefix("id ") {
+            id = Some(i.trim().to_string());
         }
     }
-    let why = match meta {
-        Ok(m) => not_private(&m, "the file").or_else(|| match std::fs::metadata(dir) {
-            Ok(d) => not_private(&d, &format!("the run directory {}", dir.display())),
-            Err(e) => Some(format!("the run directory {}: {e}", dir.display())),
-        }),
-        Err(e) => Some(e.to_string()),
-    };
-    let untrusted = why.map(|why| {
-        format!(
-            "{}: the request to run a command as stage {stage} is refused: {why}; only a request that \
-             no other user can have written may name a command",
-            path.display()
-        )
-    });
     Some(SwapRequest {
         stage,
         config,
         exec,
         cwd,
-        untrusted,
+        id,
+        from,
+        path,
     })
+}
+
+/// The text of `swap.done`: the request's id (when it had one), then `ok ...` or `error ...`.
+fn answer_text(req: &SwapRequest, result: &anyhow::Result<String>) -> String {
+    let answer = match result {
+        Ok(msg) => format!("ok {msg}"),
+        Err(e) => format!("error {e:#}"),
+    };
+    match &req.id {
+        Some(id) => format!("id {id}\n{answer}"),
+        None => answer,
+    }
+}
+
+/// What a swap's config file may not change: the code a process loads. `[stages.<stage>] exec` and
+/// `[scoring] ort_library` come only from the operator's config file (the one `prop3d run` started
+/// with) or the operator's own command line; a swap's file that names other ones is refused.
+fn check_no_new_code(
+    file: &ConfigFile,
+    running: &Path,
+    stage: &str,
+    running_exec: Option<&str>,
+) -> anyhow::Result<()> {
+    let refuse = |what: &str, why: String| -> anyhow::Error {
+        anyhow::anyhow!(
+            "{}: {what} refused: {why}; code to load comes only from the config file the pipeline \
+             was started with or the operator's command line, never from a swap's config",
+            file.path().display()
+        )
+    };
+    let mut runs: prop3d_config::StagesSection = file.section("stages")?;
+    if let Some(exec) = runs.remove(stage).and_then(|r| r.exec)
+        && Some(exec.as_str()) != running_exec
+    {
+        return Err(refuse(
+            &format!("[stages.{stage}] exec"),
+            format!(
+                "it names {exec:?}, the running pipeline {}",
+                match running_exec {
+                    Some(r) => format!("runs {r:?}"),
+                    None => "runs the built-in stage".into(),
+                }
+            ),
+        ));
+    }
+    if stage == "scoring" {
+        let lib = |f: &ConfigFile| -> anyhow::Result<Option<PathBuf>> {
+            Ok(f.section::<prop3d_scoring::daemon::ScoringSection>("scoring")?
+                .ort_library)
+        };
+        let theirs = lib(file)?;
+        let ours = lib(&ConfigFile::read(running)?)?;
+        if let Some(t) = &theirs
+            && Some(t) != ours.as_ref()
+        {
+            return Err(refuse(
+                "[scoring] ort_library",
+                format!(
+                    "it names {}, the running pipeline {}",
+                    t.display(),
+                    match &ours {
+                        Some(o) => format!("loads {}", o.display()),
+                        None => "loads the installed ONNX Runtime".into(),
+                    }
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Starts the replacement, waits until it is ready, then stops the old process (SIGTERM: it finishes
@@ -691,6 +728,21 @@ fn swap(
     latest: &mut BTreeMap<u32, StageStats>,
     ready_timeout: Duration,
 ) -> anyhow::Result<String> {
+    use prop3d_config::rundir::Requester;
+    let from = match &req.from {
+        Ok(from) => *from,
+        Err(why) if req.exec.is_some() => bail!(
+            "{}: the request to run a command as stage {} is refused: {why}; only a request that no \
+             other user can have written may name a command; the old process keeps serving",
+            req.path.display(),
+            req.stage
+        ),
+        Err(why) => bail!(
+            "{}: the swap request for stage {} is refused: {why}; the old process keeps serving",
+            req.path.display(),
+            req.stage
+        ),
+    };
     let Some(k) = stages.iter().position(|s| s.name == req.stage) else {
         bail!("no stage {:?} in this pipeline", req.stage);
     };
@@ -701,14 +753,26 @@ fn swap(
         let mut runs: prop3d_config::StagesSection = file.section("stages")?;
         if let Some(run) = runs.remove(&req.stage) {
             run.check(&file, &req.stage)?;
+            if run.exec.is_some() {
+                // Another user's file is refused as such first (it says who could have written it).
+                check_private(c, &format!("[stages.{}] exec", req.stage))?;
+            }
         }
+        let running_exec = stages[k].launch.exec.as_ref().map(|e| e.command.as_str());
+        check_no_new_code(&file, config_path, &req.stage, running_exec)?;
     }
     // What the new process is: the command of `--exec`, else what its config file says (the built-in
     // stage unless the file has `[stages.<stage>] exec`).
     let launch = match &req.exec {
         Some(command) => {
-            if let Some(why) = &req.untrusted {
-                bail!("{why}; the old process keeps serving");
+            if let Requester::Group(uid) = from {
+                bail!(
+                    "{}: the request to run a command as stage {} is refused: it comes from uid \
+                     {uid}, a member of the operators' group; a command is taken only from the user \
+                     who runs the pipeline (or root); the old process keeps serving",
+                    req.path.display(),
+                    req.stage
+                );
             }
             if command.trim().is_empty() {
                 bail!("--exec: expected a command");
@@ -868,26 +932,33 @@ pub fn request_swap(a: &crate::cli::SwapArgs) -> anyhow::Result<ExitCode> {
             .into_owned(),
         None => String::new(),
     };
-    let _ = std::fs::remove_file(dir.join("swap.done"));
-    let tmp = dir.join("swap.request.tmp");
-    let _ = std::fs::remove_file(&tmp);
-    // Private to this user: the supervisor runs a command only from a request no one else can write.
-    let mut file = std::fs::OpenOptions::new()
-        .write(true)
-        .create_new(true)
-        .mode(0o600)
-        .open(&tmp)
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::io::Write::write_all(
-        &mut file,
-        format!("{}\n{config}\n{extra}", a.stage).as_bytes(),
-    )
-    .with_context(|| format!("writing {}", tmp.display()))?;
-    drop(file);
-    std::fs::rename(&tmp, dir.join("swap.request"))?;
+    // The request goes to `control/` (the supervisor's user and the operators' group may write there),
+    // written privately under a temporary name and renamed: the supervisor judges it by its owner.
+    let control = dir.join(prop3d_config::rundir::CONTROL_DIR);
+    let id = format!("{}-{}", std::process::id(), prop3d_frames::now_ns());
+    let request = format!("{}\n{config}\n{extra}id {id}\n", a.stage);
+    prop3d_config::rundir::write_file(&control, "swap.request", request.as_bytes(), 0o640).map_err(
+        |e| {
+            if e.kind() == std::io::ErrorKind::PermissionDenied {
+                anyhow::anyhow!(
+                    "{}: permission denied: the pipeline with bus prefix {prefix:?} belongs to another \
+                     user; only that user, root and members of its operators' group may ask it to swap",
+                    control.display()
+                )
+            } else {
+                anyhow::Error::new(e).context(format!("writing {}", control.join("swap.request").display()))
+            }
+        },
+    )?;
     let end = Instant::now() + Duration::from_secs_f64(a.timeout_s.max(1.0));
+    let mine = format!("id {id}\n");
     while Instant::now() < end {
-        if let Ok(answer) = std::fs::read_to_string(dir.join("swap.done")) {
+        if let Some(answer) = std::fs::read_to_string(dir.join("swap.done"))
+            .ok()
+            .and_then(|t| t.strip_prefix(&mine).map(str::to_string))
+        {
+            // Only the supervisor's own user may remove it (the run directory is 0750); an answer
+            // left behind names its request's id, so it is never taken for another one.
             let _ = std::fs::remove_file(dir.join("swap.done"));
             return match answer.strip_prefix("ok ") {
                 Some(msg) if a.exec.is_some() && !msg.contains("(exec: ") => bail!(
@@ -923,6 +994,16 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         // The file names a command to run: only if no other user can have written it.
         check_private(path, &format!("[stages.{name}] exec"))?;
     }
+    if let Some(path) = &a.config
+        && pipeline.stages.iter().any(|s| s == "scoring")
+        && user_view
+            .section::<prop3d_scoring::daemon::ScoringSection>("scoring")?
+            .ort_library
+            .is_some()
+    {
+        // The library is code the scoring stage loads: the same rule as for a command.
+        check_private(path, "[scoring] ort_library")?;
+    }
     let prefix = a
         .bus_prefix
         .clone()
@@ -930,7 +1011,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         .or_else(|| std::env::var(prop3d_bus::PREFIX_ENV).ok())
         .unwrap_or_default();
     let dir = run_dir(&prefix);
-    make_run_dir(&dir)?;
+    prop3d_config::rundir::ensure(&dir)?;
     if let Some(pid) = crate::status::running_supervisor(&dir) {
         bail!(
             "a pipeline with bus prefix {prefix:?} is already running (supervisor pid {pid}, {}); stop \
@@ -948,7 +1029,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         }
     }
     let config_path = dir.join("pipeline.toml");
-    std::fs::write(&config_path, &text)
+    prop3d_config::rundir::write_file(&dir, "pipeline.toml", text.as_bytes(), 0o640)
         .with_context(|| format!("writing {}", config_path.display()))?;
 
     let bus = Bus::with_prefix("prop3d-supervisor", &prefix)?;
@@ -1016,6 +1097,13 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         return Err(e);
     }
     tracing::info!("all stages ready");
+    // A `Type=notify` unit (prop3d.service) is ready when the whole pipeline is.
+    prop3d_stage::systemd::notify_ready();
+    prop3d_stage::systemd::notify_status(&format!(
+        "{} stages ready: {}",
+        stages.len(),
+        pipeline.stages.join(", ")
+    ));
 
     let mut draining_since: Option<Instant> = None;
     let mut last_status = Instant::now() - Duration::from_secs(10);
@@ -1092,11 +1180,9 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                 &mut latest,
                 ready_timeout,
             );
-            let text = match &result {
-                Ok(msg) => format!("ok {msg}"),
-                Err(e) => format!("error {e:#}"),
-            };
-            if let Err(e) = std::fs::write(dir.join("swap.done"), text) {
+            let text = answer_text(&req, &result);
+            if let Err(e) = prop3d_config::rundir::write_file(&dir, "swap.done", text.as_bytes(), 0o640)
+            {
                 tracing::warn!("cannot answer the swap request: {e}");
             }
         }
@@ -1162,6 +1248,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     if exit == prop3d_bus::LoopExit::Signal {
         tracing::info!("stop requested");
     }
+    prop3d_stage::systemd::notify_stopping();
     // Stop in pipeline order: the source first, then the rest once in-flight frames are through.
     if let Some(src) = stages.iter_mut().find(|s| s.name == "source") {
         stop(src, Duration::from_secs(5));

@@ -163,6 +163,58 @@ type Ports<M> = (
     String,
 );
 
+/// Where iceoryx2 keeps its management files (service and node descriptions, event sockets): the
+/// folder named by this variable, else [`SERVICE_IPC_DIR`] when it exists (an installed pipeline run by
+/// systemd), else iceoryx2's default, `/tmp/iceoryx2`. Every process of a pipeline must use the same.
+pub const IPC_DIR_ENV: &str = "PROP3D_IPC_DIR";
+
+/// The systemd units' iceoryx2 folder, inside their `RuntimeDirectory=prop3d` (0750, the prop3d group):
+/// not in `/tmp`, which `PrivateTmp=` gives every unit a copy of (they would not find each other), and
+/// where no other local user can create or replace a file.
+pub const SERVICE_IPC_DIR: &str = "/run/prop3d/iceoryx2";
+
+/// The shared-memory name prefix (in `/dev/shm`) of a bus outside the default folder: iceoryx2 names its
+/// segments by the prefix and the service, not by the folder, so two folders with the same prefix would
+/// fight over the same `/dev/shm` names.
+pub const IPC_SHM_PREFIX: &str = "iox2p3d_";
+
+/// The iceoryx2 folder this process uses (see [`IPC_DIR_ENV`]); `None`: iceoryx2's default.
+pub fn ipc_dir() -> Option<std::path::PathBuf> {
+    if let Some(d) = std::env::var_os(IPC_DIR_ENV).filter(|d| !d.is_empty()) {
+        return Some(d.into());
+    }
+    let service = std::path::Path::new(SERVICE_IPC_DIR);
+    // Only a folder this user may use: another user's pipeline is not this one's business.
+    let usable = std::ffi::CString::new(SERVICE_IPC_DIR).is_ok_and(|c| {
+        // SAFETY: access only reads the NUL-terminated path.
+        unsafe { libc::access(c.as_ptr(), libc::R_OK | libc::W_OK | libc::X_OK) == 0 }
+    });
+    (service.is_dir() && usable).then(|| service.to_path_buf())
+}
+
+/// The iceoryx2 config of every node: iceoryx2's defaults, with the root folder of [`ipc_dir`] (created
+/// 0750 when missing) and, there, its own shared-memory prefix ([`IPC_SHM_PREFIX`]).
+fn ipc_config() -> Result<iceoryx2::config::Config, String> {
+    let mut config = iceoryx2::config::Config::global_config().clone();
+    let Some(dir) = ipc_dir() else {
+        return Ok(config);
+    };
+    use std::os::unix::fs::DirBuilderExt;
+    match std::fs::DirBuilder::new().mode(0o750).create(&dir) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) => return Err(format!("{IPC_DIR_ENV}: creating {}: {e}", dir.display())),
+    }
+    // iceoryx2 takes the root as a folder path with a trailing separator.
+    let text = format!("{}/", dir.display().to_string().trim_end_matches('/'));
+    let root = iceoryx2::prelude::Path::new(text.as_bytes())
+        .map_err(|e| format!("{IPC_DIR_ENV}: {text:?} is not a usable path: {e:?}"))?;
+    config.global.set_root_path(&root);
+    config.global.prefix = FileName::new(IPC_SHM_PREFIX.as_bytes())
+        .map_err(|e| format!("the shared-memory prefix {IPC_SHM_PREFIX:?}: {e:?}"))?;
+    Ok(config)
+}
+
 /// One process's connection to the bus.
 #[derive(Debug)]
 pub struct Bus {
@@ -184,8 +236,10 @@ impl Bus {
             reason,
         };
         let name = NodeName::new(node_name).map_err(|e| err(format!("{e:?}")))?;
+        let config = ipc_config().map_err(err)?;
         let node = NodeBuilder::new()
             .name(&name)
+            .config(&config)
             // prop3d handles SIGTERM/SIGINT itself (see `install_signal_handlers`): iceoryx2's handler
             // consumes the signal on the first query, which loses it when two places ask.
             .signal_handling_mode(SignalHandlingMode::Disabled)

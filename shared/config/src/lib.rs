@@ -5,13 +5,14 @@
 //! `#[serde(deny_unknown_fields)]`, so an unknown key is an error that names the file, the section and
 //! the key. A section that is absent takes the stage's defaults. An unknown section is an error too.
 //!
-//! Depends on: serde, toml, thiserror, clap.
+//! Depends on: serde, toml, thiserror, clap, libc.
 
 use std::path::{Path, PathBuf};
 
 use serde::de::DeserializeOwned;
 
 pub mod models;
+pub mod rundir;
 pub use models::{find_model, model_path};
 
 /// The sections a pipeline file may contain.
@@ -70,13 +71,23 @@ pub struct ConfigFile {
 }
 
 impl ConfigFile {
-    /// Reads and checks the section names.
+    /// Reads and checks the section names, and resolves its relative paths ([`resolve_paths`]) against
+    /// the file's folder: a stage started on the operator's file (a systemd unit) reads the same files as
+    /// one started by `prop3d run` on its effective config.
     pub fn read(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
             path: path.to_path_buf(),
             source,
         })?;
-        Self::parse(path, &text)
+        let mut file = Self::parse(path, &text)?;
+        let base = path.parent().unwrap_or(Path::new(""));
+        let base = if base.as_os_str().is_empty() {
+            Path::new(".")
+        } else {
+            base
+        };
+        resolve_paths(&mut file.table, base);
+        Ok(file)
     }
 
     /// Parses text that came from `path` (used in errors).
@@ -150,13 +161,82 @@ impl ConfigFile {
     }
 }
 
+/// How a path key of a pipeline file is resolved when it is relative.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PathKind {
+    /// Data the pipeline reads: next to the config file, else in the data folder
+    /// ([`models::resolve_data_path`]).
+    Data,
+    /// What it writes, and code it loads: next to the config file only.
+    Near,
+}
+
+/// The keys of a pipeline file that are paths: `(section, key, kind)`.
+pub const PATH_KEYS: &[(&str, &str, PathKind)] = &[
+    ("source", "dataset", PathKind::Data),
+    ("source", "ids", PathKind::Data),
+    ("sink", "output", PathKind::Near),
+    ("scoring", "model", PathKind::Data),
+    ("scoring", "ort_library", PathKind::Near),
+    ("ground", "model", PathKind::Data),
+    ("proposals", "model_dir", PathKind::Data),
+];
+
+/// Makes the relative paths of [`PATH_KEYS`] in `table` absolute against `base` (the config file's
+/// folder), data paths falling back to the data folder (`<prefix>/share/prop3d` when installed).
+/// Values that are not strings are left for the section's own check to refuse.
+pub fn resolve_paths(table: &mut toml::Table, base: &Path) {
+    let base = base.canonicalize().unwrap_or_else(|_| base.to_path_buf());
+    for (section, key, kind) in PATH_KEYS {
+        let Some(toml::Value::Table(t)) = table.get_mut(*section) else {
+            continue;
+        };
+        let Some(toml::Value::String(v)) = t.get(*key) else {
+            continue;
+        };
+        let p = Path::new(v);
+        if p.is_absolute() {
+            continue;
+        }
+        let resolved = match kind {
+            PathKind::Data => models::resolve_data_path(&base, p),
+            PathKind::Near => base.join(p),
+        };
+        t.insert(
+            (*key).to_string(),
+            toml::Value::String(resolved.to_string_lossy().into_owned()),
+        );
+    }
+}
+
+/// The run root of the systemd units (`RuntimeDirectory=prop3d`, 0750 for the prop3d group).
+pub const SERVICE_RUN_ROOT: &str = "/run/prop3d";
+
+/// The run root without `PROP3D_RUN_DIR` and without a usable [`SERVICE_RUN_ROOT`].
+pub const USER_RUN_ROOT: &str = "/tmp/prop3d";
+
+/// The folder that holds the run directories: `$PROP3D_RUN_DIR`, else [`SERVICE_RUN_ROOT`] when it
+/// exists and this user may use it (an installed pipeline under systemd: `prop3d status`, `top` and
+/// `swap` find it without flags), else [`USER_RUN_ROOT`].
+pub fn run_root() -> PathBuf {
+    if let Some(d) = std::env::var_os("PROP3D_RUN_DIR").filter(|d| !d.is_empty()) {
+        return PathBuf::from(d);
+    }
+    let usable = std::ffi::CString::new(SERVICE_RUN_ROOT).is_ok_and(|c| {
+        // SAFETY: access only reads the NUL-terminated path.
+        unsafe { libc::access(c.as_ptr(), libc::R_OK | libc::X_OK) == 0 }
+    });
+    if usable && Path::new(SERVICE_RUN_ROOT).is_dir() {
+        PathBuf::from(SERVICE_RUN_ROOT)
+    } else {
+        PathBuf::from(USER_RUN_ROOT)
+    }
+}
+
 /// Where a pipeline with this bus prefix keeps its effective config, status and the state that outlives
-/// a process (the source's position, the sink's ledger): `$PROP3D_RUN_DIR`, else `/tmp/prop3d`, then the
-/// prefix or `default`.
+/// a process (the source's position, the sink's ledger): [`run_root`], then the prefix or `default`.
 pub fn run_dir(prefix: &str) -> PathBuf {
-    let root = std::env::var_os("PROP3D_RUN_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("/tmp/prop3d"));
+    let root = run_root();
     let name: String = prefix
         .chars()
         .map(|c| {

@@ -7,13 +7,15 @@
 //! - drop accounting: every frame it cannot publish is reported to the sink's ledger, counted, and logged
 //!   at most once per [`WARN_EVERY`] with the stage's name;
 //! - telemetry and busy-time percentiles ([`StatsReporter`], the one recorder);
-//! - signals and shutdown (SIGTERM / SIGINT end the loop after the frame in hand).
+//! - signals and shutdown (SIGTERM / SIGINT end the loop after the frame in hand);
+//! - readiness: the first telemetry message, once every port exists, which is also `READY=1` to systemd
+//!   for a `Type=notify` unit ([`systemd`]).
 //!
 //! In the spirit of copper-rs's tasks and dora's node API: `new` allocates everything, `process` takes
 //! the input views and writes into the loaned sample, and an optional [`Processor::tick`] handles control
 //! (a model swap) between frames.
 //!
-//! Depends on: prop3d-bus, prop3d-frames, prop3d-config, prop3d-telemetry.
+//! Depends on: prop3d-bus, prop3d-frames, prop3d-config, prop3d-telemetry, sd-notify.
 
 use core::cell::RefCell;
 use core::fmt::Display;
@@ -28,6 +30,7 @@ use prop3d_config::{ConfigFile, PipelineSection, StageArgs};
 use prop3d_frames::{FrameHeader, Message, StageId, now_ns};
 
 mod report;
+pub mod systemd;
 pub use prop3d_bus::WARN_EVERY;
 pub use report::{BUSY_WINDOW, StatsReporter};
 
@@ -456,6 +459,7 @@ pub fn run_with<P: Processor>(
         );
         !stop()
     })?;
+    systemd::notify_stopping();
     stats.maybe_publish(true);
     let busy = stats.busy_summary();
     let summary = stage.summary();

@@ -25,6 +25,8 @@ pub struct StatsReporter {
     busy: LatencyRecorder,
     last_ns: u64,
     period_ns: u64,
+    /// The first message went out (and with it READY=1 to systemd).
+    ready: bool,
 }
 
 impl StatsReporter {
@@ -49,6 +51,7 @@ impl StatsReporter {
             busy: LatencyRecorder::new(BUSY_WINDOW),
             last_ns: 0,
             period_ns: 1_000_000_000,
+            ready: false,
         })
     }
 
@@ -191,8 +194,15 @@ impl StatsReporter {
         let header = prop3d_frames::StatsHeader {
             frame: FrameHeader::new(now, now),
         };
-        if let Err(e) = self.publisher.publish_copy(header, now, &[self.stats]) {
-            tracing::debug!("telemetry publish failed: {e}");
+        match self.publisher.publish_copy(header, now, &[self.stats]) {
+            Ok(_) if !self.ready => {
+                // The first telemetry message is the stage's readiness for the supervisor; the same
+                // moment is its readiness for systemd (Type=notify): every port exists.
+                self.ready = true;
+                crate::systemd::notify_ready();
+            }
+            Ok(_) => {}
+            Err(e) => tracing::debug!("telemetry publish failed: {e}"),
         }
     }
 }
