@@ -70,6 +70,14 @@ pub struct SourceConfig {
     pub lockstep: bool,
     /// Lockstep: the longest wait for the sink before the source goes on (a frame lost in a crash).
     pub lockstep_timeout_s: f64,
+    /// The largest image accepted, from the PNG header, before anything is loaned or decoded (default
+    /// 2048 x 1024, the depth stage's default limits): a larger frame is rejected and counted, so a tiny
+    /// file with a huge header cannot make the source reserve shared memory for it.
+    pub max_width: u32,
+    pub max_height: u32,
+    /// The most LIDAR points accepted (from the file's length, before it is read); at most the wire's
+    /// `MAX_LIDAR_POINTS`.
+    pub max_lidar_points: u32,
 }
 
 impl Default for SourceConfig {
@@ -85,6 +93,9 @@ impl Default for SourceConfig {
             max_frames: 0,
             lockstep: false,
             lockstep_timeout_s: 30.0,
+            max_width: 2048,
+            max_height: 1024,
+            max_lidar_points: prop3d_frames::MAX_LIDAR_POINTS,
         }
     }
 }
@@ -328,15 +339,27 @@ impl Source {
         frame.source_seq = source_seq;
         frame.sample_id = f.id.parse().unwrap_or(FrameHeader::LIVE);
         // Read and check every file before publishing anything, so a bad frame is skipped whole.
+        // Sizes come from the headers (the file's length, the PNG's IHDR) and are checked against the
+        // configured maxima before anything is read, loaned or decoded.
         let lidar_points = match self.lidar {
-            Some(_) => Some(prop3d_kitti::velodyne_point_count(&f.velodyne)?),
+            Some(_) => {
+                let n = prop3d_kitti::velodyne_point_count(&f.velodyne)?;
+                let max = self.cfg.max_lidar_points.min(prop3d_frames::MAX_LIDAR_POINTS);
+                if n > max as usize {
+                    return Err(FrameError::Bad {
+                        path: f.velodyne.clone(),
+                        reason: format!("{n} points, over [source] max_lidar_points {max}"),
+                    });
+                }
+                Some(n)
+            }
             None => None,
         };
         let image = match self.stereo {
-            Some(_) if self.views == 1 => Some(prop3d_kitti::png_info(&f.left)?),
+            Some(_) if self.views == 1 => Some(self.checked_png(&f.left)?),
             Some(_) => {
-                let a = prop3d_kitti::png_info(&f.left)?;
-                let b = prop3d_kitti::png_info(&f.right)?;
+                let a = self.checked_png(&f.left)?;
+                let b = self.checked_png(&f.right)?;
                 prop3d_kitti::check_pair(&f.left, &f.right, a, b)?;
                 Some(a)
             }
@@ -401,15 +424,14 @@ impl Source {
             let n = w as usize * h as usize * c as usize;
             let (left, right) = (&f.left, &f.right);
             let views = self.views as usize;
-            p.publish(
+            // Decoded straight into the loan, which is not cleared first: the decoder writes every byte
+            // or fails (and then nothing is sent). The loan is shared memory that iceoryx2 created
+            // zero-filled and only image bytes were written to since (`publish_in_place`).
+            p.publish_in_place(
                 views * n,
                 header,
                 captured,
-                |_, dst: &mut [MaybeUninit<u8>]| {
-                    dst.fill(MaybeUninit::new(0));
-                    // SAFETY: every element was just initialised; MaybeUninit<u8> and u8 share a layout.
-                    let bytes: &mut [u8] =
-                        unsafe { &mut *(dst as *mut [MaybeUninit<u8>] as *mut [u8]) };
+                |_, bytes: &mut [u8]| {
                     let (l, r) = bytes.split_at_mut(n);
                     prop3d_kitti::decode_png_into(left, l)?;
                     if views == 2 {
@@ -422,6 +444,25 @@ impl Source {
         }
         self.next_frame_id += 1;
         Ok(())
+    }
+
+    /// The PNG's size and channels from its header, refused when over `[source] max_width x
+    /// max_height`.
+    fn checked_png(&self, path: &Path) -> Result<(u32, u32, u32), FrameError> {
+        let (w, h, c) = prop3d_kitti::png_info(path)?;
+        let (mw, mh) = (
+            self.cfg.max_width.min(prop3d_frames::MAX_IMAGE_SIDE),
+            self.cfg.max_height.min(prop3d_frames::MAX_IMAGE_SIDE),
+        );
+        if w > mw || h > mh {
+            return Err(FrameError::Bad {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "{w}x{h} image, over [source] max_width x max_height {mw}x{mh}; not loaned or decoded"
+                ),
+            });
+        }
+        Ok((w, h, c))
     }
 
     /// Replays until done (or forever with `loop`), or until SIGTERM/SIGINT. Returns the number of frames

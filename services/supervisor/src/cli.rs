@@ -6,11 +6,22 @@ use std::process::ExitCode;
 use clap::{Args, Parser, Subcommand};
 use prop3d_config::{InputMode, StageArgs};
 
+/// The exit statuses of every command (docs/runbook.md, "Exit codes").
+pub const EXIT_CODES: &str = "\
+Exit codes:
+  0  success (`run`: the source's frames were accounted for and at least one reached the sink)
+  1  an error, printed with its whole chain on stderr: a config error naming file and key, a refused run
+     directory or swap, a stage that failed to start, a bad input file of an offline command; and
+     `run` when no frame reached the sink (every frame rejected or lost)
+  2  bad command-line arguments (usage)
+  3  `status` / `top`: no pipeline is running with that bus prefix";
+
 #[derive(Debug, Parser)]
 #[command(
     name = "prop3d",
     version,
-    about = "3DOP 3D object detection as a streaming service over shared memory"
+    about = "3DOP 3D object detection as a streaming service over shared memory",
+    after_help = EXIT_CODES
 )]
 pub struct Cli {
     #[command(subcommand)]

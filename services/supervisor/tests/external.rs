@@ -354,7 +354,7 @@ fn exec_runs_a_command_in_place_of_the_built_in_stage_with_its_environment_and_l
     let pipeline = Pipeline::start(dir.path(), &p, &config, &[]);
     pipeline.wait_delivered(3, Duration::from_secs(120));
     let run = pipeline.run_dir();
-    assert_eq!(mode_of(&run), 0o700, "the run directory is private");
+    assert_eq!(mode_of(&run), 0o750, "the run directory is its user's (and its group may read)");
 
     let pid = pipeline.wait_pid("depth", None);
     let argv = proc_cmdline(pid);
@@ -438,13 +438,13 @@ fn answer(run: &Path) -> String {
     text
 }
 
-/// Writes `swap.request` as `prop3d swap` would, but with `owner` and `mode`, in one rename.
+/// Writes `control/swap.request` as `prop3d swap` would, but with `owner` and `mode`, in one rename.
 fn forge_request(run: &Path, text: &str, owner: u32, mode: u32) {
-    let tmp = run.join("forged.tmp");
+    let tmp = run.join("control/forged.tmp");
     std::fs::write(&tmp, text).expect("request");
     chmod(&tmp, mode);
     chown(&tmp, owner);
-    std::fs::rename(&tmp, run.join("swap.request")).expect("rename");
+    std::fs::rename(&tmp, run.join("control/swap.request")).expect("rename");
 }
 
 /// A command is run only from the operator: a config file or swap request that another user owns or
@@ -566,7 +566,7 @@ fn exec_is_refused_from_files_and_requests_another_user_could_write() {
     let pipeline = Pipeline::start(dir.path(), &p, &lidar_pipeline(""), &[]);
     pipeline.wait_delivered(2, Duration::from_secs(120));
     let run = pipeline.run_dir();
-    assert_eq!(mode_of(&run), 0o700, "the run directory is private");
+    assert_eq!(mode_of(&run), 0o750, "the run directory is its user's (and its group may read)");
     let depth = pipeline.wait_pid("depth", None);
 
     // Another user cannot reach it to ask (the folder above it open to all, as /tmp/prop3d would be).
@@ -609,7 +609,7 @@ fn exec_is_refused_from_files_and_requests_another_user_could_write() {
         let said = answer(&run);
         let expected = format!(
             "error {}: the request to run a command as stage depth is refused: {why}",
-            run.join("swap.request").display()
+            run.join("control/swap.request").display()
         );
         assert!(said.starts_with(&expected), "{expected}\nnot in:\n{said}");
         assert!(said.contains("the old process keeps serving"), "{said}");

@@ -2,7 +2,8 @@
 //!
 //! It holds what steers a running pipeline: the effective config every stage reads, `status.json`, the
 //! source's position and the sink's ledger, and `control/`, where `prop3d swap` leaves its requests. So:
-//! - it is created 0750 by the user that runs the pipeline, and an existing one must be that user's, a
+//! - it is created 0750 by the user that runs the pipeline (02750 with the operators' group as its
+//!   group, when that group exists), and an existing one must be that user's, a
 //!   real folder (not a symbolic link), and writable by neither its group nor others; anything else is
 //!   refused ([`ensure`]): whoever could write in it could steer this pipeline;
 //! - the run root above it must be this user's or root's, and sticky if others may write in it (the
@@ -108,9 +109,21 @@ pub fn ensure(dir: &Path) -> Result<(), RunDirError> {
             });
         }
     }
+    let group = operator_gid();
     match std::fs::DirBuilder::new().mode(0o750).create(dir) {
-        Ok(()) => std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o750))
-            .map_err(|e| create(dir, e))?,
+        Ok(()) => {
+            // With an operators' group, the folder is theirs to read (status.json, the answers to
+            // their requests): its group, inherited by every file in it (setgid).
+            let mode = match group {
+                Some(gid) => {
+                    chgrp(dir, gid);
+                    0o2750
+                }
+                None => 0o750,
+            };
+            std::fs::set_permissions(dir, std::fs::Permissions::from_mode(mode))
+                .map_err(|e| create(dir, e))?;
+        }
         Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
         Err(e) => return Err(create(dir, e)),
     }
@@ -119,7 +132,6 @@ pub fn ensure(dir: &Path) -> Result<(), RunDirError> {
         why,
     })?;
     let control = dir.join(CONTROL_DIR);
-    let group = operator_gid();
     // Sticky and group-writable only for an operators' group: its members leave requests there and
     // cannot remove each other's.
     let mode = if group.is_some() { 0o3770 } else { 0o700 };

@@ -321,6 +321,126 @@ fn plane_and_box_validation() {
     assert!(DetectionSet::validate(&dh, &[d]).is_err());
 }
 
+/// The reason a one-element set is refused, or None.
+fn refused<M: Message>(h: &M::Header, e: M::Elem) -> Option<&'static str> {
+    match M::validate(h, &[e]) {
+        Ok(()) => None,
+        Err(WireError::BadElement { reason, .. }) => Some(reason),
+        Err(other) => panic!("not an element error: {other}"),
+    }
+}
+
+#[test]
+fn non_finite_points_inverted_or_outside_boxes_and_bad_scores_are_refused() {
+    // LIDAR: one non-finite coordinate or reflectance refuses the sweep.
+    let lh = LidarHeader {
+        frame: FrameHeader::new(1, 1),
+        n_points: 1,
+        _reserved: 0,
+        calib: calib(),
+    };
+    let pt = LidarPoint {
+        x: 10.0,
+        y: 1.0,
+        z: -1.7,
+        reflectance: 0.3,
+    };
+    assert_eq!(refused::<LidarScan>(&lh, pt), None);
+    for v in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+        for k in 0..4 {
+            let mut p = pt;
+            match k {
+                0 => p.x = v,
+                1 => p.y = v,
+                2 => p.z = v,
+                _ => p.reflectance = v,
+            }
+            assert_eq!(refused::<LidarScan>(&lh, p), Some("non-finite point"), "{k} {v}");
+        }
+    }
+    // Proposals: boxes inside the image the header names, not inverted.
+    let ph = ProposalHeader {
+        count: 1,
+        image_width: 1242,
+        image_height: 375,
+        calib: calib(),
+        ..Default::default()
+    };
+    let p = Proposal {
+        class: 0,
+        size: [1.5, 1.6, 3.9],
+        location: [1.0, 1.6, 20.0],
+        bbox2d: [600.0, 170.0, 680.0, 220.0],
+        ..Default::default()
+    };
+    assert_eq!(refused::<ProposalSet>(&ph, p), None);
+    let edge = Proposal {
+        bbox2d: [0.0, 0.0, 1241.0, 374.0],
+        ..p
+    };
+    assert_eq!(refused::<ProposalSet>(&ph, edge), None, "clipped to the image");
+    for (b, why) in [
+        ([680.0, 170.0, 600.0, 220.0], "inverted 2D box (x2 < x1 or y2 < y1)"),
+        ([600.0, 220.0, 680.0, 170.0], "inverted 2D box (x2 < x1 or y2 < y1)"),
+        ([-50.0, 170.0, 680.0, 220.0], "2D box outside the image"),
+        ([600.0, 170.0, 1300.0, 220.0], "2D box outside the image"),
+        ([600.0, 170.0, 680.0, 400.0], "2D box outside the image"),
+        ([600.0, f32::NAN, 680.0, 220.0], "non-finite value"),
+    ] {
+        let bad = Proposal { bbox2d: b, ..p };
+        assert_eq!(refused::<ProposalSet>(&ph, bad), Some(why), "{b:?}");
+    }
+    let bad = Proposal {
+        energy: f32::INFINITY,
+        ..p
+    };
+    assert_eq!(refused::<ProposalSet>(&ph, bad), Some("non-finite value"));
+    // Detections: a score is a probability; the class one of the known ones.
+    let dh = DetectionHeader {
+        count: 1,
+        ..Default::default()
+    };
+    let d = Detection {
+        class: 0,
+        score: 0.9,
+        size: [1.5, 1.6, 3.9],
+        location: [1.0, 1.6, 20.0],
+        bbox2d: [600.0, 170.0, 680.0, 220.0],
+        ..Default::default()
+    };
+    assert_eq!(refused::<DetectionSet>(&dh, d), None);
+    for score in [0.0, 1.0] {
+        assert_eq!(refused::<DetectionSet>(&dh, Detection { score, ..d }), None);
+    }
+    for score in [-0.01, 1.01, 7.0] {
+        assert_eq!(
+            refused::<DetectionSet>(&dh, Detection { score, ..d }),
+            Some("score outside [0, 1]"),
+            "{score}"
+        );
+    }
+    for class in [3, 4, u32::MAX] {
+        assert_eq!(
+            refused::<DetectionSet>(&dh, Detection { class, ..d }),
+            Some("unknown class"),
+            "{class}"
+        );
+    }
+    let inverted = Detection {
+        bbox2d: [680.0, 170.0, 600.0, 220.0],
+        ..d
+    };
+    assert_eq!(
+        refused::<DetectionSet>(&dh, inverted),
+        Some("inverted 2D box (x2 < x1 or y2 < y1)")
+    );
+    let far = Detection {
+        bbox2d: [600.0, 170.0, 9000.0, 220.0],
+        ..d
+    };
+    assert_eq!(refused::<DetectionSet>(&dh, far), Some("2D box outside the image"));
+}
+
 #[test]
 fn type_names_carry_versions() {
     use iceoryx2::prelude::ZeroCopySend;

@@ -298,6 +298,20 @@ impl Message for LidarScan {
         h.calib.validate(Self::NAME, false)?;
         Ok(h.n_points as usize)
     }
+    fn validate_elements(_h: &LidarHeader, payload: &[LidarPoint]) -> Result<(), WireError> {
+        // A NaN or infinite point would poison every accumulator downstream (voxel grids, the plane fit).
+        match payload
+            .iter()
+            .position(|p| !(p.x.is_finite() && p.y.is_finite() && p.z.is_finite() && p.reflectance.is_finite()))
+        {
+            Some(index) => Err(WireError::BadElement {
+                message: Self::NAME,
+                index,
+                reason: "non-finite point",
+            }),
+            None => Ok(()),
+        }
+    }
 }
 
 // ---------------------------------------------------------------------------------------------------------
@@ -703,6 +717,7 @@ fn check_box(
     size: &[f32; 3],
     angles: &[f32],
     bbox2d: &[f32; 4],
+    image: (f32, f32),
 ) -> Result<(), WireError> {
     if ObjectClass::from_u32(class).is_none() {
         return Err(WireError::BadElement {
@@ -731,6 +746,23 @@ fn check_box(
             reason: "non-positive box size",
         });
     }
+    let [x1, y1, x2, y2] = *bbox2d;
+    if x2 < x1 || y2 < y1 {
+        return Err(WireError::BadElement {
+            message,
+            index,
+            reason: "inverted 2D box (x2 < x1 or y2 < y1)",
+        });
+    }
+    // A pixel of slack for the rounding of clipped boxes.
+    let (w, h) = image;
+    if x1 < -1.0 || y1 < -1.0 || x2 > w + 1.0 || y2 > h + 1.0 {
+        return Err(WireError::BadElement {
+            message,
+            index,
+            reason: "2D box outside the image",
+        });
+    }
     Ok(())
 }
 
@@ -751,7 +783,13 @@ impl Message for ProposalSet {
         h.calib.validate(Self::NAME, false)?;
         Ok(h.count as usize)
     }
-    fn validate_elements(_h: &ProposalHeader, payload: &[Proposal]) -> Result<(), WireError> {
+    fn validate_elements(h: &ProposalHeader, payload: &[Proposal]) -> Result<(), WireError> {
+        // The boxes are clipped to the image the header names (any image when it names none).
+        let image = if h.image_width > 0 && h.image_height > 0 {
+            (h.image_width as f32, h.image_height as f32)
+        } else {
+            (MAX_IMAGE_SIDE as f32, MAX_IMAGE_SIDE as f32)
+        };
         for (i, p) in payload.iter().enumerate() {
             check_box(
                 Self::NAME,
@@ -761,6 +799,7 @@ impl Message for ProposalSet {
                 &p.size,
                 &[p.yaw, p.energy],
                 &p.bbox2d,
+                image,
             )?;
         }
         Ok(())
@@ -820,6 +859,7 @@ impl Message for DetectionSet {
         Ok(h.count as usize)
     }
     fn validate_elements(_h: &DetectionHeader, payload: &[Detection]) -> Result<(), WireError> {
+        let image = (MAX_IMAGE_SIDE as f32, MAX_IMAGE_SIDE as f32);
         for (i, d) in payload.iter().enumerate() {
             check_box(
                 Self::NAME,
@@ -829,7 +869,15 @@ impl Message for DetectionSet {
                 &d.size,
                 &[d.score, d.alpha, d.rotation_y],
                 &d.bbox2d,
+                image,
             )?;
+            if !(0.0..=1.0).contains(&d.score) {
+                return Err(WireError::BadElement {
+                    message: Self::NAME,
+                    index: i,
+                    reason: "score outside [0, 1]",
+                });
+            }
         }
         Ok(())
     }
