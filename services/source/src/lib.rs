@@ -58,7 +58,8 @@ pub struct SourceConfig {
     pub sequence: String,
     /// Object layout: an ImageSets list of ids (relative to the config file); all images when absent.
     pub ids: Option<PathBuf>,
-    /// Frames per second, or "max".
+    /// Frames per second, or "max": a string, or a TOML number (`rate = 2`, `rate = 2.5`).
+    #[serde(deserialize_with = "rate_text")]
     pub rate: String,
     /// Replay forever.
     #[serde(rename = "loop")]
@@ -98,6 +99,31 @@ impl Default for SourceConfig {
             max_lidar_points: prop3d_frames::MAX_LIDAR_POINTS,
         }
     }
+}
+
+/// `[source] rate` as text: a string as it is, a number (integer or float) in its decimal form, so that
+/// `rate = 2` means what `rate = "2"` does.
+fn rate_text<'de, D: serde::Deserializer<'de>>(d: D) -> Result<String, D::Error> {
+    struct Visitor;
+    impl serde::de::Visitor<'_> for Visitor {
+        type Value = String;
+        fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            f.write_str("frames per second (a number) or \"max\"")
+        }
+        fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<String, E> {
+            Ok(v.to_string())
+        }
+        fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<String, E> {
+            Ok(v.to_string())
+        }
+        fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<String, E> {
+            Ok(v.to_string())
+        }
+        fn visit_f64<E: serde::de::Error>(self, v: f64) -> Result<String, E> {
+            Ok(v.to_string())
+        }
+    }
+    d.deserialize_any(Visitor)
 }
 
 /// Command-line overrides of `[source]`.
@@ -345,6 +371,12 @@ impl Source {
             Some(_) => {
                 let n = prop3d_kitti::velodyne_point_count(&f.velodyne)?;
                 let max = self.cfg.max_lidar_points.min(prop3d_frames::MAX_LIDAR_POINTS);
+                if n == 0 {
+                    return Err(FrameError::Bad {
+                        path: f.velodyne.clone(),
+                        reason: "an empty velodyne scan (no point)".into(),
+                    });
+                }
                 if n > max as usize {
                     return Err(FrameError::Bad {
                         path: f.velodyne.clone(),
@@ -754,4 +786,36 @@ pub fn main(args: &StageArgs, o: &Overrides) -> anyhow::Result<()> {
     }
     source.run()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn source(text: &str) -> Result<SourceConfig, String> {
+        ConfigFile::parse(Path::new("p.toml"), text)
+            .map_err(|e| e.to_string())?
+            .section::<SourceConfig>("source")
+            .map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn a_rate_may_be_a_toml_number_or_text() {
+        for (text, rate) in [
+            ("rate = 2", "2"),
+            ("rate = 2.5", "2.5"),
+            ("rate = \"3\"", "3"),
+            ("rate = \"max\"", "max"),
+        ] {
+            let cfg = source(&format!("[source]\n{text}\n")).expect(text);
+            assert_eq!(cfg.rate, rate, "{text}");
+            assert!(Rate::parse(&cfg.rate).is_some(), "{text}");
+        }
+        let e = source("[source]\nrate = true\n").expect_err("a boolean");
+        assert!(e.contains("p.toml") && e.contains("frames per second"), "{e}");
+        // The limits have their defaults, and can be set.
+        let cfg = source("[source]\nmax_width = 640\nmax_height = 480\n").expect("limits");
+        assert_eq!((cfg.max_width, cfg.max_height), (640, 480));
+        assert_eq!(SourceConfig::default().max_lidar_points, prop3d_frames::MAX_LIDAR_POINTS);
+    }
 }

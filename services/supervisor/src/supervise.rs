@@ -977,7 +977,23 @@ pub fn request_swap(a: &crate::cli::SwapArgs) -> anyhow::Result<ExitCode> {
     bail!("the supervisor did not answer within {} s", a.timeout_s)
 }
 
+/// Deserialises every section of the operator's own file, so that a key or value a stage would refuse is
+/// reported with that file and its line (the stages read the re-serialised effective config, whose
+/// lines are not the operator's). Only each section on its own: the checks across sections run on the
+/// effective config, with the command line's overrides.
+fn check_sections(file: &ConfigFile) -> anyhow::Result<()> {
+    file.section::<PipelineSection>("pipeline")?;
+    file.section::<prop3d_config::StagesSection>("stages")?;
+    file.section::<prop3d_source::SourceConfig>("source")?;
+    file.section::<prop3d_sink::SinkConfig>("sink")?;
+    prop3d_pipeline::config::Sections::from_file(file, None)?;
+    Ok(())
+}
+
 pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
+    if let Some(path) = &a.config {
+        check_sections(&ConfigFile::read(path)?)?;
+    }
     let (table, base) = effective_config(a)?;
     let text = toml::to_string(&table).context("writing the effective config")?;
     let shown = a

@@ -48,9 +48,11 @@ pub enum ConfigError {
     },
     #[error("{path}: section [{section}] is not a table")]
     NotATable { path: PathBuf, section: String },
-    #[error("{path}: [{section}]: {message}")]
+    #[error("{path}{}: [{section}]: {message}", line.map(|l| format!(":{l}")).unwrap_or_default())]
     Section {
         path: PathBuf,
+        /// The line (1-based) of the file the error points at, when the file's text is at hand.
+        line: Option<usize>,
         section: String,
         message: String,
     },
@@ -68,6 +70,8 @@ pub enum ConfigError {
 pub struct ConfigFile {
     path: PathBuf,
     table: toml::Table,
+    /// The text it was parsed from, for the line numbers of errors.
+    text: Option<String>,
 }
 
 impl ConfigFile {
@@ -114,6 +118,7 @@ impl ConfigFile {
         Ok(Self {
             path: path.to_path_buf(),
             table,
+            text: Some(text.to_string()),
         })
     }
 
@@ -122,6 +127,7 @@ impl ConfigFile {
         Self {
             path: PathBuf::from("<defaults>"),
             table: toml::Table::new(),
+            text: None,
         }
     }
 
@@ -144,10 +150,23 @@ impl ConfigFile {
                 .try_into()
                 .map_err(|e: toml::de::Error| ConfigError::Section {
                     path: self.path.clone(),
+                    line: self.line_of_error::<T>(section),
                     section: section.to_string(),
                     message: e.message().to_string(),
                 }),
         }
+    }
+
+    /// The line of the file that `[section]`'s error points at: the section is deserialised again from
+    /// the file's text, which keeps the positions (the table does not).
+    fn line_of_error<T: DeserializeOwned>(&self, section: &str) -> Option<usize> {
+        let text = self.text.as_deref()?;
+        let doc = toml::de::DeTable::parse(text).ok()?;
+        let value = doc.get_ref().get(section)?.clone();
+        let span = T::deserialize(toml::de::ValueDeserializer::from(value))
+            .err()?
+            .span()?;
+        Some(text.get(..span.start)?.matches('\n').count() + 1)
     }
 
     /// A value error for `[section] key`.
@@ -460,6 +479,11 @@ mod tests {
             e.contains("x.toml") && e.contains("[source]") && e.contains("rate_hx"),
             "{e}"
         );
+        // The line of the user's file is named.
+        let f = ConfigFile::parse(p, "# a comment\n[sink]\n\n[source]\nrate_hz = 5.0\nname = 7\n")
+            .expect("parse");
+        let e = f.section::<S>("source").expect_err("bad type").to_string();
+        assert!(e.starts_with("x.toml:6: [source]: "), "{e}");
 
         let e = ConfigFile::parse(p, "[sauce]\n")
             .expect_err("unknown section")

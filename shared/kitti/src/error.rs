@@ -108,6 +108,16 @@ pub enum KittiError {
         /// Its length in bytes.
         len: u64,
     },
+    /// A Velodyne scan with no point whose coordinates are all finite (empty, or all NaN / infinite):
+    /// nothing to fit a plane or build a cloud from, so the frame is refused rather than given a
+    /// fallback without a word.
+    #[error("{path}: no finite point in the velodyne scan ({points} points, all NaN or infinite)")]
+    NoFinitePoint {
+        /// The file.
+        path: PathBuf,
+        /// How many points it has.
+        points: usize,
+    },
     /// A value that parses but is not allowed (unknown class, empty file, ...).
     #[error("{path}:{line}: field {field}: {reason}")]
     Invalid {

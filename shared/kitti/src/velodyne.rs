@@ -16,7 +16,8 @@ pub fn velodyne_point_count(path: &Path) -> Result<usize> {
 }
 
 /// Reads a Velodyne `.bin` scan into `dst` (cleared first; reuse it across frames to avoid reallocation).
-/// Returns the number of points.
+/// Returns the number of points. A scan without one finite point (an empty file, all NaN) is an error,
+/// [`KittiError::NoFinitePoint`].
 pub fn read_velodyne_into(path: &Path, dst: &mut Vec<[f32; 4]>) -> Result<usize> {
     let bytes = std::fs::read(path).map_err(io_err(path))?;
     if bytes.len() % 16 != 0 {
@@ -30,6 +31,15 @@ pub fn read_velodyne_into(path: &Path, dst: &mut Vec<[f32; 4]>) -> Result<usize>
     for rec in bytes.chunks_exact(16) {
         let f = |i: usize| f32::from_le_bytes([rec[i], rec[i + 1], rec[i + 2], rec[i + 3]]);
         dst.push([f(0), f(4), f(8), f(12)]);
+    }
+    if !dst
+        .iter()
+        .any(|p| p[0].is_finite() && p[1].is_finite() && p[2].is_finite())
+    {
+        return Err(KittiError::NoFinitePoint {
+            path: path.to_path_buf(),
+            points: dst.len(),
+        });
     }
     Ok(dst.len())
 }
@@ -68,5 +78,18 @@ mod tests {
         let e = read_velodyne(&p).expect_err("20 bytes");
         assert!(matches!(e, KittiError::VelodyneLength { len: 20, .. }));
         assert!(velodyne_point_count(&p).is_err());
+        // Nothing finite to use: empty, or every point NaN or infinite.
+        for pts in [vec![], vec![[f32::NAN, 0.0, 0.0, 1.0], [1.0, f32::INFINITY, 2.0, 0.5]]] {
+            write_velodyne(&p, &pts).expect("write");
+            let e = read_velodyne(&p).expect_err("no finite point");
+            assert!(
+                matches!(e, KittiError::NoFinitePoint { points, .. } if points == pts.len()),
+                "{e}"
+            );
+            assert!(e.to_string().contains("s.bin: no finite point"), "{e}");
+        }
+        // One finite point is enough (the others are dropped by the cloud's crop).
+        write_velodyne(&p, &[[f32::NAN, 0.0, 0.0, 1.0], [5.0, 1.0, -1.5, 0.2]]).expect("write");
+        assert_eq!(read_velodyne(&p).expect("one finite").len(), 2);
     }
 }
