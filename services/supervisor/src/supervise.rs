@@ -604,12 +604,15 @@ fn take_swap_request(dir: &Path) -> Option<SwapRequest> {
             return None;
         }
     };
-    let from = file
-        .metadata()
+    let meta = file.metadata();
+    let from = meta
+        .as_ref()
         .map_err(|e| e.to_string())
-        .and_then(|m| prop3d_config::rundir::requester(&m));
+        .and_then(prop3d_config::rundir::requester);
+    // Read (bounded) even when refused, so that the answer names the stage it asked for; never from
+    // anything but a regular file.
     let mut text = String::new();
-    let read = if from.is_ok() {
+    let read = if meta.as_ref().is_ok_and(std::fs::Metadata::is_file) {
         file.take(MAX_REQUEST_BYTES).read_to_string(&mut text)
     } else {
         Ok(0)
@@ -789,7 +792,16 @@ fn swap(
             }
         }
         None => match &req.config {
-            Some(c) => Launch::from_file(c, &req.stage, c.parent().unwrap_or(base))?,
+            // The command (if any) is the running one (check_no_new_code); so is the folder it runs
+            // in: a relative path in it must not resolve in the swap file's folder instead.
+            Some(c) => {
+                let running_dir = stages[k].launch.exec.as_ref().map(|e| e.dir.clone());
+                let mut launch = Launch::from_file(c, &req.stage, base)?;
+                if let (Some(e), Some(dir)) = (launch.exec.as_mut(), running_dir) {
+                    e.dir = dir;
+                }
+                launch
+            }
             None => Launch::from_file(config_path, &req.stage, base)?,
         },
     };
