@@ -29,8 +29,12 @@ use prop3d_frames::{
 use prop3d_kitti::KittiError;
 use prop3d_stage::StatsReporter;
 
-/// The sample that ships in the repository (KITTI odometry sequence 00, first 5 frames).
-pub const EMBEDDED_SAMPLE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/sample/kitti");
+/// The sample that ships with prop3d (KITTI odometry sequence 00, first 5 frames; object frame
+/// 000107): `sample/kitti` of the data folder (`<prefix>/share/prop3d` when installed, the repository's
+/// `deploy/` otherwise; see [`prop3d_config::models`]).
+pub fn embedded_sample() -> PathBuf {
+    prop3d_config::models::data_path("sample/kitti")
+}
 
 /// Dataset layouts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, clap::ValueEnum)]
@@ -63,7 +67,8 @@ pub struct SourceConfig {
     pub sequence: String,
     /// Object layout: an ImageSets list of ids (relative to the config file); all images when absent.
     pub ids: Option<PathBuf>,
-    /// Frames per second, or "max".
+    /// Frames per second, or "max": a string, or a TOML number (`rate = 2`, `rate = 2.5`).
+    #[serde(deserialize_with = "rate_text")]
     pub rate: String,
     /// Replay forever.
     #[serde(rename = "loop")]
@@ -82,12 +87,20 @@ pub struct SourceConfig {
     /// 0: no bound (every frame enters; stages skip by newest-wins). Off without a sink in
     /// `[pipeline] stages` (half a pipeline: nobody accounts for frames here).
     pub max_in_flight: u64,
+    /// The largest image accepted, from the PNG header, before anything is loaned or decoded (default
+    /// 2048 x 1024, the depth stage's default limits): a larger frame is rejected and counted, so a tiny
+    /// file with a huge header cannot make the source reserve shared memory for it.
+    pub max_width: u32,
+    pub max_height: u32,
+    /// The most LIDAR points accepted (from the file's length, before it is read); at most the wire's
+    /// `MAX_LIDAR_POINTS`.
+    pub max_lidar_points: u32,
 }
 
 impl Default for SourceConfig {
     fn default() -> Self {
         Self {
-            dataset: PathBuf::from(EMBEDDED_SAMPLE).join("odometry"),
+            dataset: embedded_sample().join("odometry"),
             layout: Layout::Odometry,
             split: "training".into(),
             sequence: "00".into(),
@@ -98,8 +111,36 @@ impl Default for SourceConfig {
             lockstep: false,
             lockstep_timeout_s: 30.0,
             max_in_flight: DEFAULT_MAX_IN_FLIGHT,
+            max_width: 2048,
+            max_height: 1024,
+            max_lidar_points: prop3d_frames::MAX_LIDAR_POINTS,
         }
     }
+}
+
+/// `[source] rate` as text: a string as it is, a number (integer or float) in its decimal form, so that
+/// `rate = 2` means what `rate = "2"` does.
+fn rate_text<'de, D: serde::Deserializer<'de>>(d: D) -> Result<String, D::Error> {
+    struct Visitor;
+    impl serde::de::Visitor<'_> for Visitor {
+        type Value = String;
+        fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            f.write_str("frames per second (a number) or \"max\"")
+        }
+        fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<String, E> {
+            Ok(v.to_string())
+        }
+        fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<String, E> {
+            Ok(v.to_string())
+        }
+        fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<String, E> {
+            Ok(v.to_string())
+        }
+        fn visit_f64<E: serde::de::Error>(self, v: f64) -> Result<String, E> {
+            Ok(v.to_string())
+        }
+    }
+    d.deserialize_any(Visitor)
 }
 
 /// Command-line overrides of `[source]`.
@@ -347,15 +388,33 @@ impl Source {
         frame.source_seq = source_seq;
         frame.sample_id = f.id.parse().unwrap_or(FrameHeader::LIVE);
         // Read and check every file before publishing anything, so a bad frame is skipped whole.
+        // Sizes come from the headers (the file's length, the PNG's IHDR) and are checked against the
+        // configured maxima before anything is read, loaned or decoded.
         let lidar_points = match self.lidar {
-            Some(_) => Some(prop3d_kitti::velodyne_point_count(&f.velodyne)?),
+            Some(_) => {
+                let n = prop3d_kitti::velodyne_point_count(&f.velodyne)?;
+                let max = self.cfg.max_lidar_points.min(prop3d_frames::MAX_LIDAR_POINTS);
+                if n == 0 {
+                    return Err(FrameError::Bad {
+                        path: f.velodyne.clone(),
+                        reason: "an empty velodyne scan (no point)".into(),
+                    });
+                }
+                if n > max as usize {
+                    return Err(FrameError::Bad {
+                        path: f.velodyne.clone(),
+                        reason: format!("{n} points, over [source] max_lidar_points {max}"),
+                    });
+                }
+                Some(n)
+            }
             None => None,
         };
         let image = match self.stereo {
-            Some(_) if self.views == 1 => Some(prop3d_kitti::png_info(&f.left)?),
+            Some(_) if self.views == 1 => Some(self.checked_png(&f.left)?),
             Some(_) => {
-                let a = prop3d_kitti::png_info(&f.left)?;
-                let b = prop3d_kitti::png_info(&f.right)?;
+                let a = self.checked_png(&f.left)?;
+                let b = self.checked_png(&f.right)?;
                 prop3d_kitti::check_pair(&f.left, &f.right, a, b)?;
                 Some(a)
             }
@@ -420,15 +479,14 @@ impl Source {
             let n = w as usize * h as usize * c as usize;
             let (left, right) = (&f.left, &f.right);
             let views = self.views as usize;
-            p.publish(
+            // Decoded straight into the loan, which is not cleared first: the decoder writes every byte
+            // or fails (and then nothing is sent). The loan is shared memory that iceoryx2 created
+            // zero-filled and only image bytes were written to since (`publish_in_place`).
+            p.publish_in_place(
                 views * n,
                 header,
                 captured,
-                |_, dst: &mut [MaybeUninit<u8>]| {
-                    dst.fill(MaybeUninit::new(0));
-                    // SAFETY: every element was just initialised; MaybeUninit<u8> and u8 share a layout.
-                    let bytes: &mut [u8] =
-                        unsafe { &mut *(dst as *mut [MaybeUninit<u8>] as *mut [u8]) };
+                |_, bytes: &mut [u8]| {
                     let (l, r) = bytes.split_at_mut(n);
                     prop3d_kitti::decode_png_into(left, l)?;
                     if views == 2 {
@@ -441,6 +499,25 @@ impl Source {
         }
         self.next_frame_id += 1;
         Ok(())
+    }
+
+    /// The PNG's size and channels from its header, refused when over `[source] max_width x
+    /// max_height`.
+    fn checked_png(&self, path: &Path) -> Result<(u32, u32, u32), FrameError> {
+        let (w, h, c) = prop3d_kitti::png_info(path)?;
+        let (mw, mh) = (
+            self.cfg.max_width.min(prop3d_frames::MAX_IMAGE_SIDE),
+            self.cfg.max_height.min(prop3d_frames::MAX_IMAGE_SIDE),
+        );
+        if w > mw || h > mh {
+            return Err(FrameError::Bad {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "{w}x{h} image, over [source] max_width x max_height {mw}x{mh}; not loaned or decoded"
+                ),
+            });
+        }
+        Ok((w, h, c))
     }
 
     /// Replays until done (or forever with `loop`), or until SIGTERM/SIGINT. Returns the number of frames
@@ -649,14 +726,11 @@ struct Position {
 impl Position {
     fn open(dir: &Path) -> anyhow::Result<Self> {
         use std::os::unix::fs::FileExt;
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        // Created 0750, or checked to be this user's alone (a systemd stage unit makes it itself).
+        prop3d_config::rundir::ensure(dir)?;
         let path = dir.join("source.state");
-        let file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(&path)
+        // Never through a symbolic link, and only a file of this user's.
+        let file = prop3d_config::rundir::open_state(&path)
             .with_context(|| format!("opening {}", path.display()))?;
         let mut buf = [0u8; 24];
         let (mut seq, mut index) = (0, 0);
@@ -798,4 +872,36 @@ pub fn main(args: &StageArgs, o: &Overrides) -> anyhow::Result<()> {
     }
     source.run()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn source(text: &str) -> Result<SourceConfig, String> {
+        ConfigFile::parse(Path::new("p.toml"), text)
+            .map_err(|e| e.to_string())?
+            .section::<SourceConfig>("source")
+            .map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn a_rate_may_be_a_toml_number_or_text() {
+        for (text, rate) in [
+            ("rate = 2", "2"),
+            ("rate = 2.5", "2.5"),
+            ("rate = \"3\"", "3"),
+            ("rate = \"max\"", "max"),
+        ] {
+            let cfg = source(&format!("[source]\n{text}\n")).expect(text);
+            assert_eq!(cfg.rate, rate, "{text}");
+            assert!(Rate::parse(&cfg.rate).is_some(), "{text}");
+        }
+        let e = source("[source]\nrate = true\n").expect_err("a boolean");
+        assert!(e.contains("p.toml") && e.contains("frames per second"), "{e}");
+        // The limits have their defaults, and can be set.
+        let cfg = source("[source]\nmax_width = 640\nmax_height = 480\n").expect("limits");
+        assert_eq!((cfg.max_width, cfg.max_height), (640, 480));
+        assert_eq!(SourceConfig::default().max_lidar_points, prop3d_frames::MAX_LIDAR_POINTS);
+    }
 }
