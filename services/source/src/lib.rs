@@ -95,6 +95,12 @@ pub struct SourceConfig {
     /// The most LIDAR points accepted (from the file's length, before it is read); at most the wire's
     /// `MAX_LIDAR_POINTS`.
     pub max_lidar_points: u32,
+    /// Whether `[pipeline] stages` has a sink (set from the pipeline, not a key): the source then waits
+    /// at the end of its replay until the sink has accounted for every frame, because a publisher that
+    /// exits at once can take its last samples with it (a subscriber that had not yet connected to it
+    /// never sees them: a one-frame replay lost its frame about half the time on a loaded machine).
+    #[serde(skip)]
+    pub has_sink: bool,
 }
 
 impl Default for SourceConfig {
@@ -114,6 +120,7 @@ impl Default for SourceConfig {
             max_width: 2048,
             max_height: 1024,
             max_lidar_points: prop3d_frames::MAX_LIDAR_POINTS,
+            has_sink: true,
         }
     }
 }
@@ -336,7 +343,7 @@ impl Source {
         };
         let stats = StatsReporter::new(bus, StageId::Source, instance)?;
         let pos = Position::open(&prop3d_config::run_dir(bus.prefix()))?;
-        let ledger_sub = if cfg.lockstep || cfg.max_in_flight > 0 {
+        let ledger_sub = if cfg.lockstep || cfg.max_in_flight > 0 || cfg.has_sink {
             Some(bus.subscriber(prop3d_bus::LEDGER)?)
         } else {
             None
@@ -393,7 +400,10 @@ impl Source {
         let lidar_points = match self.lidar {
             Some(_) => {
                 let n = prop3d_kitti::velodyne_point_count(&f.velodyne)?;
-                let max = self.cfg.max_lidar_points.min(prop3d_frames::MAX_LIDAR_POINTS);
+                let max = self
+                    .cfg
+                    .max_lidar_points
+                    .min(prop3d_frames::MAX_LIDAR_POINTS);
                 if n == 0 {
                     return Err(FrameError::Bad {
                         path: f.velodyne.clone(),
@@ -482,19 +492,14 @@ impl Source {
             // Decoded straight into the loan, which is not cleared first: the decoder writes every byte
             // or fails (and then nothing is sent). The loan is shared memory that iceoryx2 created
             // zero-filled and only image bytes were written to since (`publish_in_place`).
-            p.publish_in_place(
-                views * n,
-                header,
-                captured,
-                |_, bytes: &mut [u8]| {
-                    let (l, r) = bytes.split_at_mut(n);
-                    prop3d_kitti::decode_png_into(left, l)?;
-                    if views == 2 {
-                        prop3d_kitti::decode_png_into(right, r)?;
-                    }
-                    Ok::<(), FrameError>(())
-                },
-            )
+            p.publish_in_place(views * n, header, captured, |_, bytes: &mut [u8]| {
+                let (l, r) = bytes.split_at_mut(n);
+                prop3d_kitti::decode_png_into(left, l)?;
+                if views == 2 {
+                    prop3d_kitti::decode_png_into(right, r)?;
+                }
+                Ok::<(), FrameError>(())
+            })
             .map_err(publish_err)?;
         }
         self.next_frame_id += 1;
@@ -630,6 +635,7 @@ impl Source {
         if finished {
             // End of stream: the sink then knows the final published count.
             self.stats.send_ledger(&[], FrameHeader::END_OF_STREAM);
+            self.wait_until_accounted();
         }
         self.stats.maybe_publish(true);
         let s = self.stats.stats();
@@ -641,23 +647,10 @@ impl Source {
     /// flight). Reads the sink's `Accounted` reports that arrived meanwhile; never blocks.
     fn admit(&mut self, seq: u64) -> bool {
         let w = self.cfg.max_in_flight;
-        let Some(sub) = &self.ledger_sub else {
-            return true;
-        };
-        if w == 0 {
+        if w == 0 || self.ledger_sub.is_none() {
             return true;
         }
-        while let Ok(Some(r)) = sub.receive() {
-            if r.header().stage != StageId::Sink as u32 {
-                continue;
-            }
-            for e in r.payload() {
-                if e.kind == LedgerKind::Accounted as u32 && e.end_seq > self.accounted_end {
-                    self.accounted_end = e.end_seq;
-                    self.accounted_moved_ns = now_ns();
-                }
-            }
-        }
+        self.read_accounted();
         if seq < self.accounted_end.saturating_add(w) {
             return true;
         }
@@ -675,25 +668,64 @@ impl Source {
         false
     }
 
+    /// Takes the sink's `Accounted` reports that arrived meanwhile into `accounted_end`; never blocks.
+    fn read_accounted(&mut self) {
+        let Some(sub) = &self.ledger_sub else {
+            return;
+        };
+        while let Ok(Some(r)) = sub.receive() {
+            if r.header().stage != StageId::Sink as u32 {
+                continue;
+            }
+            for e in r.payload() {
+                if e.kind == LedgerKind::Accounted as u32 && e.end_seq > self.accounted_end {
+                    self.accounted_end = e.end_seq;
+                    self.accounted_moved_ns = now_ns();
+                }
+            }
+        }
+    }
+
+    /// End of the replay with a sink in the pipeline: stays (its publishers alive) until the sink has
+    /// accounted for every frame this source numbered, up to `lockstep_timeout_s` or a shutdown request,
+    /// blocked on the ledger's event.
+    fn wait_until_accounted(&mut self) {
+        if !self.cfg.has_sink || self.ledger_sub.is_none() {
+            return;
+        }
+        let deadline = now_ns() + (self.cfg.lockstep_timeout_s * 1e9) as u64;
+        loop {
+            self.read_accounted();
+            if self.accounted_end >= self.pos.seq || prop3d_bus::shutdown_requested() {
+                return;
+            }
+            if now_ns() >= deadline {
+                tracing::warn!(
+                    accounted = self.accounted_end,
+                    published = self.pos.seq,
+                    "the sink did not account for every frame in time; stopping anyway"
+                );
+                return;
+            }
+            if let Some(sub) = &self.ledger_sub {
+                let _ = sub
+                    .listener()
+                    .timed_wait(|_| {}, Duration::from_millis(100));
+            }
+        }
+    }
+
     /// Lockstep: waits until the sink has accounted for source frame `seq` (delivered or dropped), up to
     /// `lockstep_timeout_s`. Returns `false` on shutdown. Without lockstep: returns at once.
     fn wait_for_sink(&mut self, seq: u64) -> bool {
-        let Some(sub) = self.ledger_sub.as_ref().filter(|_| self.cfg.lockstep) else {
+        if !self.cfg.lockstep || self.ledger_sub.is_none() {
             return true;
-        };
+        }
         let deadline = now_ns() + (self.cfg.lockstep_timeout_s * 1e9) as u64;
         loop {
-            while let Ok(Some(r)) = sub.receive() {
-                if r.header().stage != StageId::Sink as u32 {
-                    continue;
-                }
-                let done = r
-                    .payload()
-                    .iter()
-                    .any(|e| e.kind == LedgerKind::Accounted as u32 && e.end_seq > seq);
-                if done {
-                    return true;
-                }
+            self.read_accounted();
+            if self.accounted_end > seq {
+                return true;
             }
             if prop3d_bus::shutdown_requested() {
                 return false;
@@ -706,9 +738,11 @@ impl Source {
                 return true;
             }
             // A blocking wait on the ledger's event (no busy polling), woken by every report.
-            let _ = sub
-                .listener()
-                .timed_wait(|_| {}, Duration::from_millis(100));
+            if let Some(sub) = &self.ledger_sub {
+                let _ = sub
+                    .listener()
+                    .timed_wait(|_| {}, Duration::from_millis(100));
+            }
         }
     }
 }
@@ -838,7 +872,8 @@ pub fn resolve_config(
     if o.lockstep {
         cfg.lockstep = true;
     }
-    if !pipeline.stages.iter().any(|s| s == "sink") {
+    cfg.has_sink = pipeline.stages.iter().any(|s| s == "sink");
+    if !cfg.has_sink {
         // Half a pipeline: no sink here accounts for frames, so there is nothing to bound by.
         cfg.max_in_flight = 0;
     }
@@ -898,10 +933,16 @@ mod tests {
             assert!(Rate::parse(&cfg.rate).is_some(), "{text}");
         }
         let e = source("[source]\nrate = true\n").expect_err("a boolean");
-        assert!(e.contains("p.toml") && e.contains("frames per second"), "{e}");
+        assert!(
+            e.contains("p.toml") && e.contains("frames per second"),
+            "{e}"
+        );
         // The limits have their defaults, and can be set.
         let cfg = source("[source]\nmax_width = 640\nmax_height = 480\n").expect("limits");
         assert_eq!((cfg.max_width, cfg.max_height), (640, 480));
-        assert_eq!(SourceConfig::default().max_lidar_points, prop3d_frames::MAX_LIDAR_POINTS);
+        assert_eq!(
+            SourceConfig::default().max_lidar_points,
+            prop3d_frames::MAX_LIDAR_POINTS
+        );
     }
 }

@@ -692,8 +692,10 @@ fn check_no_new_code(
     }
     if stage == "scoring" {
         let lib = |f: &ConfigFile| -> anyhow::Result<Option<PathBuf>> {
-            Ok(f.section::<prop3d_scoring::daemon::ScoringSection>("scoring")?
-                .ort_library)
+            Ok(
+                f.section::<prop3d_scoring::daemon::ScoringSection>("scoring")?
+                    .ort_library,
+            )
         };
         let theirs = lib(file)?;
         let ours = lib(&ConfigFile::read(running)?)?;
@@ -1209,7 +1211,8 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                 ready_timeout,
             );
             let text = answer_text(&req, &result);
-            if let Err(e) = prop3d_config::rundir::write_file(&dir, "swap.done", text.as_bytes(), 0o640)
+            if let Err(e) =
+                prop3d_config::rundir::write_file(&dir, "swap.done", text.as_bytes(), 0o640)
             {
                 tracing::warn!("cannot answer the swap request: {e}");
             }

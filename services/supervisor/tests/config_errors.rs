@@ -29,13 +29,21 @@ fn a_bad_key_of_a_stage_section_names_the_users_file_and_line() {
     let cfg = tmp.path().join("mine.toml");
     // The stage section starts on line 9 (after the 8 lines of `lidar`); its bad key is on line 10.
     for (extra, line, said) in [
-        ("[depth]\nwidht = 640\n", 10, "[depth]: unknown field `widht`"),
+        (
+            "[depth]\nwidht = 640\n",
+            10,
+            "[depth]: unknown field `widht`",
+        ),
         (
             "[depth.sgm]\np1 = \"eight\"\n",
             10,
             "[depth]: invalid type: string \"eight\"",
         ),
-        ("[ground]\nransac = 3\n", 10, "[ground]: unknown field `ransac`"),
+        (
+            "[ground]\nransac = 3\n",
+            10,
+            "[ground]: unknown field `ransac`",
+        ),
         (
             "[proposals]\nk = -1\n",
             10,
@@ -66,7 +74,7 @@ fn a_bad_key_of_a_stage_section_names_the_users_file_and_line() {
 fn a_toml_integer_rate_is_a_rate() {
     let tmp = tempfile::tempdir().expect("tmp");
     let cfg = tmp.path().join("p.toml");
-    std::fs::write(&cfg, lidar("")).expect("config");
+    std::fs::write(&cfg, lidar("loop = true\n")).expect("config");
     let out = prop3d()
         .args(["run", "--config"])
         .arg(&cfg)
@@ -84,4 +92,30 @@ fn a_toml_integer_rate_is_a_rate() {
         stdout.contains("frames: published 2, received 2"),
         "{stdout}"
     );
+}
+
+/// A replay of one frame delivers it: the source stays until the sink has accounted for its frames.
+/// Before, it exited right after publishing, and a subscriber that had not yet connected to it never
+/// saw the frame (lost) or even its ledger report (published 0): about half the runs on a loaded machine.
+#[test]
+fn a_one_frame_replay_delivers_its_frame() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let cfg = tmp.path().join("one.toml");
+    std::fs::write(&cfg, lidar("")).expect("config");
+    for round in 0..4 {
+        let out = prop3d()
+            .args(["run", "--config"])
+            .arg(&cfg)
+            .args(["--bus-prefix", &prefix(&format!("one{round}"))])
+            .env("PROP3D_RUN_DIR", tmp.path().join("run"))
+            .output()
+            .expect("run");
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success()
+                && stdout.contains("frames: published 1, received 1, skipped 0, lost 0"),
+            "round {round}: {stdout}{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
 }
