@@ -152,9 +152,10 @@ pub fn build_session(
             .map_err(|e| err(e.to_string()))?;
     }
     // In the pipeline the stage shares the cores with the depth and proposal processes. Spinning idle
-    // workers could take CPU from them, sleeping ones add wake-up latency to each operator: measured on
-    // the 2-core VM, spinning was no slower in the running pipeline and 30 ms faster alone
-    // (docs/benchmarks.md), so it is the default; `spin = false` turns it off.
+    // workers take CPU from them, sleeping ones add wake-up latency to each operator: measured at 10 Hz
+    // on the 2-core VM (`prop3d bench`), spinning cost 220-226 core-ms per delivered frame against
+    // 146-170 without, at no gain in delivered frames (docs/benchmarks.md, "Threads and spinning"), so
+    // it is off by default; `spin = true` turns it on (a dedicated core, or `detect` alone).
     builder = builder
         .with_intra_op_spinning(opts.spin)
         .map_err(|e| err(e.to_string()))?

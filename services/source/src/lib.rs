@@ -82,7 +82,8 @@ pub struct SourceConfig {
     pub lockstep_timeout_s: f64,
     /// Admission bound: a frame enters the pipeline only while fewer than this many earlier frames are
     /// still in flight (published, not yet accounted for by the sink); a frame that arrives while the
-    /// pipeline is full is skipped at the source, before it is decoded, and counted. So no stage works on
+    /// pipeline is full is skipped at the source, before it is decoded, and counted (at `rate = "max"`
+    /// the source waits for room instead: nothing is skipped). So no stage works on
     /// a frame that a slower stage downstream would drop, and the CPU goes to frames that are delivered.
     /// 0: no bound (every frame enters; stages skip by newest-wins). Off without a sink in
     /// `[pipeline] stages` (half a pipeline: nobody accounts for frames here).
@@ -578,10 +579,13 @@ impl Source {
             }
             let i = (self.pos.index % n) as usize;
             let seq = self.pos.seq;
+            if period_ns == 0 && !self.cfg.lockstep && !self.wait_for_room(seq) {
+                break;
+            }
             // Saved before the frame goes out: a kill in between loses this number (the sink counts it
             // lost) but never publishes one twice.
             self.pos.advance();
-            if !self.cfg.lockstep && !self.admit(seq) {
+            if period_ns > 0 && !self.cfg.lockstep && !self.admit(seq) {
                 // The pipeline is full: this frame is skipped here, not decoded.
                 self.stats.stats_mut().skipped += 1;
                 let entries = [
@@ -666,6 +670,22 @@ impl Source {
             return true;
         }
         false
+    }
+
+    /// Rate max: nothing arrives on its own, so a frame that finds the pipeline full waits for room
+    /// (blocked on the ledger's event) instead of being skipped. Returns `false` on shutdown.
+    fn wait_for_room(&mut self, seq: u64) -> bool {
+        while !self.admit(seq) {
+            if prop3d_bus::shutdown_requested() {
+                return false;
+            }
+            if let Some(sub) = &self.ledger_sub {
+                let _ = sub
+                    .listener()
+                    .timed_wait(|_| {}, Duration::from_millis(100));
+            }
+        }
+        true
     }
 
     /// Takes the sink's `Accounted` reports that arrived meanwhile into `accounted_end`; never blocks.
