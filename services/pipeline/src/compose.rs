@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{Context, anyhow};
 use prop3d_config::InputMode;
 use prop3d_depth::stage::DepthProcessor;
-use prop3d_frames::{DepthHeader, Detection, GroundPlane, PixelFormat, Proposal};
+use prop3d_frames::{DepthHeader, Detection, GroundPlane, Proposal};
 use prop3d_ground::GroundOutput;
 use prop3d_ground::data::DepthFrameRef;
 use prop3d_scoring::{FrameInput, Scorer};
@@ -245,21 +245,16 @@ impl Pipeline {
         let plane = self.plane.context("no road plane for scoring")?;
         let view = prop3d_frames::DepthFrame::view(&self.header, &self.payload)?;
         let hha = sc.info().channels == prop3d_scoring::contract::Channels::RgbHha;
-        let input = FrameInput {
-            pixels: view.image,
-            width: self.header.image_width,
-            height: self.header.image_height,
-            channels: PixelFormat::from_u32(self.header.image_format)
-                .map_or(0, PixelFormat::channels),
-            calib: &self.header.calib,
-            disparity: (hha && !view.disparity.is_empty()).then_some(view.disparity),
-            plane: Some([
+        let input = FrameInput::of_depth(
+            &view,
+            hha,
+            Some([
                 plane.normal[0],
                 plane.normal[1],
                 plane.normal[2],
                 plane.offset,
             ]),
-        };
+        );
         let props = &self.boxes[..self.n_proposals];
         sc.score(&input, props, &mut self.detections)
             .map_err(|e| anyhow!("scoring: {e}"))

@@ -109,6 +109,7 @@ fn bench(c: &mut Criterion) {
             calib: &f.calib,
             disparity: None,
             plane: None,
+            lidar_points: None,
         };
         let mut out = Vec::new();
         g.bench_with_input(

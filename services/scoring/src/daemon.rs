@@ -20,7 +20,7 @@ use prop3d_bus::{
 use prop3d_config::StageArgs;
 use prop3d_frames::{
     ControlHeader, ControlMsg, DepthFrame, DetectionHeader, DetectionSet, FrameHeader,
-    GroundPlaneMsg, PixelFormat, ProposalSet, StageId, now_ns,
+    GroundPlaneMsg, ProposalSet, StageId, now_ns,
 };
 use prop3d_stage::{Join, JoinSpec, Out, Setup};
 use serde::Deserialize;
@@ -357,23 +357,13 @@ impl prop3d_stage::Processor for ScoringStage {
             return Err(Drop::NoImage);
         }
         let hha = self.scorer.info().channels == Channels::RgbHha;
-        let h = view.header;
-        let channels = PixelFormat::from_u32(h.image_format).map_or(0, PixelFormat::channels);
         let plane = self
             .planes
             .slots
             .iter()
             .find(|p| p.0 == Some(id))
             .map(|p| p.1);
-        let input = FrameInput {
-            pixels: view.image,
-            width: h.image_width,
-            height: h.image_height,
-            channels,
-            calib: &h.calib,
-            disparity: (hha && !view.disparity.is_empty()).then_some(view.disparity),
-            plane,
-        };
+        let input = FrameInput::of_depth(&view, hha, plane);
         let s = self
             .scorer
             .score_into(&input, proposals.payload(), out.payload)?;

@@ -131,6 +131,74 @@ pub struct FrameInput<'a> {
     pub disparity: Option<&'a [f32]>,
     /// The road plane a, b, c, d (normal up), for RGB-HHA models.
     pub plane: Option<[f32; 4]>,
+    /// LIDAR points in rectified camera coordinates (x, y, z, intensity: 4 floats each). With no
+    /// `disparity` (LIDAR mode), an RGB-HHA model gets their sparse disparity instead of zeros:
+    /// fx * baseline / z at the pixel each projects to, the nearest point per pixel, the encoding its
+    /// training saw (train/dataset.py `lidar_disparity`).
+    pub lidar_points: Option<&'a [f32]>,
+}
+
+impl<'a> FrameInput<'a> {
+    /// The scoring input of a depth frame as the scoring daemon and the offline pipeline build it: the
+    /// frame's left image and calibration; for an RGB-HHA model (`hha`) its disparity map, or its LIDAR
+    /// points when it has no map.
+    pub fn of_depth(
+        view: &prop3d_frames::DepthView<'a>,
+        hha: bool,
+        plane: Option<[f32; 4]>,
+    ) -> Self {
+        let h = view.header;
+        let channels =
+            prop3d_frames::PixelFormat::from_u32(h.image_format).map_or(0, |f| f.channels());
+        let has_map = !view.disparity.is_empty();
+        Self {
+            pixels: view.image,
+            width: h.image_width,
+            height: h.image_height,
+            channels,
+            calib: &h.calib,
+            disparity: (hha && has_map).then_some(view.disparity),
+            plane,
+            lidar_points: (hha && !has_map && !view.lidar_points.is_empty())
+                .then_some(view.lidar_points),
+        }
+    }
+}
+
+/// Writes into `out` (`w * h`, zeroed first) the sparse disparity of `points` (rectified camera
+/// coordinates, 4 floats each): each point in front of the camera (z > 1 m, as in training) projects
+/// through `p2` (3x4, row-major) to the nearest pixel, which takes `fx_baseline / z`; where several
+/// points fall on one pixel the nearest (largest disparity) wins. Allocates only when `w * h` grows.
+pub fn lidar_disparity_into(
+    points: &[f32],
+    p2: &[f64; 12],
+    fx_baseline: f32,
+    w: usize,
+    h: usize,
+    out: &mut Vec<f32>,
+) {
+    out.clear();
+    out.resize(w * h, 0.0);
+    for p in points.chunks_exact(4) {
+        let (x, y, z) = (p[0] as f64, p[1] as f64, p[2] as f64);
+        if !(z > 1.0) || !x.is_finite() || !y.is_finite() {
+            continue;
+        }
+        let pw = p2[8] * x + p2[9] * y + p2[10] * z + p2[11];
+        if !(pw > 0.0) {
+            continue;
+        }
+        let u = ((p2[0] * x + p2[1] * y + p2[2] * z + p2[3]) / pw).round();
+        let v = ((p2[4] * x + p2[5] * y + p2[6] * z + p2[7]) / pw).round();
+        if !(u >= 0.0 && v >= 0.0 && u < w as f64 && v < h as f64) {
+            continue;
+        }
+        let d = fx_baseline / z as f32;
+        let px = &mut out[v as usize * w + u as usize];
+        if d > *px {
+            *px = d;
+        }
+    }
 }
 
 /// Timings of one frame (ms).
@@ -155,6 +223,8 @@ pub struct Scorer {
     cuda: bool,
     params: ScoringParams,
     resampler: Resampler,
+    /// LIDAR mode, RGB-HHA: the sparse disparity of the frame's points at source resolution.
+    lidar_disp: Vec<f32>,
     selected: Vec<usize>,
     rois: Vec<f32>,
     context: Vec<f32>,
@@ -210,6 +280,7 @@ impl Scorer {
             cuda,
             params: params.clone(),
             resampler: Resampler::default(),
+            lidar_disp: Vec::new(),
             selected: Vec::with_capacity(n + 16),
             rois: Vec::with_capacity(4 * n),
             context: Vec::with_capacity(4 * n),
@@ -255,6 +326,7 @@ impl Scorer {
             calib: &calib,
             disparity: Some(&disparity),
             plane: None,
+            lidar_points: None,
         };
         let mut out = Vec::with_capacity(self.params.max_detections);
         self.score(&frame, &proposals, &mut out)
@@ -270,6 +342,12 @@ impl Scorer {
             box_deltas: &self.deltas,
             orientation: &self.orient,
         }
+    }
+
+    /// The disparity channel the last frame's RGB-HHA input was built from (model resolution; all zero
+    /// when the frame had no depth).
+    pub fn hha_disparity(&self) -> &[f32] {
+        &self.resampler.disparity
     }
 
     pub fn info(&self) -> &ModelInfo {
@@ -401,7 +479,20 @@ impl Scorer {
                         reason: format!("{} values for a {w}x{h} image", d.len()),
                     });
                 }
-                None => self.resampler.clear_disparity(),
+                None => match frame.lidar_points {
+                    Some(p) => {
+                        lidar_disparity_into(
+                            p,
+                            &frame.calib.p2,
+                            fx * baseline,
+                            w as usize,
+                            h as usize,
+                            &mut self.lidar_disp,
+                        );
+                        self.resampler.resize_disparity(&self.lidar_disp, w, h, s)
+                    }
+                    None => self.resampler.clear_disparity(),
+                },
             }
         }
         stats.prep_ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -540,5 +631,54 @@ impl Scorer {
         stats.kept = kept;
         stats.decode_ms = t2.elapsed().as_secs_f64() * 1e3;
         Ok(stats)
+    }
+}
+
+#[cfg(test)]
+mod lidar_disparity_tests {
+    use super::lidar_disparity_into;
+
+    #[test]
+    fn the_nearest_point_of_a_pixel_wins_and_points_behind_or_outside_are_dropped() {
+        // fx = 100, cx = 5, cy = 5: (x, y, z) projects to (100 x / z + 5, 100 y / z + 5).
+        let p2 = [
+            100.0, 0.0, 5.0, 0.0, 0.0, 100.0, 5.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+        ];
+        let pts = [
+            0.0,
+            0.0,
+            10.0,
+            0.0, // pixel (5, 5), d = 50 / 10
+            0.0,
+            0.0,
+            5.0,
+            0.0, // same pixel, nearer: d = 10 wins
+            0.0,
+            0.0,
+            20.0,
+            0.0, // same pixel, farther: loses
+            0.2,
+            0.0,
+            10.0,
+            0.0, // pixel (7, 5)
+            0.0,
+            0.0,
+            0.5,
+            0.0, // z <= 1 m: dropped
+            5.0,
+            0.0,
+            10.0,
+            0.0, // u = 55: outside
+            f32::NAN,
+            0.0,
+            10.0,
+            0.0, // not finite: dropped
+        ];
+        let mut out = vec![7.0; 3];
+        lidar_disparity_into(&pts, &p2, 50.0, 10, 10, &mut out);
+        assert_eq!(out.len(), 100);
+        assert_eq!(out[5 * 10 + 5], 10.0);
+        assert_eq!(out[5 * 10 + 7], 5.0);
+        assert_eq!(out.iter().filter(|d| **d > 0.0).count(), 2);
     }
 }

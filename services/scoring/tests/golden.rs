@@ -57,6 +57,7 @@ fn raw_outputs_match_the_python_reference() {
             calib: &f.calib,
             disparity: Some(&disp),
             plane: Some([0.0, -1.0, 0.0, 1.65]),
+            lidar_points: None,
         };
         let mut out = Vec::new();
         s.score(&input, &proposals, &mut out).expect("score");

@@ -26,6 +26,7 @@ fn input<'a>(f: &'a common::Frame, disparity: Option<&'a [f32]>) -> FrameInput<'
         calib: &f.calib,
         disparity,
         plane: Some([0.0, -1.0, 0.0, 1.65]),
+        lidar_points: None,
     }
 }
 
@@ -164,4 +165,70 @@ fn a_bad_frame_is_a_named_error() {
         .score(&frame, &f.proposals, &mut out)
         .expect_err("short image");
     assert!(e.to_string().contains("image"), "{e}");
+}
+
+/// LIDAR mode: the depth frame has no disparity map, only the sweep. An RGB-HHA model must get the
+/// sweep's sparse disparity (as in training), not zeros, through the same constructor the scoring daemon
+/// and the offline pipeline use (`FrameInput::of_depth`).
+#[test]
+fn rgbhha_input_is_the_lidar_disparity_in_lidar_mode() {
+    let f = common::frame();
+    let dir = common::repo().join("deploy/sample/kitti/object/training");
+    let velo = prop3d_kitti::read_velodyne(&dir.join("velodyne/000107.bin")).expect("velodyne");
+    let cal = prop3d_kitti::read_object_calib(&dir.join("calib/000107.txt")).expect("calib");
+    let mut rect = vec![[0.0f32; 4]; velo.len()];
+    let n = cal.velo_points_to_rect(&velo, &mut rect);
+    rect.truncate(n);
+    // A LIDAR-mode depth frame: no map, the points, then the left image packed four bytes an element.
+    let header = prop3d_frames::DepthHeader {
+        frame: FrameHeader::new(7, 7),
+        source: prop3d_frames::DepthSource::Lidar as u32,
+        n_lidar_points: rect.len() as u32,
+        image_format: prop3d_frames::PixelFormat::Rgb8 as u32,
+        image_width: f.width,
+        image_height: f.height,
+        calib: f.calib,
+        ..Default::default()
+    };
+    let mut payload: Vec<f32> = rect.iter().flatten().copied().collect();
+    for c in f.pixels.chunks(4) {
+        let mut b = [0u8; 4];
+        b[..c.len()].copy_from_slice(c);
+        payload.push(f32::from_ne_bytes(b));
+    }
+    let view = prop3d_frames::DepthFrame::view(&header, &payload).expect("depth frame");
+    let plane = Some([0.0, -1.0, 0.0, 1.65]);
+    assert!(
+        FrameInput::of_depth(&view, false, plane)
+            .lidar_points
+            .is_none()
+    );
+    let with_points = FrameInput::of_depth(&view, true, plane);
+    assert!(with_points.disparity.is_none() && with_points.lidar_points.is_some());
+
+    let mut s = Scorer::load(&common::model("tiny-rgbhha.onnx"), &params(), None).expect("load");
+    let mut out = Vec::new();
+    s.score(&with_points, &f.proposals, &mut out)
+        .expect("score");
+    let nonzero = s.hha_disparity().iter().filter(|d| **d > 0.0).count();
+    // ~20k of the sweep's points fall in the image (upscaled 1.5x here, so more pixels are touched).
+    assert!(
+        nonzero > 10_000,
+        "HHA disparity from the LIDAR sweep: {nonzero} non-zero pixels"
+    );
+    let max = s.hha_disparity().iter().fold(0.0f32, |a, b| a.max(*b));
+    // fx * baseline / z for z > 1 m: at most ~390 px at KITTI's 721 px focal length and 0.54 m baseline.
+    assert!(max > 10.0 && max < 400.0, "max disparity {max}");
+    let mut zeros = Vec::new();
+    let no_points = FrameInput {
+        lidar_points: None,
+        ..with_points
+    };
+    s.score(&no_points, &f.proposals, &mut zeros)
+        .expect("score");
+    assert!(s.hha_disparity().iter().all(|d| *d == 0.0));
+    assert_ne!(
+        out, zeros,
+        "the sweep's disparity must change the RGB-HHA output"
+    );
 }
