@@ -181,16 +181,16 @@ pub fn lidar_disparity_into(
     out.resize(w * h, 0.0);
     for p in points.chunks_exact(4) {
         let (x, y, z) = (p[0] as f64, p[1] as f64, p[2] as f64);
-        if !(z > 1.0) || !x.is_finite() || !y.is_finite() {
+        if z.is_nan() || z <= 1.0 || !x.is_finite() || !y.is_finite() {
             continue;
         }
         let pw = p2[8] * x + p2[9] * y + p2[10] * z + p2[11];
-        if !(pw > 0.0) {
+        if pw.is_nan() || pw <= 0.0 {
             continue;
         }
         let u = ((p2[0] * x + p2[1] * y + p2[2] * z + p2[3]) / pw).round();
         let v = ((p2[4] * x + p2[5] * y + p2[6] * z + p2[7]) / pw).round();
-        if !(u >= 0.0 && v >= 0.0 && u < w as f64 && v < h as f64) {
+        if u.is_nan() || v.is_nan() || u < 0.0 || v < 0.0 || u >= w as f64 || v >= h as f64 {
             continue;
         }
         let d = fx_baseline / z as f32;

@@ -708,9 +708,9 @@ pub struct ProposalHeader {
 #[derive(Debug)]
 pub struct ProposalSet;
 
+/// Checks element `at` = (message name, index) of a box message.
 fn check_box(
-    message: &'static str,
-    index: usize,
+    at: (&'static str, usize),
     class: u32,
     location: &[f32; 3],
     size: &[f32; 3],
@@ -718,6 +718,7 @@ fn check_box(
     bbox2d: &[f32; 4],
     image: (f32, f32),
 ) -> Result<(), WireError> {
+    let (message, index) = at;
     if ObjectClass::from_u32(class).is_none() {
         return Err(WireError::BadElement {
             message,
@@ -791,8 +792,7 @@ impl Message for ProposalSet {
         };
         for (i, p) in payload.iter().enumerate() {
             check_box(
-                Self::NAME,
-                i,
+                (Self::NAME, i),
                 p.class,
                 &p.location,
                 &p.size,
@@ -861,8 +861,7 @@ impl Message for DetectionSet {
         let image = (MAX_IMAGE_SIDE as f32, MAX_IMAGE_SIDE as f32);
         for (i, d) in payload.iter().enumerate() {
             check_box(
-                Self::NAME,
-                i,
+                (Self::NAME, i),
                 d.class,
                 &d.location,
                 &d.size,
