@@ -410,6 +410,15 @@ impl BagReader {
         &self.topics[id]
     }
 
+    /// Messages read so far on the topic `name` (over all its schemas).
+    pub fn topic_count(&self, name: &str) -> u64 {
+        self.topics
+            .iter()
+            .filter(|t| t.name == name)
+            .map(|t| t.count)
+            .sum()
+    }
+
     pub fn topic_mut(&mut self, id: usize) -> &mut Topic {
         &mut self.topics[id]
     }

@@ -165,7 +165,6 @@ const LIDAR: usize = 2;
 #[derive(Debug)]
 struct Slot {
     stamp: u64,
-    index: u64,
     buf: Vec<u8>,
 }
 
@@ -317,7 +316,13 @@ impl Replay {
     pub fn next_frame(&mut self) -> Result<Option<Frame<'_>>, ReplayError> {
         loop {
             if self.try_match()? {
-                return self.frame().map(Some);
+                return match self.check_out() {
+                    Ok(calib) => Ok(Some(self.frame(calib))),
+                    Err(e) => {
+                        self.stats.rejected += 1;
+                        Err(e)
+                    }
+                };
             }
             if self.ended {
                 for k in 0..3 {
@@ -431,7 +436,6 @@ impl Replay {
         std::mem::swap(&mut slot_buf, buf);
         s.pending.push_back(Slot {
             stamp,
-            index: meta.index,
             buf: slot_buf,
         });
         Ok(())
@@ -579,32 +583,26 @@ impl Replay {
         ))
     }
 
-    /// Views of the frame in `out`.
-    fn frame(&mut self) -> Result<Frame<'_>, ReplayError> {
+    /// Checks the frame in `out` (its calibration, the pair's sizes) and counts its non-finite points.
+    fn check_out(&mut self) -> Result<FrameCalib, ReplayError> {
         let limits = self.cfg.limits;
         let path = self.reader.current_file().to_path_buf();
-        let index = self.next_index;
-        // A frame refused below keeps its place in the replay order (result files stay aligned).
-        self.next_index += 1;
-        self.stats.rejected += 1;
         let left_info = self
             .left_info
-            .clone()
+            .as_ref()
             .ok_or_else(|| ReplayError::Calibration {
                 path: path.clone(),
                 what: "no left camera info".into(),
             })?;
-        let stereo = StereoCalib::new(
-            &left_info,
-            self.right_info.as_ref().filter(|_| self.cfg.right),
-        )
-        .map_err(|source| ReplayError::Message {
-            path: path.clone(),
-            topic: self.cfg.topics.right_info.clone(),
-            index: 0,
-            ty: MsgType::CameraInfo.name(),
-            source,
-        })?;
+        let right_info = self.right_info.as_ref().filter(|_| self.cfg.right);
+        let stereo =
+            StereoCalib::new(left_info, right_info).map_err(|source| ReplayError::Message {
+                path: path.clone(),
+                topic: self.cfg.topics.right_info.clone(),
+                index: self.reader.topic_count(&self.cfg.topics.right_info),
+                ty: MsgType::CameraInfo.name(),
+                source,
+            })?;
         let lidar_to_camera = match &self.out[LIDAR] {
             Some(s) => self
                 .lidar_transform(&s.buf)
@@ -614,62 +612,63 @@ impl Replay {
                 })?,
             None => IDENTITY_3X4,
         };
-        let decode_err = |k: usize, slot: &Slot, source| ReplayError::Message {
-            path: path.clone(),
-            topic: self.streams[k].topic.clone(),
-            index: slot.index,
-            ty: self.streams[k].ty.name(),
-            source,
+        let image = |k: usize| {
+            self.out[k]
+                .as_ref()
+                .and_then(|s| Image::decode(&s.buf, &limits).ok())
         };
-        let image = |k: usize| -> Result<Option<Image<'_>>, ReplayError> {
-            match &self.out[k] {
-                Some(s) => Image::decode(&s.buf, &limits)
-                    .map(Some)
-                    .map_err(|e| decode_err(k, s, e)),
-                None => Ok(None),
-            }
-        };
-        let left = image(LEFT)?;
-        let right = image(RIGHT)?;
-        let cloud = match &self.out[LIDAR] {
-            Some(s) => {
-                Some(PointCloud::decode(&s.buf, &limits).map_err(|e| decode_err(LIDAR, s, e))?)
-            }
-            None => None,
-        };
-        if let (Some(l), Some(r)) = (&left, &right)
+        if let (Some(l), Some(r)) = (image(LEFT), image(RIGHT))
             && (l.width, l.height, l.out_channels()) != (r.width, r.height, r.out_channels())
         {
             let d = |i: &Image<'_>| format!("{}x{} {}", i.width, i.height, i.encoding.as_str());
             return Err(ReplayError::Pair {
                 path,
                 stamp_ns: l.header.stamp.ns(),
-                left: d(l),
-                right: d(r),
+                left: d(&l),
+                right: d(&r),
             });
         }
-        if let Some(c) = &cloud {
+        if let Some(c) = self.out[LIDAR]
+            .as_ref()
+            .and_then(|s| PointCloud::decode(&s.buf, &limits).ok())
+        {
             self.stats.non_finite_points += (c.len() - c.finite_points().count()) as u64;
         }
+        Ok(FrameCalib {
+            stereo,
+            lidar_to_camera,
+            width: left_info.width,
+            height: left_info.height,
+        })
+    }
+
+    /// Views of the frame in `out`, checked by `take_message` and [`Replay::check_out`].
+    fn frame(&mut self, calib: FrameCalib) -> Frame<'_> {
+        let limits = self.cfg.limits;
+        let index = self.next_index;
+        self.next_index += 1;
+        self.stats.frames += 1;
+        let image = |k: usize| {
+            self.out[k]
+                .as_ref()
+                .and_then(|s| Image::decode(&s.buf, &limits).ok())
+        };
+        let (left, right) = (image(LEFT), image(RIGHT));
+        let cloud = self.out[LIDAR]
+            .as_ref()
+            .and_then(|s| PointCloud::decode(&s.buf, &limits).ok());
         let stamp_ns = left
             .map(|l| l.header.stamp.ns())
             .or(cloud.map(|c| c.header.stamp.ns()))
             .unwrap_or_default();
-        self.stats.rejected -= 1;
-        self.stats.frames += 1;
-        Ok(Frame {
+        Frame {
             index,
             stamp_ns,
             left,
             right,
             cloud,
-            calib: FrameCalib {
-                stereo,
-                lidar_to_camera,
-                width: left_info.width,
-                height: left_info.height,
-            },
-        })
+            calib,
+        }
     }
 }
 
