@@ -7,12 +7,16 @@
 //! Layouts:
 //! - `object`: `<dataset>/<split>/{image_2,image_3,velodyne,calib}/<id>.*`, ids from an ImageSets list
 //!   (`ids`) or every `image_2/*.png`;
-//! - `odometry`: `<dataset>/sequences/<seq>/{image_2,image_3}/<n>.png`, `calib.txt`, `velodyne/` if any.
+//! - `odometry`: `<dataset>/sequences/<seq>/{image_2,image_3}/<n>.png`, `calib.txt`, `velodyne/` if any;
+//! - `mcap`: `<dataset>` is a ROS 2 bag (a `.mcap` file or a `ros2 bag record` directory), topics and
+//!   matching in `[source.mcap]` (module [`mcap`]); `rate = "bag"` keeps the bag's own pace.
 //!
 //! A missing or corrupt file (truncated PNG, a `.bin` whose length is not a multiple of 16, a calib
 //! without P2) is logged with its path; that frame is skipped and counted, and the source goes on.
 //!
-//! Depends on: prop3d-frames, prop3d-bus, prop3d-kitti, prop3d-geometry, prop3d-config.
+//! Depends on: prop3d-frames, prop3d-bus, prop3d-kitti, prop3d-geometry, prop3d-config, prop3d-rosbag.
+
+pub mod mcap;
 
 use std::io::Read;
 use std::mem::MaybeUninit;
@@ -39,6 +43,8 @@ pub enum Layout {
     Object,
     #[default]
     Odometry,
+    /// A ROS 2 bag in MCAP storage.
+    Mcap,
 }
 
 /// `[source]` of a pipeline file.
@@ -66,6 +72,8 @@ pub struct SourceConfig {
     pub lockstep: bool,
     /// Lockstep: the longest wait for the sink before the source goes on (a frame lost in a crash).
     pub lockstep_timeout_s: f64,
+    /// `layout = "mcap"`: the bag's topics, matching and limits.
+    pub mcap: mcap::McapSection,
 }
 
 impl Default for SourceConfig {
@@ -81,6 +89,7 @@ impl Default for SourceConfig {
             max_frames: 0,
             lockstep: false,
             lockstep_timeout_s: 30.0,
+            mcap: mcap::McapSection::default(),
         }
     }
 }
@@ -114,6 +123,9 @@ pub struct Overrides {
     /// Publish a frame only once the sink accounted for the previous one.
     #[arg(long)]
     pub lockstep: bool,
+    /// Replay this ROS 2 bag (`.mcap` file or bag directory): sets the dataset and `layout = "mcap"`.
+    #[arg(long)]
+    pub replay: Option<PathBuf>,
 }
 
 /// Replay rate.
@@ -121,12 +133,17 @@ pub struct Overrides {
 pub enum Rate {
     Hz(f64),
     Max,
+    /// A bag at its own pace (the header stamps of its frames).
+    Bag,
 }
 
 impl Rate {
     pub fn parse(s: &str) -> Option<Self> {
         if s.eq_ignore_ascii_case("max") {
             return Some(Rate::Max);
+        }
+        if s.eq_ignore_ascii_case("bag") {
+            return Some(Rate::Bag);
         }
         let hz: f64 = s.parse().ok()?;
         (hz.is_finite() && hz > 0.0 && hz <= 10_000.0).then_some(Rate::Hz(hz))
@@ -154,11 +171,18 @@ pub enum FrameError {
     Bad { path: PathBuf, reason: String },
     #[error("publishing: {0}")]
     Bus(#[from] prop3d_bus::BusError),
+    #[error(transparent)]
+    Bag(#[from] prop3d_rosbag::ReplayError),
 }
 
 /// Lists the frames of a dataset.
 pub fn list_frames(cfg: &SourceConfig) -> anyhow::Result<Vec<FrameFiles>> {
     match cfg.layout {
+        Layout::Mcap => anyhow::bail!(
+            "{}: a ROS 2 bag has no list of frame files; it is streamed by the source stage \
+             (`prop3d run --replay`, not `--in-process` or the offline commands)",
+            cfg.dataset.display()
+        ),
         Layout::Object => {
             let root = cfg.dataset.join(&cfg.split);
             let ids: Vec<String> = match &cfg.ids {
@@ -216,7 +240,8 @@ fn list_stems(dir: &Path) -> anyhow::Result<Vec<String>> {
 /// Reads the calibration of a frame into the wire form.
 pub fn read_calib(layout: Layout, path: &Path) -> Result<Calib, KittiError> {
     let c = match layout {
-        Layout::Object => prop3d_kitti::read_object_calib(path)?,
+        // A bag's calibration travels in its messages; it has no frame files (`list_frames`).
+        Layout::Object | Layout::Mcap => prop3d_kitti::read_object_calib(path)?,
         Layout::Odometry => prop3d_kitti::read_odometry_calib(path)?.color()?,
     };
     let (p2, p3, r0_rect, tr_velo_to_cam) = c.to_arrays();
@@ -247,6 +272,8 @@ pub struct Source {
     ledger_sub: Option<prop3d_bus::Sub<prop3d_frames::LedgerMsg>>,
     /// Calibration cache for the odometry layout (one file for the whole sequence).
     calib_cache: Option<(PathBuf, Calib)>,
+    /// `layout = "mcap"`: the bag (then `frames` is empty).
+    bag: Option<mcap::BagInput>,
 }
 
 impl Source {
@@ -257,7 +284,13 @@ impl Source {
         mode: InputMode,
         instance: &str,
     ) -> anyhow::Result<Self> {
-        let frames = list_frames(&cfg)?;
+        let (frames, bag) = match cfg.layout {
+            Layout::Mcap => (
+                Vec::new(),
+                Some(mcap::BagInput::open(cfg.dataset.clone(), &cfg.mcap, mode, false)?),
+            ),
+            _ => (list_frames(&cfg)?, None),
+        };
         let stereo = match mode {
             InputMode::Stereo | InputMode::Hybrid => Some(
                 bus.publisher(prop3d_bus::STEREO, StageId::Source, 2 * 1242 * 375 * 3)
@@ -292,6 +325,7 @@ impl Source {
             calib_cache: None,
             pos,
             ledger_sub,
+            bag,
         })
     }
 
@@ -304,6 +338,9 @@ impl Source {
                     .context("creating the left-image publisher")?,
             );
             self.views = 1;
+            if let Some(b) = &mut self.bag {
+                *b = mcap::BagInput::open(b.path.clone(), &self.cfg.mcap, self.mode, true)?;
+            }
         }
         Ok(self)
     }
@@ -420,6 +457,98 @@ impl Source {
         Ok(())
     }
 
+    /// Publishes the bag's current frame as source frame `source_seq`, converted straight into the
+    /// loans; on error nothing of it is published on the failing topic.
+    fn publish_bag_frame(&mut self, source_seq: u64) -> Result<(), FrameError> {
+        let captured = now_ns();
+        let missing = |what: &str| FrameError::Bad {
+            path: self.cfg.dataset.clone(),
+            reason: format!("the bag's frame has no {what}"),
+        };
+        let Some(f) = self.bag.as_ref().and_then(|b| b.replay.current()) else {
+            return Err(missing("data"));
+        };
+        let calib = mcap::wire_calib(&f.calib);
+        let mut frame = FrameHeader::new(self.next_frame_id, captured);
+        frame.capture_realtime_ns = prop3d_frames::realtime_ns();
+        frame.source_seq = source_seq;
+        // Replay order: result files 000000.txt, 000001.txt, ...
+        frame.sample_id = f.index;
+        let views = self.views as usize;
+        let image = match self.stereo {
+            Some(_) if views == 2 && f.right.is_none() => return Err(missing("right image")),
+            Some(_) => Some(f.left.ok_or_else(|| missing("left image"))?),
+            None => None,
+        };
+        let cloud = match self.lidar {
+            Some(_) => Some(f.cloud.ok_or_else(|| missing("LIDAR sweep"))?),
+            None => None,
+        };
+        if let (Some(c), Some(p)) = (cloud, self.lidar.as_mut()) {
+            let n = c.finite_points().count();
+            let header = LidarHeader {
+                frame,
+                n_points: n as u32,
+                _reserved: 0,
+                calib,
+            };
+            p.publish(
+                n,
+                header,
+                captured,
+                |_, dst: &mut [MaybeUninit<LidarPoint>]| {
+                    for (d, q) in dst.iter_mut().zip(c.finite_points()) {
+                        d.write(LidarPoint {
+                            x: q[0],
+                            y: q[1],
+                            z: q[2],
+                            reflectance: q[3],
+                        });
+                    }
+                    Ok::<(), FrameError>(())
+                },
+            )
+            .map_err(publish_err)?;
+        }
+        if let (Some(left), Some(p)) = (image, self.stereo.as_mut()) {
+            let format = if left.out_channels() == 3 {
+                PixelFormat::Rgb8
+            } else {
+                PixelFormat::Gray8
+            };
+            let header = StereoHeader {
+                frame,
+                width: left.width,
+                height: left.height,
+                format: format as u32,
+                views: self.views,
+                calib,
+            };
+            let n = left.out_len();
+            let right = f.right;
+            p.publish(
+                views * n,
+                header,
+                captured,
+                |_, dst: &mut [MaybeUninit<u8>]| {
+                    dst.fill(MaybeUninit::new(0));
+                    // SAFETY: every element was just initialised; MaybeUninit<u8> and u8 share a layout.
+                    let bytes: &mut [u8] =
+                        unsafe { &mut *(dst as *mut [MaybeUninit<u8>] as *mut [u8]) };
+                    let (l, r) = bytes.split_at_mut(n);
+                    left.convert_into(l);
+                    if let (2, Some(right)) = (views, right) {
+                        right.convert_into(r);
+                    }
+                    Ok::<(), FrameError>(())
+                },
+            )
+            .map_err(publish_err)?;
+        }
+        self.next_frame_id += 1;
+        Ok(())
+    }
+
     /// Replays until done (or forever with `loop`), or until SIGTERM/SIGINT. Returns the number of frames
     /// published.
     pub fn run(&mut self) -> anyhow::Result<u64> {
@@ -432,6 +561,7 @@ impl Source {
         self.stats.maybe_publish(true);
         tracing::info!(
             frames = self.frames.len(),
+            bag = ?self.bag.as_ref().map(|b| &b.path),
             mode = ?self.mode,
             rate = %self.cfg.rate,
             looping = self.cfg.looping,
@@ -439,7 +569,7 @@ impl Source {
         );
         let period_ns = match rate {
             Rate::Hz(hz) => (1e9 / hz) as u64,
-            Rate::Max => 0,
+            Rate::Max | Rate::Bag => 0,
         };
         if self.pos.index > 0 {
             tracing::info!(
@@ -447,19 +577,39 @@ impl Source {
                 next_sample = self.pos.index,
                 "continuing the replay where the previous source process stopped"
             );
+            if let Some(b) = &mut self.bag {
+                b.skip(self.pos.index, self.cfg.looping);
+            }
         }
         let mut published = 0u64;
         let mut next_ns = now_ns();
         let n = self.frames.len() as u64;
         let mut finished = false;
         loop {
-            if (!self.cfg.looping && self.pos.index >= n)
+            if (self.bag.is_none() && !self.cfg.looping && self.pos.index >= n)
                 || (self.cfg.max_frames > 0 && self.pos.index >= self.cfg.max_frames)
             {
                 finished = true;
                 break;
             }
-            if period_ns > 0 {
+            // A bag is read up to its next frame before the frame gets a number: only then is its
+            // end known.
+            let bag_next = match &mut self.bag {
+                Some(b) => match b.advance(self.cfg.looping) {
+                    mcap::Next::End => {
+                        finished = true;
+                        break;
+                    }
+                    next => Some(next),
+                },
+                None => None,
+            };
+            if let (Rate::Bag, Some(b)) = (rate, &mut self.bag) {
+                let wait = b.wait_ns(now_ns());
+                if wait > 0 && !prop3d_bus::sleep_unless_shutdown(Duration::from_nanos(wait)) {
+                    break;
+                }
+            } else if period_ns > 0 {
                 let now = now_ns();
                 if next_ns > now
                     && !prop3d_bus::sleep_unless_shutdown(Duration::from_nanos(next_ns - now))
@@ -471,13 +621,17 @@ impl Source {
             } else if prop3d_bus::shutdown_requested() {
                 break;
             }
-            let i = (self.pos.index % n) as usize;
+            let i = (self.pos.index % n.max(1)) as usize;
             let seq = self.pos.seq;
             // Saved before the frame goes out: a kill in between loses this number (the sink counts it
             // lost) but never publishes one twice.
             self.pos.advance();
             let started = now_ns();
-            let result = self.publish_frame(i, seq);
+            let result = match bag_next {
+                None => self.publish_frame(i, seq),
+                Some(mcap::Next::Rejected(e)) => Err(FrameError::Bag(e)),
+                Some(_) => self.publish_bag_frame(seq),
+            };
             let mut entries = [LedgerEntry {
                 first_seq: seq,
                 end_seq: seq + 1,
@@ -495,7 +649,8 @@ impl Source {
                 }
                 Err(e) => {
                     self.stats.stats_mut().rejected += 1;
-                    tracing::warn!(frame = %self.frames[i].id, "skipped: {e}");
+                    let frame = self.frames.get(i).map_or("(bag)", |f| f.id.as_str());
+                    tracing::warn!(frame, "skipped: {e}");
                     entries[1].kind = LedgerKind::Rejected as u32;
                     2
                 }
@@ -513,6 +668,17 @@ impl Source {
         self.stats.maybe_publish(true);
         let s = self.stats.stats();
         tracing::info!(published, rejected = s.rejected, "source finished");
+        if let Some(b) = &self.bag {
+            let r = b.replay.stats();
+            tracing::info!(
+                frames = r.frames,
+                unmatched_left = r.unmatched[0],
+                unmatched_right = r.unmatched[1],
+                unmatched_lidar = r.unmatched[2],
+                non_finite_points = r.non_finite_points,
+                "bag replayed"
+            );
+        }
         Ok(published)
     }
 
@@ -682,6 +848,16 @@ pub fn resolve_config(
     if o.lockstep {
         cfg.lockstep = true;
     }
+    if let Some(bag) = &o.replay {
+        cfg.dataset = bag.clone();
+        cfg.layout = Layout::Mcap;
+    }
+    cfg.mcap.check(file)?;
+    if Rate::parse(&cfg.rate) == Some(Rate::Bag) && cfg.layout != Layout::Mcap {
+        return Err(file
+            .bad_value("source", "rate", "\"bag\" (the bag's own pace) needs layout = \"mcap\"")
+            .into());
+    }
     if !(cfg.lockstep_timeout_s > 0.0 && cfg.lockstep_timeout_s.is_finite()) {
         return Err(file
             .bad_value("source", "lockstep_timeout_s", "expected seconds > 0")
@@ -692,7 +868,10 @@ pub fn resolve_config(
             .bad_value(
                 "source",
                 "rate",
-                format!("{:?}: expected frames per second or \"max\"", cfg.rate),
+                format!(
+                    "{:?}: expected frames per second, \"max\" or \"bag\"",
+                    cfg.rate
+                ),
             )
             .into());
     }

@@ -423,6 +423,12 @@ impl BagReader {
         &mut self.topics[id]
     }
 
+    /// [`Topic::check`] of topic `id` against `ty`, naming the current file in the error.
+    pub fn check_topic(&mut self, id: usize, ty: MsgType, index: u64) -> Result<(), BagError> {
+        let path = self.current.as_ref().map_or(&self.path, |c| &c.path);
+        self.topics[id].check(ty, path, index)
+    }
+
     /// Starts again at the first message of the first file.
     pub fn rewind(&mut self) -> Result<(), BagError> {
         self.next_file = 0;

@@ -137,6 +137,10 @@ impl<'a> CdrReader<'a> {
         self.array::<8>(what).map(f64::from_le_bytes)
     }
 
+    pub fn u64(&mut self, what: &'static str) -> Result<u64, CdrError> {
+        self.array::<8>(what).map(u64::from_le_bytes)
+    }
+
     /// A fixed array of `N` float64.
     pub fn f64s<const N: usize>(&mut self, what: &'static str) -> Result<[f64; N], CdrError> {
         let mut out = [0.0; N];
@@ -250,6 +254,12 @@ impl<'a> CdrWriter<'a> {
     }
 
     pub fn f64(&mut self, v: f64) -> &mut Self {
+        self.align(8);
+        self.buf.extend_from_slice(&v.to_le_bytes());
+        self
+    }
+
+    pub fn u64(&mut self, v: u64) -> &mut Self {
         self.align(8);
         self.buf.extend_from_slice(&v.to_le_bytes());
         self

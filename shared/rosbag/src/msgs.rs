@@ -419,6 +419,58 @@ impl StereoCalib {
     }
 }
 
+/// `prop3d_msgs/msg/Calibration`: a frame's calibration as prop3d's wire carries it (KITTI's P2, P3,
+/// R0_rect and Tr_velo_to_cam), written beside the standard camera infos and transforms so that a
+/// replay of a prop3d recording gets every bit back. (A `TransformStamped` carries a quaternion, which
+/// cannot hold KITTI's not quite orthonormal Tr_velo_to_cam exactly.)
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Calibration {
+    pub stamp: Stamp,
+    pub p_left: [f64; 12],
+    pub p_right: [f64; 12],
+    pub r_rect: [f64; 9],
+    pub lidar_to_camera: [f64; 12],
+}
+
+impl Calibration {
+    pub fn decode(message: &[u8]) -> Result<Self, ContentError> {
+        let mut r = CdrReader::new(message)?;
+        let header = Header::read(&mut r)?;
+        let c = Self {
+            stamp: header.stamp,
+            p_left: r.f64s::<12>("p_left")?,
+            p_right: r.f64s::<12>("p_right")?,
+            r_rect: r.f64s::<9>("r_rect")?,
+            lidar_to_camera: r.f64s::<12>("lidar_to_camera")?,
+        };
+        let all = c
+            .p_left
+            .iter()
+            .chain(&c.p_right)
+            .chain(&c.r_rect)
+            .chain(&c.lidar_to_camera);
+        if !all.clone().all(|v| v.is_finite()) || !(c.p_left[0] > 0.0) {
+            return Err(ContentError::CameraInfo(
+                "prop3d calibration: a non-finite entry or no focal length".into(),
+            ));
+        }
+        Ok(c)
+    }
+
+    pub fn encode(&self, buf: &mut Vec<u8>, frame_id: &str) {
+        let mut w = CdrWriter::new(buf);
+        Header {
+            stamp: self.stamp,
+            frame_id,
+        }
+        .write(&mut w);
+        w.f64s(&self.p_left)
+            .f64s(&self.p_right)
+            .f64s(&self.r_rect)
+            .f64s(&self.lidar_to_camera);
+    }
+}
+
 /// Datatype codes of `sensor_msgs/msg/PointField`.
 pub mod datatype {
     pub const UINT8: u8 = 2;

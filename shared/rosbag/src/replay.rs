@@ -14,7 +14,9 @@ use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 
 use crate::bag::{BagError, BagReader};
-use crate::msgs::{CameraInfo, ContentError, Image, Limits, PointCloud, StereoCalib, Transform};
+use crate::msgs::{
+    Calibration, CameraInfo, ContentError, Image, Limits, PointCloud, StereoCalib, Transform,
+};
 use crate::schema::MsgType;
 
 /// The topics a replay reads.
@@ -27,6 +29,9 @@ pub struct Topics {
     pub lidar: String,
     /// `tf2_msgs/msg/TFMessage` (as `/tf_static`) or `geometry_msgs/msg/TransformStamped`.
     pub transform: String,
+    /// `prop3d_msgs/msg/Calibration` (prop3d's recordings): when present, the frame's calibration is
+    /// taken from it exactly, instead of from the camera infos and the transform.
+    pub calibration: String,
 }
 
 impl Default for Topics {
@@ -38,6 +43,7 @@ impl Default for Topics {
             right_info: "/camera/right/camera_info".into(),
             lidar: "/lidar/points".into(),
             transform: "/tf_static".into(),
+            calibration: "/prop3d/calibration".into(),
         }
     }
 }
@@ -158,6 +164,16 @@ impl Frame<'_> {
     }
 }
 
+/// What a message's topic is to a replay.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Role {
+    LeftInfo,
+    RightInfo,
+    Calibration,
+    Transform,
+    Stream(usize),
+}
+
 const LEFT: usize = 0;
 const RIGHT: usize = 1;
 const LIDAR: usize = 2;
@@ -189,8 +205,12 @@ pub struct Replay {
     left_info: Option<CameraInfo>,
     right_info: Option<CameraInfo>,
     transforms: Vec<Transform>,
+    /// The last `prop3d_msgs/msg/Calibration`, if the bag has that topic.
+    exact: Option<Calibration>,
     /// What the last frame that could not go out lacked.
     missing: Option<String>,
+    /// The index and calibration of the frame in `out`.
+    last: Option<(u64, FrameCalib)>,
     ended: bool,
     next_index: u64,
     stats: ReplayStats,
@@ -200,7 +220,11 @@ impl Replay {
     pub fn open(path: &Path, cfg: ReplayConfig) -> Result<Self, ReplayError> {
         let mut reader = BagReader::open(path, cfg.max_record_bytes)?;
         let t = &cfg.topics;
-        let mut wanted = vec![t.left_info.as_str(), t.transform.as_str()];
+        let mut wanted = vec![
+            t.left_info.as_str(),
+            t.transform.as_str(),
+            t.calibration.as_str(),
+        ];
         if cfg.left {
             wanted.push(&t.left);
         }
@@ -231,7 +255,9 @@ impl Replay {
             left_info: None,
             right_info: None,
             transforms: Vec::new(),
+            exact: None,
             missing: None,
+            last: None,
             ended: false,
             next_index: 0,
             stats: ReplayStats::default(),
@@ -251,6 +277,7 @@ impl Replay {
             t.transform.as_str(),
             &[MsgType::TfMessage, MsgType::TransformStamped],
         ));
+        expect.push((t.calibration.as_str(), &[MsgType::Calibration]));
         if self.cfg.left {
             expect.push((t.left.as_str(), &[MsgType::Image]));
         }
@@ -314,6 +341,7 @@ impl Replay {
     /// The next frame; `Ok(None)` at the end of the bag. A [`ReplayError::Message`] or `Pair` error
     /// is one lost frame (call again); a fatal one ([`ReplayError::is_fatal`]) ends the replay.
     pub fn next_frame(&mut self) -> Result<Option<Frame<'_>>, ReplayError> {
+        self.last = None;
         loop {
             if self.try_match()? {
                 return match self.check_out() {
@@ -368,63 +396,99 @@ impl Replay {
         meta: crate::bag::MessageMeta,
         buf: &mut Vec<u8>,
     ) -> Result<(), ReplayError> {
-        let path = self.reader.current_file().to_path_buf();
-        let name = self.reader.topic(meta.topic).name.clone();
-        let t = &self.cfg.topics;
+        // What the topic is, without copying its name (this runs for every message).
+        let role = {
+            let name = &self.reader.topic(meta.topic).name;
+            let t = &self.cfg.topics;
+            if *name == t.left_info {
+                Role::LeftInfo
+            } else if *name == t.right_info {
+                Role::RightInfo
+            } else if *name == t.calibration {
+                Role::Calibration
+            } else if *name == t.transform {
+                Role::Transform
+            } else if let Some(k) =
+                (0..3).find(|&k| self.streams[k].needed && self.streams[k].topic == *name)
+            {
+                Role::Stream(k)
+            } else {
+                return Ok(());
+            }
+        };
+        // Only on error: the file, topic and message it names.
+        let reader = &self.reader;
         let ty_err = |ty: MsgType, e: ContentError| ReplayError::Message {
-            path: path.clone(),
-            topic: name.clone(),
+            path: reader.current_file().to_path_buf(),
+            topic: reader.topic(meta.topic).name.clone(),
             index: meta.index,
             ty: ty.name(),
             source: e,
         };
-        if name == t.left_info || name == t.right_info {
-            self.reader
-                .topic_mut(meta.topic)
-                .check(MsgType::CameraInfo, &path, meta.index)?;
-            let info = CameraInfo::decode(buf).map_err(|e| ty_err(MsgType::CameraInfo, e))?;
-            if name == t.left_info {
-                self.left_info = Some(info);
-            } else {
-                self.right_info = Some(info);
+        let k = match role {
+            Role::LeftInfo | Role::RightInfo => {
+                self.reader
+                    .check_topic(meta.topic, MsgType::CameraInfo, meta.index)?;
+                let reader = &self.reader;
+                let info = CameraInfo::decode(buf).map_err(|e| ReplayError::Message {
+                    path: reader.current_file().to_path_buf(),
+                    topic: reader.topic(meta.topic).name.clone(),
+                    index: meta.index,
+                    ty: MsgType::CameraInfo.name(),
+                    source: e,
+                })?;
+                if role == Role::LeftInfo {
+                    self.left_info = Some(info);
+                } else {
+                    self.right_info = Some(info);
+                }
+                return Ok(());
             }
-            return Ok(());
-        }
-        if name == t.transform {
-            let topic = self.reader.topic_mut(meta.topic);
-            let cdr = |e| ty_err(MsgType::TfMessage, ContentError::Cdr(e));
-            let list = if MsgType::TransformStamped.is_named(&topic.schema_name) {
-                topic.check(MsgType::TransformStamped, &path, meta.index)?;
-                vec![Transform::decode(buf).map_err(cdr)?]
-            } else {
-                topic.check(MsgType::TfMessage, &path, meta.index)?;
-                Transform::decode_tf(buf).map_err(cdr)?
-            };
-            for tf in list {
-                self.transforms.retain(|o| {
-                    !(o.frame_id == tf.frame_id && o.child_frame_id == tf.child_frame_id)
-                });
-                self.transforms.push(tf);
+            Role::Calibration => {
+                let c = Calibration::decode(buf).map_err(|e| ty_err(MsgType::Calibration, e));
+                self.reader
+                    .check_topic(meta.topic, MsgType::Calibration, meta.index)?;
+                self.exact = Some(c?);
+                return Ok(());
             }
-            return Ok(());
-        }
-        let Some(k) = (0..3).find(|&k| self.streams[k].needed && self.streams[k].topic == name)
-        else {
-            return Ok(());
+            Role::Transform => {
+                let stamped =
+                    MsgType::TransformStamped.is_named(&self.reader.topic(meta.topic).schema_name);
+                let list = if stamped {
+                    Transform::decode(buf).map(|t| vec![t])
+                } else {
+                    Transform::decode_tf(buf)
+                }
+                .map_err(|e| ty_err(MsgType::TfMessage, ContentError::Cdr(e)));
+                let ty = if stamped {
+                    MsgType::TransformStamped
+                } else {
+                    MsgType::TfMessage
+                };
+                self.reader.check_topic(meta.topic, ty, meta.index)?;
+                for tf in list? {
+                    self.transforms.retain(|o| {
+                        !(o.frame_id == tf.frame_id && o.child_frame_id == tf.child_frame_id)
+                    });
+                    self.transforms.push(tf);
+                }
+                return Ok(());
+            }
+            Role::Stream(k) => k,
         };
         let ty = self.streams[k].ty;
-        self.reader
-            .topic_mut(meta.topic)
-            .check(ty, &path, meta.index)?;
         let limits = self.cfg.limits;
         let stamp = match ty {
             MsgType::PointCloud2 => PointCloud::decode(buf, &limits)
                 .map(|c| c.header.stamp.ns())
-                .map_err(|e| ty_err(ty, e))?,
+                .map_err(|e| ty_err(ty, e)),
             _ => Image::decode(buf, &limits)
                 .map(|i| i.header.stamp.ns())
-                .map_err(|e| ty_err(ty, e))?,
+                .map_err(|e| ty_err(ty, e)),
         };
+        // The topic's type first: a message of the wrong type is that error, not a decoding one.
+        self.reader.check_topic(meta.topic, ty, meta.index)?;
+        let stamp = stamp?;
         let s = &mut self.streams[k];
         if s.pending.len() >= MAX_PENDING
             && let Some(old) = s.pending.pop_front()
@@ -531,7 +595,7 @@ impl Replay {
         if self.cfg.right && self.right_info.is_none() {
             return Some(format!("no CameraInfo on {}", t.right_info));
         }
-        if self.cfg.lidar && self.cfg.lidar_to_camera.is_none() {
+        if self.cfg.lidar && self.cfg.lidar_to_camera.is_none() && self.exact.is_none() {
             let cloud = self.streams[LIDAR].pending.front()?;
             if let Err(e) = self.lidar_transform(&cloud.buf) {
                 return Some(e);
@@ -544,7 +608,11 @@ impl Replay {
     /// cloud's frame and the left camera info's frame (either direction), or the identity when the
     /// two frames are one.
     fn lidar_transform(&self, cloud: &[u8]) -> Result<[f64; 12], String> {
-        if let Some(m) = self.cfg.lidar_to_camera {
+        if let Some(m) = self
+            .cfg
+            .lidar_to_camera
+            .or(self.exact.map(|c| c.lidar_to_camera))
+        {
             return Ok(m);
         }
         let lidar = PointCloud::decode(cloud, &self.cfg.limits)
@@ -595,22 +663,32 @@ impl Replay {
                 what: "no left camera info".into(),
             })?;
         let right_info = self.right_info.as_ref().filter(|_| self.cfg.right);
-        let stereo =
-            StereoCalib::new(left_info, right_info).map_err(|source| ReplayError::Message {
-                path: path.clone(),
-                topic: self.cfg.topics.right_info.clone(),
-                index: self.reader.topic_count(&self.cfg.topics.right_info),
-                ty: MsgType::CameraInfo.name(),
-                source,
-            })?;
-        let lidar_to_camera = match &self.out[LIDAR] {
-            Some(s) => self
+        let stereo = match self.exact {
+            // A prop3d recording: its calibration exactly (KITTI's P3 even without a right image).
+            Some(c) => StereoCalib {
+                p_left: c.p_left,
+                p_right: c.p_right,
+                r_left: c.r_rect,
+            },
+            None => {
+                StereoCalib::new(left_info, right_info).map_err(|source| ReplayError::Message {
+                    path: path.clone(),
+                    topic: self.cfg.topics.right_info.clone(),
+                    index: self.reader.topic_count(&self.cfg.topics.right_info),
+                    ty: MsgType::CameraInfo.name(),
+                    source,
+                })?
+            }
+        };
+        let lidar_to_camera = match (&self.out[LIDAR], self.exact) {
+            (Some(s), _) => self
                 .lidar_transform(&s.buf)
                 .map_err(|what| ReplayError::Calibration {
                     path: path.clone(),
                     what,
                 })?,
-            None => IDENTITY_3X4,
+            (None, Some(c)) => self.cfg.lidar_to_camera.unwrap_or(c.lidar_to_camera),
+            (None, None) => IDENTITY_3X4,
         };
         let image = |k: usize| {
             self.out[k]
@@ -642,12 +720,23 @@ impl Replay {
         })
     }
 
-    /// Views of the frame in `out`, checked by `take_message` and [`Replay::check_out`].
+    /// Hands out the frame in `out`, checked by `take_message` and [`Replay::check_out`].
     fn frame(&mut self, calib: FrameCalib) -> Frame<'_> {
-        let limits = self.cfg.limits;
         let index = self.next_index;
         self.next_index += 1;
         self.stats.frames += 1;
+        self.last = Some((index, calib));
+        self.views(index, calib)
+    }
+
+    /// The frame the last successful [`Replay::next_frame`] returned, again (`None` before the first, or
+    /// after an error or the end).
+    pub fn current(&self) -> Option<Frame<'_>> {
+        self.last.map(|(index, calib)| self.views(index, calib))
+    }
+
+    fn views(&self, index: u64, calib: FrameCalib) -> Frame<'_> {
+        let limits = self.cfg.limits;
         let image = |k: usize| {
             self.out[k]
                 .as_ref()

@@ -21,6 +21,12 @@ pub enum MsgType {
     ImageAnnotations,
     /// prop3d's ground plane (`prop3d_msgs/msg/GroundPlane`, defined here).
     GroundPlane,
+    /// prop3d's exact calibration of a frame (`prop3d_msgs/msg/Calibration`): the rectified projections,
+    /// the rectifying rotation and LIDAR -> camera as KITTI gives them, which a `CameraInfo` and a
+    /// quaternion transform cannot carry bit for bit.
+    Calibration,
+    /// prop3d's stage stamps of a frame (`prop3d_msgs/msg/FrameLatency`).
+    FrameLatency,
 }
 
 impl MsgType {
@@ -36,6 +42,8 @@ impl MsgType {
             Self::MarkerArray => "visualization_msgs/msg/MarkerArray",
             Self::ImageAnnotations => "foxglove_msgs/msg/ImageAnnotations",
             Self::GroundPlane => "prop3d_msgs/msg/GroundPlane",
+            Self::Calibration => "prop3d_msgs/msg/Calibration",
+            Self::FrameLatency => "prop3d_msgs/msg/FrameLatency",
         }
     }
 
@@ -205,7 +213,18 @@ const TEXTS: &[(&str, &str)] = &[
     (
         "prop3d_msgs/GroundPlane",
         "std_msgs/Header header\ngeometry_msgs/Vector3 normal\nfloat64 offset\nfloat64 sigma\n\
-         uint32 inliers\nuint32 flags\n",
+         float64 inlier_fraction\nuint32 flags\n",
+    ),
+    (
+        "prop3d_msgs/Calibration",
+        "std_msgs/Header header\nfloat64[12] p_left\nfloat64[12] p_right\nfloat64[9] r_rect\n\
+         float64[12] lidar_to_camera\n",
+    ),
+    (
+        "prop3d_msgs/FrameLatency",
+        "std_msgs/Header header\nuint64 frame_id\nuint64 source_seq\nuint64 sample_id\n\
+         uint64 sensor_ts_ns\nfloat64 end_to_end_ms\nstring[] stages\nuint64[] received_ns\n\
+         uint64[] published_ns\n",
     ),
 ];
 
@@ -604,6 +623,8 @@ mod tests {
             MsgType::MarkerArray,
             MsgType::ImageAnnotations,
             MsgType::GroundPlane,
+            MsgType::Calibration,
+            MsgType::FrameLatency,
         ] {
             check(ty, "ros2msg", ty.definition().as_bytes()).expect(ty.name());
         }
