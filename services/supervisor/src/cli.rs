@@ -30,6 +30,11 @@ pub enum Command {
     /// new one is ready. Downstream drops the duplicate frame ids meanwhile. `swap scoring --model F`
     /// instead loads a new ONNX model inside the running scoring stage, beside the serving one.
     Swap(SwapArgs),
+    /// Record a running pipeline (any --bus-prefix) into a ROS 2 bag: one .mcap file with the images,
+    /// camera infos, clouds, exact calibration, ground planes, detections (vision_msgs), markers
+    /// (visualization_msgs), 2D boxes (foxglove_msgs) and per-frame latencies, until SIGINT / SIGTERM
+    /// or --duration; the file is finalised either way. `prop3d run --replay FILE` plays it back.
+    Record(crate::record::RecordArgs),
     /// Run one stage process (what `prop3d run` spawns; systemd units may use it too).
     #[command(hide = true)]
     Stage(StageCmd),
@@ -88,6 +93,12 @@ pub struct RunArgs {
     /// Dataset to replay (overrides `[source] dataset`).
     #[arg(long)]
     pub dataset: Option<PathBuf>,
+    /// Replay a ROS 2 bag: a `.mcap` file or a `ros2 bag record` directory (overrides `[source]`
+    /// dataset and layout, and the image size of `[ground]` and `[proposals]` with the bag's camera
+    /// info). Topics: `[source.mcap]`, by default /camera/{left,right}/image_rect, .../camera_info and
+    /// /lidar/points. `--rate bag` keeps the bag's own pace.
+    #[arg(long, conflicts_with = "dataset")]
+    pub replay: Option<PathBuf>,
     /// Stop after this many frames (overrides `[source] max_frames`).
     #[arg(long)]
     pub max_frames: Option<u64>,
@@ -98,6 +109,10 @@ pub struct RunArgs {
     /// nothing is skipped (frame-by-frame comparisons, evaluation through the pipeline).
     #[arg(long)]
     pub lockstep: bool,
+    /// Also record the run into this ROS 2 bag (.mcap), as `prop3d record` would, from a thread of
+    /// the supervisor that subscribes before the first stage starts.
+    #[arg(long)]
+    pub output_mcap: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -167,6 +182,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Status(a) => crate::status::run(&a),
         Command::Top(a) => crate::status::top(&a),
         Command::Swap(a) => crate::supervise::request_swap(&a),
+        Command::Record(a) => crate::record::run(&a),
         Command::Stage(s) => run_stage(&s.name, &s.stage).map(|()| ExitCode::SUCCESS),
         Command::Eval(a) => prop3d_kitti::cli::run(&a).map(|()| ExitCode::SUCCESS),
         Command::Depth(a) => prop3d_depth::cli::run(&a).map(|()| ExitCode::SUCCESS),

@@ -19,6 +19,10 @@ use prop3d_telemetry::LatencyRecorder;
 use crate::cli::RunArgs;
 
 pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
+    anyhow::ensure!(
+        a.output_mcap.is_none(),
+        "--output-mcap records the bus, which --in-process does not use"
+    );
     let (table, _) = crate::supervise::effective_config(a)?;
     let text = toml::to_string(&table).context("serialising the effective config")?;
     let shown = a

@@ -7,6 +7,8 @@ use clap::Parser;
 mod cli;
 mod compat;
 mod inprocess;
+mod record;
+mod replay;
 mod status;
 mod supervise;
 

@@ -269,6 +269,9 @@ pub fn effective_config(a: &RunArgs) -> anyhow::Result<(toml::Table, PathBuf)> {
     if let Some(o) = &a.output {
         sink.insert("output".into(), path_value(o));
     }
+    if let Some(bag) = &a.replay {
+        crate::replay::apply(bag, &path_value(bag), &mut source, &mut ground, &mut proposals)?;
+    }
     table.insert("pipeline".into(), toml::Value::Table(pipeline));
     table.insert("source".into(), toml::Value::Table(source));
     table.insert("sink".into(), toml::Value::Table(sink));
@@ -998,6 +1001,12 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     );
 
     describe_partial(&pipeline.stages, &prefix);
+    // Subscribed before any stage publishes, stopped after the last one stopped.
+    let recorder = a
+        .output_mcap
+        .as_deref()
+        .map(|out| crate::record::Background::start(out, &prefix))
+        .transpose()?;
     // Downstream first.
     let start_result = (|| -> anyhow::Result<()> {
         for k in (0..stages.len()).rev() {
@@ -1013,6 +1022,9 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
             stop(s, Duration::from_secs(2));
         }
         bus.cleanup_dead_nodes();
+        if let Some(r) = recorder {
+            let _ = r.finish();
+        }
         return Err(e);
     }
     tracing::info!("all stages ready");
@@ -1172,9 +1184,13 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     }
     absorb(&telemetry, &mut latest);
     write_status(&dir, &pipeline, &prefix, &stages, &latest);
+    let recorded = recorder.map(crate::record::Background::finish);
     bus.cleanup_dead_nodes();
     tracing::info!("pipeline stopped");
     crate::status::remove(&dir);
+    if let Some(Err(e)) = recorded {
+        return Err(e);
+    }
     if !stages.iter().any(|s| s.name == "sink") {
         return Ok(ExitCode::SUCCESS);
     }

@@ -113,7 +113,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             w.markers(t_mk, t, cam, &b3, MarkerStyle::Edges)?;
             w.markers(t_cube, t, cam, &b3, MarkerStyle::Cube)?;
             w.annotations(t_ann, t, stamp, &b2)?;
-            w.ground_plane(t_gp, t, cam, [0.0, -1.0, 0.0], 1.65, 0.02, 1234, 1)?;
+            w.ground_plane(t_gp, t, cam, [0.0, -1.0, 0.0], 1.65, 0.02, 0.75, 1)?;
         }
     }
     w.finish()?;

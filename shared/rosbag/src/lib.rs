@@ -26,9 +26,11 @@ pub mod writer;
 
 pub use bag::{BagError, BagReader};
 pub use msgs::{
-    CameraInfo, ContentError, Encoding, Header, Image, Limits, PointCloud, Stamp, StereoCalib,
+    Calibration, CameraInfo, ContentError, Encoding, Header, Image, Limits, PointCloud, Stamp, StereoCalib,
     Transform,
 };
 pub use replay::{Frame, FrameCalib, Replay, ReplayConfig, ReplayError, ReplayStats, Topics};
 pub use schema::MsgType;
-pub use writer::{BagWriter, Box2, Box3, Compression, MarkerStyle, TopicId, WriteError};
+pub use writer::{
+    BagWriter, Box2, Box3, Compression, FrameLatency, MarkerStyle, TopicId, WriteError,
+};

@@ -11,7 +11,7 @@ use mcap::records::MessageHeader;
 
 use crate::cdr::CdrWriter;
 use crate::msgs::{
-    CameraInfo, Encoding, Header, Stamp, Transform, encode_image, encode_point_cloud,
+    Calibration, CameraInfo, Encoding, Header, Stamp, Transform, encode_image, encode_point_cloud,
 };
 use crate::schema::MsgType;
 
@@ -129,6 +129,19 @@ const EDGES: [(usize, usize); 12] = [
     (2, 6),
     (3, 7),
 ];
+
+/// The stage stamps of one frame, for [`BagWriter::latency`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameLatency<'a> {
+    pub frame_id: u64,
+    pub source_seq: u64,
+    pub sample_id: u64,
+    pub sensor_ts_ns: u64,
+    /// From the sensor stamp to the recorder's receipt of the detections.
+    pub end_to_end_ms: f64,
+    /// Per stage: its name, when it received the frame and when it published (CLOCK_MONOTONIC ns).
+    pub stamps: &'a [(&'a str, u64, u64)],
+}
 
 /// A 2D box in image pixels.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -402,7 +415,7 @@ impl BagWriter {
         normal: [f64; 3],
         offset: f64,
         sigma: f64,
-        inliers: u32,
+        inlier_fraction: f64,
         flags: u32,
     ) -> Result<(), WriteError> {
         self.write_with(topic, log_time_ns, header.stamp.ns(), |b| {
@@ -411,8 +424,52 @@ impl BagWriter {
             w.f64s(&normal)
                 .f64(offset)
                 .f64(sigma)
-                .u32(inliers)
+                .f64(inlier_fraction)
                 .u32(flags);
+        })
+    }
+
+    /// A `prop3d_msgs/msg/Calibration`: the frame's calibration exactly.
+    pub fn calibration(
+        &mut self,
+        topic: TopicId,
+        log_time_ns: u64,
+        calib: &Calibration,
+        frame_id: &str,
+    ) -> Result<(), WriteError> {
+        self.write_with(topic, log_time_ns, calib.stamp.ns(), |b| {
+            calib.encode(b, frame_id)
+        })
+    }
+
+    /// A `prop3d_msgs/msg/FrameLatency`: a frame's identity and its stage stamps (CLOCK_MONOTONIC ns).
+    pub fn latency(
+        &mut self,
+        topic: TopicId,
+        log_time_ns: u64,
+        header: Header<'_>,
+        l: &FrameLatency<'_>,
+    ) -> Result<(), WriteError> {
+        self.write_with(topic, log_time_ns, header.stamp.ns(), |b| {
+            let mut w = CdrWriter::new(b);
+            write_header(&mut w, header);
+            w.u64(l.frame_id)
+                .u64(l.source_seq)
+                .u64(l.sample_id)
+                .u64(l.sensor_ts_ns)
+                .f64(l.end_to_end_ms);
+            w.seq_len(l.stamps.len());
+            for s in l.stamps {
+                w.string(s.0);
+            }
+            w.seq_len(l.stamps.len());
+            for s in l.stamps {
+                w.u64(s.1);
+            }
+            w.seq_len(l.stamps.len());
+            for s in l.stamps {
+                w.u64(s.2);
+            }
         })
     }
 
