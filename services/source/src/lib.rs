@@ -33,8 +33,12 @@ use prop3d_frames::{
 use prop3d_kitti::KittiError;
 use prop3d_stage::StatsReporter;
 
-/// The sample that ships in the repository (KITTI odometry sequence 00, first 5 frames).
-pub const EMBEDDED_SAMPLE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/sample/kitti");
+/// The sample that ships with prop3d (KITTI odometry sequence 00, first 5 frames; object frame
+/// 000107): `sample/kitti` of the data folder (`<prefix>/share/prop3d` when installed, the repository's
+/// `deploy/` otherwise; see [`prop3d_config::models`]).
+pub fn embedded_sample() -> PathBuf {
+    prop3d_config::models::data_path("sample/kitti")
+}
 
 /// Dataset layouts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, clap::ValueEnum)]
@@ -46,6 +50,15 @@ pub enum Layout {
     /// A ROS 2 bag in MCAP storage.
     Mcap,
 }
+
+/// `[source] max_in_flight` by default: two frames in flight let the stages work on two frames at once
+/// (pipelining across the two cores of the reference machine) while no frame is started that would be
+/// dropped later (docs/benchmarks.md, "Admission at the source").
+pub const DEFAULT_MAX_IN_FLIGHT: u64 = 2;
+
+/// How long the admission bound waits for the sink to account for a frame before it lets one more frame
+/// in anyway (a sink that restarted, or a frame lost in a crash that the sink has not settled yet).
+const ADMISSION_STALL_NS: u64 = 2_000_000_000;
 
 /// `[source]` of a pipeline file.
 #[derive(Debug, Clone, PartialEq, serde::Deserialize)]
@@ -60,7 +73,8 @@ pub struct SourceConfig {
     pub sequence: String,
     /// Object layout: an ImageSets list of ids (relative to the config file); all images when absent.
     pub ids: Option<PathBuf>,
-    /// Frames per second, or "max".
+    /// Frames per second, or "max": a string, or a TOML number (`rate = 2`, `rate = 2.5`).
+    #[serde(deserialize_with = "rate_text")]
     pub rate: String,
     /// Replay forever.
     #[serde(rename = "loop")]
@@ -72,6 +86,21 @@ pub struct SourceConfig {
     pub lockstep: bool,
     /// Lockstep: the longest wait for the sink before the source goes on (a frame lost in a crash).
     pub lockstep_timeout_s: f64,
+    /// Admission bound: a frame enters the pipeline only while fewer than this many earlier frames are
+    /// still in flight (published, not yet accounted for by the sink); a frame that arrives while the
+    /// pipeline is full is skipped at the source, before it is decoded, and counted. So no stage works on
+    /// a frame that a slower stage downstream would drop, and the CPU goes to frames that are delivered.
+    /// 0: no bound (every frame enters; stages skip by newest-wins). Off without a sink in
+    /// `[pipeline] stages` (half a pipeline: nobody accounts for frames here).
+    pub max_in_flight: u64,
+    /// The largest image accepted, from the PNG header, before anything is loaned or decoded (default
+    /// 2048 x 1024, the depth stage's default limits): a larger frame is rejected and counted, so a tiny
+    /// file with a huge header cannot make the source reserve shared memory for it.
+    pub max_width: u32,
+    pub max_height: u32,
+    /// The most LIDAR points accepted (from the file's length, before it is read); at most the wire's
+    /// `MAX_LIDAR_POINTS`.
+    pub max_lidar_points: u32,
     /// `layout = "mcap"`: the bag's topics, matching and limits.
     pub mcap: mcap::McapSection,
 }
@@ -79,7 +108,7 @@ pub struct SourceConfig {
 impl Default for SourceConfig {
     fn default() -> Self {
         Self {
-            dataset: PathBuf::from(EMBEDDED_SAMPLE).join("odometry"),
+            dataset: embedded_sample().join("odometry"),
             layout: Layout::Odometry,
             split: "training".into(),
             sequence: "00".into(),
@@ -89,9 +118,38 @@ impl Default for SourceConfig {
             max_frames: 0,
             lockstep: false,
             lockstep_timeout_s: 30.0,
+            max_in_flight: DEFAULT_MAX_IN_FLIGHT,
+            max_width: 2048,
+            max_height: 1024,
+            max_lidar_points: prop3d_frames::MAX_LIDAR_POINTS,
             mcap: mcap::McapSection::default(),
         }
     }
+}
+
+/// `[source] rate` as text: a string as it is, a number (integer or float) in its decimal form, so that
+/// `rate = 2` means what `rate = "2"` does.
+fn rate_text<'de, D: serde::Deserializer<'de>>(d: D) -> Result<String, D::Error> {
+    struct Visitor;
+    impl serde::de::Visitor<'_> for Visitor {
+        type Value = String;
+        fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            f.write_str("frames per second (a number) or \"max\"")
+        }
+        fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<String, E> {
+            Ok(v.to_string())
+        }
+        fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<String, E> {
+            Ok(v.to_string())
+        }
+        fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<String, E> {
+            Ok(v.to_string())
+        }
+        fn visit_f64<E: serde::de::Error>(self, v: f64) -> Result<String, E> {
+            Ok(v.to_string())
+        }
+    }
+    d.deserialize_any(Visitor)
 }
 
 /// Command-line overrides of `[source]`.
@@ -268,8 +326,12 @@ pub struct Source {
     next_frame_id: u64,
     /// Where the replay stands, kept across restarts of the source.
     pos: Position,
-    /// Lockstep: the sink's answers.
+    /// Lockstep and the admission bound: the sink's answers.
     ledger_sub: Option<prop3d_bus::Sub<prop3d_frames::LedgerMsg>>,
+    /// Every source frame below this is accounted for by the sink (as far as it has said).
+    accounted_end: u64,
+    /// When `accounted_end` last moved (or the bound last let a frame in on a stall), CLOCK_MONOTONIC ns.
+    accounted_moved_ns: u64,
     /// Calibration cache for the odometry layout (one file for the whole sequence).
     calib_cache: Option<(PathBuf, Calib)>,
     /// `layout = "mcap"`: the bag (then `frames` is empty).
@@ -287,7 +349,13 @@ impl Source {
         let (frames, bag) = match cfg.layout {
             Layout::Mcap => (
                 Vec::new(),
-                Some(mcap::BagInput::open(cfg.dataset.clone(), &cfg.mcap, mode, false)?),
+                Some(mcap::BagInput::open(
+                    cfg.dataset.clone(),
+                    &cfg.mcap,
+                    mode,
+                    false,
+                    mcap::limits(&cfg),
+                )?),
             ),
             _ => (list_frames(&cfg)?, None),
         };
@@ -307,7 +375,7 @@ impl Source {
         };
         let stats = StatsReporter::new(bus, StageId::Source, instance)?;
         let pos = Position::open(&prop3d_config::run_dir(bus.prefix()))?;
-        let ledger_sub = if cfg.lockstep {
+        let ledger_sub = if cfg.lockstep || cfg.max_in_flight > 0 {
             Some(bus.subscriber(prop3d_bus::LEDGER)?)
         } else {
             None
@@ -323,6 +391,8 @@ impl Source {
             scratch: Vec::with_capacity(130_000 * 16),
             next_frame_id: now_ns() / 1000,
             calib_cache: None,
+            accounted_end: pos.seq,
+            accounted_moved_ns: now_ns(),
             pos,
             ledger_sub,
             bag,
@@ -339,7 +409,13 @@ impl Source {
             );
             self.views = 1;
             if let Some(b) = &mut self.bag {
-                *b = mcap::BagInput::open(b.path.clone(), &self.cfg.mcap, self.mode, true)?;
+                *b = mcap::BagInput::open(
+                    b.path.clone(),
+                    &self.cfg.mcap,
+                    self.mode,
+                    true,
+                    mcap::limits(&self.cfg),
+                )?;
             }
         }
         Ok(self)
@@ -361,15 +437,36 @@ impl Source {
         frame.source_seq = source_seq;
         frame.sample_id = f.id.parse().unwrap_or(FrameHeader::LIVE);
         // Read and check every file before publishing anything, so a bad frame is skipped whole.
+        // Sizes come from the headers (the file's length, the PNG's IHDR) and are checked against the
+        // configured maxima before anything is read, loaned or decoded.
         let lidar_points = match self.lidar {
-            Some(_) => Some(prop3d_kitti::velodyne_point_count(&f.velodyne)?),
+            Some(_) => {
+                let n = prop3d_kitti::velodyne_point_count(&f.velodyne)?;
+                let max = self
+                    .cfg
+                    .max_lidar_points
+                    .min(prop3d_frames::MAX_LIDAR_POINTS);
+                if n == 0 {
+                    return Err(FrameError::Bad {
+                        path: f.velodyne.clone(),
+                        reason: "an empty velodyne scan (no point)".into(),
+                    });
+                }
+                if n > max as usize {
+                    return Err(FrameError::Bad {
+                        path: f.velodyne.clone(),
+                        reason: format!("{n} points, over [source] max_lidar_points {max}"),
+                    });
+                }
+                Some(n)
+            }
             None => None,
         };
         let image = match self.stereo {
-            Some(_) if self.views == 1 => Some(prop3d_kitti::png_info(&f.left)?),
+            Some(_) if self.views == 1 => Some(self.checked_png(&f.left)?),
             Some(_) => {
-                let a = prop3d_kitti::png_info(&f.left)?;
-                let b = prop3d_kitti::png_info(&f.right)?;
+                let a = self.checked_png(&f.left)?;
+                let b = self.checked_png(&f.right)?;
                 prop3d_kitti::check_pair(&f.left, &f.right, a, b)?;
                 Some(a)
             }
@@ -434,23 +531,17 @@ impl Source {
             let n = w as usize * h as usize * c as usize;
             let (left, right) = (&f.left, &f.right);
             let views = self.views as usize;
-            p.publish(
-                views * n,
-                header,
-                captured,
-                |_, dst: &mut [MaybeUninit<u8>]| {
-                    dst.fill(MaybeUninit::new(0));
-                    // SAFETY: every element was just initialised; MaybeUninit<u8> and u8 share a layout.
-                    let bytes: &mut [u8] =
-                        unsafe { &mut *(dst as *mut [MaybeUninit<u8>] as *mut [u8]) };
-                    let (l, r) = bytes.split_at_mut(n);
-                    prop3d_kitti::decode_png_into(left, l)?;
-                    if views == 2 {
-                        prop3d_kitti::decode_png_into(right, r)?;
-                    }
-                    Ok::<(), FrameError>(())
-                },
-            )
+            // Decoded straight into the loan, which is not cleared first: the decoder writes every byte
+            // or fails (and then nothing is sent). The loan is shared memory that iceoryx2 created
+            // zero-filled and only image bytes were written to since (`publish_in_place`).
+            p.publish_in_place(views * n, header, captured, |_, bytes: &mut [u8]| {
+                let (l, r) = bytes.split_at_mut(n);
+                prop3d_kitti::decode_png_into(left, l)?;
+                if views == 2 {
+                    prop3d_kitti::decode_png_into(right, r)?;
+                }
+                Ok::<(), FrameError>(())
+            })
             .map_err(publish_err)?;
         }
         self.next_frame_id += 1;
@@ -526,27 +617,39 @@ impl Source {
             };
             let n = left.out_len();
             let right = f.right;
-            p.publish(
-                views * n,
-                header,
-                captured,
-                |_, dst: &mut [MaybeUninit<u8>]| {
-                    dst.fill(MaybeUninit::new(0));
-                    // SAFETY: every element was just initialised; MaybeUninit<u8> and u8 share a layout.
-                    let bytes: &mut [u8] =
-                        unsafe { &mut *(dst as *mut [MaybeUninit<u8>] as *mut [u8]) };
-                    let (l, r) = bytes.split_at_mut(n);
-                    left.convert_into(l);
-                    if let (2, Some(right)) = (views, right) {
-                        right.convert_into(r);
-                    }
-                    Ok::<(), FrameError>(())
-                },
-            )
+            // Converted straight into the loan, not cleared first: `convert_into` writes every byte of
+            // an image (as the PNG decoder does for the KITTI layouts).
+            p.publish_in_place(views * n, header, captured, |_, bytes: &mut [u8]| {
+                let (l, r) = bytes.split_at_mut(n);
+                left.convert_into(l);
+                if let (2, Some(right)) = (views, right) {
+                    right.convert_into(r);
+                }
+                Ok::<(), FrameError>(())
+            })
             .map_err(publish_err)?;
         }
         self.next_frame_id += 1;
         Ok(())
+    }
+
+    /// The PNG's size and channels from its header, refused when over `[source] max_width x
+    /// max_height`.
+    fn checked_png(&self, path: &Path) -> Result<(u32, u32, u32), FrameError> {
+        let (w, h, c) = prop3d_kitti::png_info(path)?;
+        let (mw, mh) = (
+            self.cfg.max_width.min(prop3d_frames::MAX_IMAGE_SIDE),
+            self.cfg.max_height.min(prop3d_frames::MAX_IMAGE_SIDE),
+        );
+        if w > mw || h > mh {
+            return Err(FrameError::Bad {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "{w}x{h} image, over [source] max_width x max_height {mw}x{mh}; not loaned or decoded"
+                ),
+            });
+        }
+        Ok((w, h, c))
     }
 
     /// Replays until done (or forever with `loop`), or until SIGTERM/SIGINT. Returns the number of frames
@@ -554,7 +657,7 @@ impl Source {
     pub fn run(&mut self) -> anyhow::Result<u64> {
         let rate = Rate::parse(&self.cfg.rate).with_context(|| {
             format!(
-                "[source] rate: {:?} is neither a positive number of frames per second nor \"max\"",
+                "[source] rate: {:?} is neither a positive number of frames per second, \"max\" nor \"bag\"",
                 self.cfg.rate
             )
         })?;
@@ -626,6 +729,27 @@ impl Source {
             // Saved before the frame goes out: a kill in between loses this number (the sink counts it
             // lost) but never publishes one twice.
             self.pos.advance();
+            if !self.cfg.lockstep && !self.admit(seq) {
+                // The pipeline is full: this frame is skipped here, not decoded.
+                self.stats.stats_mut().skipped += 1;
+                let entries = [
+                    LedgerEntry {
+                        first_seq: seq,
+                        end_seq: seq + 1,
+                        kind: LedgerKind::Published as u32,
+                        stage: StageId::Source as u32,
+                    },
+                    LedgerEntry {
+                        first_seq: seq,
+                        end_seq: seq + 1,
+                        kind: LedgerKind::Skipped as u32,
+                        stage: StageId::Source as u32,
+                    },
+                ];
+                self.stats.send_ledger(&entries, 0);
+                self.stats.maybe_publish(false);
+                continue;
+            }
             let started = now_ns();
             let result = match bag_next {
                 None => self.publish_frame(i, seq),
@@ -682,10 +806,48 @@ impl Source {
         Ok(published)
     }
 
+    /// The admission bound: whether frame `seq` may enter (fewer than `max_in_flight` earlier frames in
+    /// flight). Reads the sink's `Accounted` reports that arrived meanwhile; never blocks.
+    fn admit(&mut self, seq: u64) -> bool {
+        let w = self.cfg.max_in_flight;
+        let Some(sub) = &self.ledger_sub else {
+            return true;
+        };
+        if w == 0 {
+            return true;
+        }
+        while let Ok(Some(r)) = sub.receive() {
+            if r.header().stage != StageId::Sink as u32 {
+                continue;
+            }
+            for e in r.payload() {
+                if e.kind == LedgerKind::Accounted as u32 && e.end_seq > self.accounted_end {
+                    self.accounted_end = e.end_seq;
+                    self.accounted_moved_ns = now_ns();
+                }
+            }
+        }
+        if seq < self.accounted_end.saturating_add(w) {
+            return true;
+        }
+        let now = now_ns();
+        if now.saturating_sub(self.accounted_moved_ns) > ADMISSION_STALL_NS {
+            // No word from the sink for a while: let one more frame in rather than starve.
+            tracing::debug!(
+                seq,
+                accounted = self.accounted_end,
+                "admission: the sink is silent; admitting"
+            );
+            self.accounted_moved_ns = now;
+            return true;
+        }
+        false
+    }
+
     /// Lockstep: waits until the sink has accounted for source frame `seq` (delivered or dropped), up to
     /// `lockstep_timeout_s`. Returns `false` on shutdown. Without lockstep: returns at once.
     fn wait_for_sink(&mut self, seq: u64) -> bool {
-        let Some(sub) = &self.ledger_sub else {
+        let Some(sub) = self.ledger_sub.as_ref().filter(|_| self.cfg.lockstep) else {
             return true;
         };
         let deadline = now_ns() + (self.cfg.lockstep_timeout_s * 1e9) as u64;
@@ -733,14 +895,11 @@ struct Position {
 impl Position {
     fn open(dir: &Path) -> anyhow::Result<Self> {
         use std::os::unix::fs::FileExt;
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        // Created 0750, or checked to be this user's alone (a systemd stage unit makes it itself).
+        prop3d_config::rundir::ensure(dir)?;
         let path = dir.join("source.state");
-        let file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(&path)
+        // Never through a symbolic link, and only a file of this user's.
+        let file = prop3d_config::rundir::open_state(&path)
             .with_context(|| format!("opening {}", path.display()))?;
         let mut buf = [0u8; 24];
         let (mut seq, mut index) = (0, 0);
@@ -848,6 +1007,10 @@ pub fn resolve_config(
     if o.lockstep {
         cfg.lockstep = true;
     }
+    if !pipeline.stages.iter().any(|s| s == "sink") {
+        // Half a pipeline: no sink here accounts for frames, so there is nothing to bound by.
+        cfg.max_in_flight = 0;
+    }
     if let Some(bag) = &o.replay {
         cfg.dataset = bag.clone();
         cfg.layout = Layout::Mcap;
@@ -855,7 +1018,11 @@ pub fn resolve_config(
     cfg.mcap.check(file)?;
     if Rate::parse(&cfg.rate) == Some(Rate::Bag) && cfg.layout != Layout::Mcap {
         return Err(file
-            .bad_value("source", "rate", "\"bag\" (the bag's own pace) needs layout = \"mcap\"")
+            .bad_value(
+                "source",
+                "rate",
+                "\"bag\" (the bag's own pace) needs layout = \"mcap\"",
+            )
             .into());
     }
     if !(cfg.lockstep_timeout_s > 0.0 && cfg.lockstep_timeout_s.is_finite()) {
@@ -891,4 +1058,42 @@ pub fn main(args: &StageArgs, o: &Overrides) -> anyhow::Result<()> {
     }
     source.run()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn source(text: &str) -> Result<SourceConfig, String> {
+        ConfigFile::parse(Path::new("p.toml"), text)
+            .map_err(|e| e.to_string())?
+            .section::<SourceConfig>("source")
+            .map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn a_rate_may_be_a_toml_number_or_text() {
+        for (text, rate) in [
+            ("rate = 2", "2"),
+            ("rate = 2.5", "2.5"),
+            ("rate = \"3\"", "3"),
+            ("rate = \"max\"", "max"),
+        ] {
+            let cfg = source(&format!("[source]\n{text}\n")).expect(text);
+            assert_eq!(cfg.rate, rate, "{text}");
+            assert!(Rate::parse(&cfg.rate).is_some(), "{text}");
+        }
+        let e = source("[source]\nrate = true\n").expect_err("a boolean");
+        assert!(
+            e.contains("p.toml") && e.contains("frames per second"),
+            "{e}"
+        );
+        // The limits have their defaults, and can be set.
+        let cfg = source("[source]\nmax_width = 640\nmax_height = 480\n").expect("limits");
+        assert_eq!((cfg.max_width, cfg.max_height), (640, 480));
+        assert_eq!(
+            SourceConfig::default().max_lidar_points,
+            prop3d_frames::MAX_LIDAR_POINTS
+        );
+    }
 }

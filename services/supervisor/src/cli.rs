@@ -6,11 +6,22 @@ use std::process::ExitCode;
 use clap::{Args, Parser, Subcommand};
 use prop3d_config::{InputMode, StageArgs};
 
+/// The exit statuses of every command (docs/runbook.md, "Exit codes").
+pub const EXIT_CODES: &str = "\
+Exit codes:
+  0  success (`run`: the source's frames were accounted for and at least one reached the sink)
+  1  an error, printed with its whole chain on stderr: a config error naming file and key, a refused run
+     directory or swap, a stage that failed to start, a bad input file of an offline command; and
+     `run` when no frame reached the sink (every frame rejected or lost)
+  2  bad command-line arguments (usage)
+  3  `status` / `top`: no pipeline is running with that bus prefix";
+
 #[derive(Debug, Parser)]
 #[command(
     name = "prop3d",
     version,
-    about = "3DOP 3D object detection as a streaming service over shared memory"
+    about = "3DOP 3D object detection as a streaming service over shared memory",
+    after_help = EXIT_CODES
 )]
 pub struct Cli {
     #[command(subcommand)]
@@ -35,6 +46,10 @@ pub enum Command {
     /// (visualization_msgs), 2D boxes (foxglove_msgs) and per-frame latencies, until SIGINT / SIGTERM
     /// or --duration; the file is finalised either way. `prop3d run --replay FILE` plays it back.
     Record(crate::record::RecordArgs),
+    /// Benchmark the pipeline on this machine: the split pipeline at each of `--rates` (and the processors
+    /// in one process with `--in-process`) for `--duration` seconds each; prints latency, the ledger and
+    /// CPU per stage per delivered frame, and writes bench.json and SVG plots into `--out`.
+    Bench(crate::bench::BenchArgs),
     /// Run one stage process (what `prop3d run` spawns; systemd units may use it too).
     #[command(hide = true)]
     Stage(StageCmd),
@@ -179,6 +194,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Run(a) if a.in_process => crate::inprocess::run(&a),
         Command::Run(a) => crate::supervise::run(&a),
+        Command::Bench(a) => crate::bench::run(&a),
         Command::Status(a) => crate::status::run(&a),
         Command::Top(a) => crate::status::top(&a),
         Command::Swap(a) => crate::supervise::request_swap(&a),
