@@ -34,10 +34,6 @@ pub struct McapSection {
     pub stereo_tolerance_ms: f64,
     /// Largest stamp difference between the left image and its sweep.
     pub lidar_tolerance_ms: f64,
-    /// Larger images or sweeps are refused before anything is allocated (the depth stage's limits).
-    pub max_width: u32,
-    pub max_height: u32,
-    pub max_points: usize,
 }
 
 impl Default for McapSection {
@@ -55,9 +51,6 @@ impl Default for McapSection {
             lidar_to_camera: None,
             stereo_tolerance_ms: r.stereo_tolerance_ns as f64 / 1e6,
             lidar_tolerance_ms: r.lidar_tolerance_ns as f64 / 1e6,
-            max_width: r.limits.max_width,
-            max_height: r.limits.max_height,
-            max_points: r.limits.max_points,
         }
     }
 }
@@ -85,15 +78,19 @@ impl McapSection {
                 ));
             }
         }
-        if self.max_width == 0 || self.max_height == 0 || self.max_points == 0 {
-            return Err(bad("max_width", "limits must be > 0".into()));
-        }
         Ok(())
     }
 
     /// The replay of `mode`: stereo needs both images, LIDAR the sweep (and the left image when
     /// `left_image` is set: the scoring stage needs it), hybrid all three.
-    pub fn replay_config(&self, mode: InputMode, left_image: bool) -> ReplayConfig {
+    /// Images and sweeps larger than `limits` are refused from their message headers, before anything
+    /// is copied or loaned.
+    pub fn replay_config(
+        &self,
+        mode: InputMode,
+        left_image: bool,
+        limits: prop3d_rosbag::Limits,
+    ) -> ReplayConfig {
         let lidar_to_camera = self
             .lidar_to_camera
             .as_ref()
@@ -114,11 +111,7 @@ impl McapSection {
             lidar: mode != InputMode::Stereo,
             stereo_tolerance_ns: ms(self.stereo_tolerance_ms),
             lidar_tolerance_ns: ms(self.lidar_tolerance_ms),
-            limits: prop3d_rosbag::Limits {
-                max_width: self.max_width,
-                max_height: self.max_height,
-                max_points: self.max_points,
-            },
+            limits,
             lidar_to_camera,
             ..ReplayConfig::default()
         }
@@ -146,8 +139,14 @@ pub struct BagInput {
 }
 
 impl BagInput {
-    pub fn open(path: PathBuf, section: &McapSection, mode: InputMode, left_image: bool) -> anyhow::Result<Self> {
-        let replay = Replay::open(&path, section.replay_config(mode, left_image))
+    pub fn open(
+        path: PathBuf,
+        section: &McapSection,
+        mode: InputMode,
+        left_image: bool,
+        limits: prop3d_rosbag::Limits,
+    ) -> anyhow::Result<Self> {
+        let replay = Replay::open(&path, section.replay_config(mode, left_image, limits))
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         Ok(Self {
             path,
@@ -208,6 +207,16 @@ impl BagInput {
     }
 }
 
+/// `[source] max_width`, `max_height` and `max_lidar_points` (within the wire's limits) as the bag
+/// reader's limits: the same bounds as for KITTI files, checked from each message's header.
+pub fn limits(cfg: &crate::SourceConfig) -> prop3d_rosbag::Limits {
+    prop3d_rosbag::Limits {
+        max_width: cfg.max_width.min(prop3d_frames::MAX_IMAGE_SIDE),
+        max_height: cfg.max_height.min(prop3d_frames::MAX_IMAGE_SIDE),
+        max_points: cfg.max_lidar_points.min(prop3d_frames::MAX_LIDAR_POINTS) as usize,
+    }
+}
+
 /// The wire calibration of a bag frame: P2 / P3 the rectified projections, R0_rect the left
 /// rectification, Tr_velo_to_cam the LIDAR -> camera transform.
 pub fn wire_calib(c: &prop3d_rosbag::FrameCalib) -> Calib {
@@ -222,6 +231,7 @@ pub fn wire_calib(c: &prop3d_rosbag::FrameCalib) -> Calib {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use prop3d_rosbag::Limits;
     use std::path::Path;
 
     fn file(text: &str) -> ConfigFile {
@@ -231,21 +241,23 @@ mod tests {
     #[test]
     fn the_mode_picks_the_streams_a_frame_needs() {
         let s = McapSection::default();
-        let c = s.replay_config(InputMode::Stereo, false);
+        let c = s.replay_config(InputMode::Stereo, false, Limits::default());
         assert_eq!((c.left, c.right, c.lidar), (true, true, false));
         assert_eq!(c.topics.left, "/camera/left/image_rect");
-        let c = s.replay_config(InputMode::Lidar, false);
+        let c = s.replay_config(InputMode::Lidar, false, Limits::default());
         assert_eq!((c.left, c.right, c.lidar), (false, false, true));
-        let c = s.replay_config(InputMode::Lidar, true);
+        let c = s.replay_config(InputMode::Lidar, true, Limits::default());
         assert_eq!((c.left, c.right, c.lidar), (true, false, true));
-        let c = s.replay_config(InputMode::Hybrid, false);
+        let c = s.replay_config(InputMode::Hybrid, false, Limits::default());
         assert_eq!((c.left, c.right, c.lidar), (true, true, true));
         assert_eq!(c.stereo_tolerance_ns, 10_000_000);
     }
 
     #[test]
     fn replay_overrides_dataset_and_layout_and_bad_values_name_their_key() {
-        let f = file("[source]\ndataset = \"kitti\"\nlayout = \"object\"\n[source.mcap]\nlidar = \"/velodyne_points\"\n");
+        let f = file(
+            "[source]\ndataset = \"kitti\"\nlayout = \"object\"\n[source.mcap]\nlidar = \"/velodyne_points\"\n",
+        );
         let o = crate::Overrides {
             replay: Some("/bags/drive".into()),
             ..Default::default()
@@ -259,8 +271,12 @@ mod tests {
         assert!(format!("{e:#}").contains("lidar_to_camera"), "{e:#}");
         let e = crate::resolve_config(&file("[source]\nrate = \"bag\"\n"), &Default::default())
             .expect_err("bag pace of a KITTI folder");
-        assert!(format!("{e:#}").contains("needs layout = \"mcap\""), "{e:#}");
-        let e = crate::resolve_config(&file("[source.mcap]\nleft = \"/x\"\n"), &o).expect_err("key");
+        assert!(
+            format!("{e:#}").contains("needs layout = \"mcap\""),
+            "{e:#}"
+        );
+        let e =
+            crate::resolve_config(&file("[source.mcap]\nleft = \"/x\"\n"), &o).expect_err("key");
         assert!(format!("{e:#}").contains("left"), "{e:#}");
     }
 }

@@ -72,10 +72,6 @@ const CAMERA_FRAME: &str = "cam0";
 const RECT_FRAME: &str = "cam0_rect";
 const LIDAR_FRAME: &str = "velodyne";
 
-/// The image size a camera info gets when the pipeline publishes no image (LIDAR only): the
-/// proposal stage's default camera.
-const NO_IMAGE_SIZE: (u32, u32) = (1242, 375);
-
 /// Topic ids of what is recorded (`None`: not selected).
 #[derive(Debug, Default)]
 struct Ids {
@@ -191,12 +187,12 @@ impl Writer {
     fn create(path: &Path, topics: &[String]) -> anyhow::Result<Self> {
         let t = Topics::default();
         let known: [(&str, MsgType); 12] = [
-            (&t.left, MsgType::Image),
-            (&t.right, MsgType::Image),
-            (&t.left_info, MsgType::CameraInfo),
-            (&t.right_info, MsgType::CameraInfo),
-            (&t.lidar, MsgType::PointCloud2),
-            (&t.transform, MsgType::TfMessage),
+            (t.left.as_str(), MsgType::Image),
+            (t.right.as_str(), MsgType::Image),
+            (t.left_info.as_str(), MsgType::CameraInfo),
+            (t.right_info.as_str(), MsgType::CameraInfo),
+            (t.lidar.as_str(), MsgType::PointCloud2),
+            (t.transform.as_str(), MsgType::TfMessage),
             (CALIBRATION, MsgType::Calibration),
             (GROUND_PLANE, MsgType::GroundPlane),
             (DETECTIONS, MsgType::Detection3DArray),
@@ -251,7 +247,7 @@ impl Writer {
             },
             calib_frame: None,
             tf_written: None,
-            image_size: NO_IMAGE_SIZE,
+            image_size: (0, 0),
             left_info: info(CAMERA_FRAME),
             right_info: info(CAMERA_FRAME),
             boxes3: Vec::with_capacity(256),
@@ -322,12 +318,8 @@ impl Writer {
         Ok(())
     }
 
-    /// The camera infos, the exact calibration and (when it changed) the transforms, once per frame.
-    fn calibration(&mut self, f: &FrameHeader, c: &Calib) -> Result<(), WriteError> {
-        if self.calib_frame == Some(f.frame_id) {
-            return Ok(());
-        }
-        self.calib_frame = Some(f.frame_id);
+    /// The camera infos of an image's frame (they describe the image: its size).
+    fn camera_infos(&mut self, f: &FrameHeader, c: &Calib) -> Result<(), WriteError> {
         let stamp = stamp_of(f);
         let now = realtime_ns();
         let (width, height) = self.image_size;
@@ -344,6 +336,18 @@ impl Writer {
                 self.w.camera_info(t, now, info)?;
             }
         }
+        Ok(())
+    }
+
+    /// The exact calibration and (when it changed) the transforms, once per frame, with the frame's
+    /// first message (the source publishes the sweep before the images).
+    fn calibration(&mut self, f: &FrameHeader, c: &Calib) -> Result<(), WriteError> {
+        if self.calib_frame == Some(f.frame_id) {
+            return Ok(());
+        }
+        self.calib_frame = Some(f.frame_id);
+        let stamp = stamp_of(f);
+        let now = realtime_ns();
         if let Some(t) = self.ids.calibration {
             let exact = Calibration {
                 stamp,
@@ -377,6 +381,7 @@ impl Writer {
         self.summary.stereo += 1;
         self.image_size = (h.width, h.height);
         self.calibration(&h.frame, &h.calib)?;
+        self.camera_infos(&h.frame, &h.calib)?;
         let encoding = match PixelFormat::from_u32(h.format) {
             Some(PixelFormat::Gray8) => Encoding::Mono8,
             Some(PixelFormat::Rgb8) => Encoding::Rgb8,
@@ -595,6 +600,7 @@ pub fn run(a: &RecordArgs) -> anyhow::Result<ExitCode> {
 
 /// The recorder of `prop3d run --output-mcap`: a thread of the supervisor, subscribed before the first
 /// stage starts and stopped after the last one stopped.
+#[derive(Debug)]
 pub struct Background {
     stop: Arc<AtomicBool>,
     thread: std::thread::JoinHandle<anyhow::Result<Summary>>,

@@ -21,14 +21,23 @@ pub fn apply(
         .get("mcap")
         .and_then(|m| m.get("left_info"))
         .and_then(toml::Value::as_str)
-        .map_or_else(|| prop3d_rosbag::Topics::default().left_info, str::to_string);
+        .map_or_else(
+            || prop3d_rosbag::Topics::default().left_info,
+            str::to_string,
+        );
     let info = prop3d_rosbag::replay::first_camera_info(bag, &topic, 256 << 20)
         .with_context(|| format!("--replay {}: reading its camera info", bag.display()))?;
     match info {
         Some(i) => {
             for t in [ground, proposals] {
-                t.insert("image_width".into(), toml::Value::Integer(i64::from(i.width)));
-                t.insert("image_height".into(), toml::Value::Integer(i64::from(i.height)));
+                t.insert(
+                    "image_width".into(),
+                    toml::Value::Integer(i64::from(i.width)),
+                );
+                t.insert(
+                    "image_height".into(),
+                    toml::Value::Integer(i64::from(i.height)),
+                );
             }
         }
         None => tracing::warn!(

@@ -95,7 +95,10 @@ fn a_recording_beside_a_bag_replay_replays_in_lockstep_to_the_same_detections() 
     let (tx, rx) = std::sync::mpsc::channel();
     let log = std::thread::spawn(move || {
         let mut lines = Vec::new();
-        for l in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+        for l in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
             if l.contains("recording") {
                 let _ = tx.send(());
             }
@@ -193,7 +196,11 @@ fn run_output_mcap_of_a_kitti_frame_replays_in_lockstep_to_the_same_detections()
     );
     let counts = topic_counts(&rec);
     assert_eq!(counts.get("/prop3d/detections"), Some(&1), "{counts:?}");
-    assert_eq!(counts.get("/camera/left/image_rect"), Some(&1), "{counts:?}");
+    assert_eq!(
+        counts.get("/camera/left/image_rect"),
+        Some(&1),
+        "{counts:?}"
+    );
     run(
         &[
             "--replay",
@@ -218,7 +225,13 @@ fn record_stops_at_its_duration_with_a_finalised_file_and_refuses_unknown_topics
     let dir = tempfile::tempdir().expect("tmp");
     let rec = dir.path().join("empty.mcap");
     let mut child = prop3d()
-        .args(["record", "--duration", "0.5", "--bus-prefix", &prefix("dur")])
+        .args([
+            "record",
+            "--duration",
+            "0.5",
+            "--bus-prefix",
+            &prefix("dur"),
+        ])
         .arg("--out")
         .arg(&rec)
         .spawn()
@@ -228,7 +241,13 @@ fn record_stops_at_its_duration_with_a_finalised_file_and_refuses_unknown_topics
     assert!(topic_counts(&rec).is_empty());
 
     let out = prop3d()
-        .args(["record", "--duration", "1", "--topics", "/prop3d/detections,/camera/left"])
+        .args([
+            "record",
+            "--duration",
+            "1",
+            "--topics",
+            "/prop3d/detections,/camera/left",
+        ])
         .arg("--out")
         .arg(dir.path().join("x.mcap"))
         .output()

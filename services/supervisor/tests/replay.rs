@@ -22,7 +22,15 @@ fn replay(mode: &str, bag: &Path) -> (Vec<String>, tempfile::TempDir) {
         .arg("run")
         .arg("--replay")
         .arg(bag)
-        .args(["--mode", mode, "--lockstep", "--rate", "max", "--bus-prefix", &p])
+        .args([
+            "--mode",
+            mode,
+            "--lockstep",
+            "--rate",
+            "max",
+            "--bus-prefix",
+            &p,
+        ])
         .arg("--output")
         .arg(&out)
         .env("PROP3D_RUN_DIR", dir.path())

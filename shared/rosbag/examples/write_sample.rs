@@ -9,7 +9,8 @@ use std::path::{Path, PathBuf};
 
 use prop3d_rosbag::msgs::{CameraInfo, Header, Stamp, Transform};
 use prop3d_rosbag::{
-    BagWriter, Box2, Box3, Compression, MarkerStyle, MsgType, Replay, ReplayConfig,
+    BagWriter, Box2, Box3, Calibration, Compression, FrameLatency, MarkerStyle, MsgType, Replay,
+    ReplayConfig,
 };
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -49,6 +50,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let t_cube = w.topic("/prop3d/markers_cubes", MsgType::MarkerArray)?;
     let t_ann = w.topic("/prop3d/annotations", MsgType::ImageAnnotations)?;
     let t_gp = w.topic("/prop3d/ground_plane", MsgType::GroundPlane)?;
+    let t_cal = w.topic("/prop3d/calibration", MsgType::Calibration)?;
+    let t_lat = w.topic("/prop3d/latency", MsgType::FrameLatency)?;
     let mut pixels = Vec::new();
     let mut points = Vec::new();
     let mut wrote_tf = false;
@@ -76,6 +79,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             };
             w.camera_info(topic, t, &info)?;
         }
+        let exact = Calibration {
+            stamp,
+            p_left: s.p_left,
+            p_right: s.p_right,
+            r_rect: s.r_left,
+            lidar_to_camera: f.calib.lidar_to_camera,
+        };
+        w.calibration(t_cal, t, &exact, "cam0")?;
         for (topic, img) in [(t_left, f.left), (t_right, f.right)] {
             let img = img.ok_or("a stereo frame")?;
             pixels.resize(img.out_len(), 0);
@@ -114,6 +125,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             w.markers(t_cube, t, cam, &b3, MarkerStyle::Cube)?;
             w.annotations(t_ann, t, stamp, &b2)?;
             w.ground_plane(t_gp, t, cam, [0.0, -1.0, 0.0], 1.65, 0.02, 0.75, 1)?;
+            let latency = FrameLatency {
+                frame_id: 7,
+                source_seq: 0,
+                sample_id: 107,
+                sensor_ts_ns: 1_000,
+                end_to_end_ms: 101.5,
+                stamps: &[("source", 1_000, 2_000), ("depth", 3_000, 60_000_000)],
+            };
+            w.latency(t_lat, t, cam, &latency)?;
         }
     }
     w.finish()?;

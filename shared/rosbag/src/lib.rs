@@ -26,8 +26,8 @@ pub mod writer;
 
 pub use bag::{BagError, BagReader};
 pub use msgs::{
-    Calibration, CameraInfo, ContentError, Encoding, Header, Image, Limits, PointCloud, Stamp, StereoCalib,
-    Transform,
+    Calibration, CameraInfo, ContentError, Encoding, Header, Image, Limits, PointCloud, Stamp,
+    StereoCalib, Transform,
 };
 pub use replay::{Frame, FrameCalib, Replay, ReplayConfig, ReplayError, ReplayStats, Topics};
 pub use schema::MsgType;

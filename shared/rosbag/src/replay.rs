@@ -589,6 +589,10 @@ impl Replay {
     /// What the next frame still lacks to be calibrated, if anything.
     fn calibration_gap(&self) -> Option<String> {
         let t = &self.cfg.topics;
+        if self.exact.is_some() {
+            // A prop3d recording: its own calibration is complete.
+            return None;
+        }
         if self.left_info.is_none() {
             return Some(format!("no CameraInfo on {}", t.left_info));
         }
@@ -654,14 +658,16 @@ impl Replay {
     /// Checks the frame in `out` (its calibration, the pair's sizes) and counts its non-finite points.
     fn check_out(&mut self) -> Result<FrameCalib, ReplayError> {
         let limits = self.cfg.limits;
-        let path = self.reader.current_file().to_path_buf();
-        let left_info = self
-            .left_info
-            .as_ref()
-            .ok_or_else(|| ReplayError::Calibration {
-                path: path.clone(),
+        // Only for an error (this runs for every frame).
+        let path = || self.reader.current_file().to_path_buf();
+        // A prop3d recording of a pipeline without images has its exact calibration and no camera info.
+        let left_info = self.left_info.as_ref();
+        if left_info.is_none() && self.exact.is_none() {
+            return Err(ReplayError::Calibration {
+                path: path(),
                 what: "no left camera info".into(),
-            })?;
+            });
+        }
         let right_info = self.right_info.as_ref().filter(|_| self.cfg.right);
         let stereo = match self.exact {
             // A prop3d recording: its calibration exactly (KITTI's P3 even without a right image).
@@ -671,8 +677,12 @@ impl Replay {
                 r_left: c.r_rect,
             },
             None => {
+                let left_info = left_info.ok_or_else(|| ReplayError::Calibration {
+                    path: path(),
+                    what: "no left camera info".into(),
+                })?;
                 StereoCalib::new(left_info, right_info).map_err(|source| ReplayError::Message {
-                    path: path.clone(),
+                    path: path(),
                     topic: self.cfg.topics.right_info.clone(),
                     index: self.reader.topic_count(&self.cfg.topics.right_info),
                     ty: MsgType::CameraInfo.name(),
@@ -683,10 +693,7 @@ impl Replay {
         let lidar_to_camera = match (&self.out[LIDAR], self.exact) {
             (Some(s), _) => self
                 .lidar_transform(&s.buf)
-                .map_err(|what| ReplayError::Calibration {
-                    path: path.clone(),
-                    what,
-                })?,
+                .map_err(|what| ReplayError::Calibration { path: path(), what })?,
             (None, Some(c)) => self.cfg.lidar_to_camera.unwrap_or(c.lidar_to_camera),
             (None, None) => IDENTITY_3X4,
         };
@@ -700,12 +707,13 @@ impl Replay {
         {
             let d = |i: &Image<'_>| format!("{}x{} {}", i.width, i.height, i.encoding.as_str());
             return Err(ReplayError::Pair {
-                path,
+                path: path(),
                 stamp_ns: l.header.stamp.ns(),
                 left: d(&l),
                 right: d(&r),
             });
         }
+        let (width, height) = left_info.map_or((0, 0), |i| (i.width, i.height));
         if let Some(c) = self.out[LIDAR]
             .as_ref()
             .and_then(|s| PointCloud::decode(&s.buf, &limits).ok())
@@ -715,8 +723,8 @@ impl Replay {
         Ok(FrameCalib {
             stereo,
             lidar_to_camera,
-            width: left_info.width,
-            height: left_info.height,
+            width,
+            height,
         })
     }
 

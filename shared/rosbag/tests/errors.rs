@@ -133,6 +133,86 @@ fn prop3d_written_bags_replay() {
     assert_eq!(play(&p), vec![Ok(0), Ok(1), Ok(2)]);
 }
 
+/// A prop3d recording's `/prop3d/calibration` wins over the camera infos, bit for bit, also for a
+/// LIDAR -> camera matrix that is not a rotation (a quaternion transform could not carry it).
+#[test]
+fn the_exact_calibration_of_a_prop3d_recording_is_used_as_written() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let exact = |i: u64| prop3d_rosbag::Calibration {
+        stamp: header(i).stamp,
+        p_left: [
+            721.5377,
+            0.0,
+            609.5593,
+            44.85728,
+            0.0,
+            721.5377,
+            172.854,
+            0.2163791,
+            0.0,
+            0.0,
+            1.0,
+            0.002745884,
+        ],
+        p_right: [
+            721.5377,
+            0.0,
+            609.5593,
+            -339.5242,
+            0.0,
+            721.5377,
+            172.854,
+            2.199936,
+            0.0,
+            0.0,
+            1.0,
+            0.002729905,
+        ],
+        r_rect: [
+            0.9999239,
+            0.00983776,
+            -0.007445048,
+            -0.009869795,
+            0.9999421,
+            -0.004278459,
+            0.007402527,
+            0.004351614,
+            0.9999631,
+        ],
+        lidar_to_camera: [
+            7.533745e-3,
+            -0.9999714,
+            -6.16602e-4,
+            -4.069766e-3,
+            1.480249e-2,
+            7.280733e-4,
+            -0.9998902,
+            -7.631618e-2,
+            0.9998621,
+            7.523790e-3,
+            1.480755e-2,
+            -0.2717806 + i as f64,
+        ],
+    };
+    let p = stereo_bag(&dir.path().join("exact.mcap"), 2, |w, i| {
+        let t = w
+            .topic("/prop3d/calibration", MsgType::Calibration)
+            .expect("t");
+        w.calibration(t, header(i).stamp.ns(), &exact(i), "cam0")
+            .expect("calibration");
+        false
+    });
+    let mut r = Replay::open(&p, ReplayConfig::default()).expect("open");
+    for i in 0..2 {
+        let f = r.next_frame().expect("frame").expect("a frame");
+        let e = exact(i);
+        assert_eq!(f.calib.stereo.p_left, e.p_left);
+        assert_eq!(f.calib.stereo.p_right, e.p_right);
+        assert_eq!(f.calib.stereo.r_left, e.r_rect);
+        assert_eq!(f.calib.lidar_to_camera, e.lidar_to_camera, "frame {i}");
+    }
+}
+
 #[test]
 fn a_topic_of_the_wrong_type_is_named_at_open_or_at_its_first_message() {
     let dir = tempfile::tempdir().expect("tmp");
