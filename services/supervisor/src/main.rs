@@ -8,6 +8,8 @@ mod bench;
 mod cli;
 mod compat;
 mod inprocess;
+mod record;
+mod replay;
 mod status;
 mod supervise;
 
