@@ -237,8 +237,15 @@ pub enum FrameError {
     Bad { path: PathBuf, reason: String },
     #[error("publishing: {0}")]
     Bus(#[from] prop3d_bus::BusError),
+    /// Boxed: the bag's error is large, and every frame's `Result` carries this type.
     #[error(transparent)]
-    Bag(#[from] prop3d_rosbag::ReplayError),
+    Bag(Box<prop3d_rosbag::ReplayError>),
+}
+
+impl From<prop3d_rosbag::ReplayError> for FrameError {
+    fn from(e: prop3d_rosbag::ReplayError) -> Self {
+        Self::Bag(Box::new(e))
+    }
 }
 
 /// Lists the frames of a dataset.
@@ -764,7 +771,7 @@ impl Source {
             let started = now_ns();
             let result = match bag_next {
                 None => self.publish_frame(i, seq),
-                Some(mcap::Next::Rejected(e)) => Err(FrameError::Bag(e)),
+                Some(mcap::Next::Rejected(e)) => Err(FrameError::from(e)),
                 Some(_) => self.publish_bag_frame(seq),
             };
             let mut entries = [LedgerEntry {

@@ -65,7 +65,7 @@ impl McapSection {
             ("stereo_tolerance_ms", self.stereo_tolerance_ms),
             ("lidar_tolerance_ms", self.lidar_tolerance_ms),
         ] {
-            if !(v.is_finite() && v >= 0.0 && v < 10_000.0) {
+            if !(v.is_finite() && (0.0..10_000.0).contains(&v)) {
                 return Err(bad(key, format!("{v}: expected milliseconds >= 0")));
             }
         }
@@ -159,9 +159,13 @@ impl BagInput {
     pub fn advance(&mut self, looping: bool) -> Next {
         let mut rewound = false;
         loop {
-            match self.replay.next_frame() {
+            let failed = match self.replay.next_frame() {
                 Ok(Some(_)) => return Next::Frame,
-                Ok(None) if looping && !rewound && self.replay.stats().frames > 0 => {
+                Ok(None) => None,
+                Err(e) => Some(e),
+            };
+            match failed {
+                None if looping && !rewound && self.replay.stats().frames > 0 => {
                     rewound = true;
                     if let Err(e) = self.replay.rewind() {
                         tracing::error!(bag = %self.path.display(), "cannot replay the bag again: {e}");
@@ -169,13 +173,13 @@ impl BagInput {
                     }
                     self.pace = None;
                 }
-                Ok(None) => return Next::End,
-                Err(e) if e.is_fatal() => {
+                None => return Next::End,
+                Some(e) if e.is_fatal() => {
                     // Data is lost: the rest of the bag cannot be read (a truncated or corrupt file).
                     tracing::error!(bag = %self.path.display(), "replay ends: {e}");
                     return Next::End;
                 }
-                Err(e) => return Next::Rejected(e),
+                Some(e) => return Next::Rejected(e),
             }
         }
     }

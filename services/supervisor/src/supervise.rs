@@ -184,8 +184,8 @@ pub fn effective_config(a: &RunArgs) -> anyhow::Result<(toml::Table, PathBuf)> {
     let mut sink = section(&mut table, "sink")?;
     let mut pipeline = section(&mut table, "pipeline")?;
     let scoring = section(&mut table, "scoring")?;
-    let ground = section(&mut table, "ground")?;
-    let proposals = section(&mut table, "proposals")?;
+    let mut ground = section(&mut table, "ground")?;
+    let mut proposals = section(&mut table, "proposals")?;
     let path_value = |p: &Path| {
         let p = if p.is_relative() {
             std::env::current_dir().unwrap_or_default().join(p)

@@ -174,7 +174,7 @@ fn run_output_mcap_of_a_kitti_frame_replays_in_lockstep_to_the_same_detections()
     std::fs::write(
         &cfg,
         format!(
-            "[pipeline]\nmode = \"hybrid\"\n[source]\ndataset = {}\nlayout = \"object\"\n",
+            "[pipeline]\nmode = \"hybrid\"\nstages = [\"source\", \"depth\", \"ground\", \"proposals\", \"scoring\", \"sink\"]\n[source]\ndataset = {}\nlayout = \"object\"\n",
             object_sample()
         ),
     )

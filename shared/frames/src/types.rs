@@ -230,7 +230,8 @@ impl Message for StereoFrame {
                 expected: "1 (Gray8) or 3 (Rgb8)",
             });
         }
-        h.calib.validate(Self::NAME, true)?;
+        // A left image alone (LIDAR mode) needs no stereo baseline: a bag may have no right camera.
+        h.calib.validate(Self::NAME, h.has_right())?;
         check_range(
             Self::NAME,
             "views",

@@ -451,7 +451,7 @@ impl BagReader {
             path: path.clone(),
             source: McapError::BadMagic,
         })?;
-        if &magic != mcap::MAGIC {
+        if magic != mcap::MAGIC {
             return Err(BagError::Mcap {
                 path,
                 source: McapError::BadMagic,
@@ -569,7 +569,7 @@ fn step(
                     let t = &mut topics[id];
                     let index = t.count;
                     t.count += 1;
-                    if !wanted.is_empty() && !wanted.iter().any(|w| *w == t.name) {
+                    if !wanted.is_empty() && !wanted.contains(&t.name) {
                         continue;
                     }
                     buf.clear();

@@ -388,7 +388,7 @@ impl StereoCalib {
             p_right,
             r_left: left.r,
         };
-        if right.is_some() && !(c.baseline() > 0.0) {
+        if right.is_some() && c.baseline().partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
             return Err(ContentError::CameraInfo(format!(
                 "baseline {} m from the right P's Tx ({}) and the left's ({}): expected > 0 \
                  (the right camera's Tx is -fx * baseline)",
@@ -449,7 +449,9 @@ impl Calibration {
             .chain(&c.p_right)
             .chain(&c.r_rect)
             .chain(&c.lidar_to_camera);
-        if !all.clone().all(|v| v.is_finite()) || !(c.p_left[0] > 0.0) {
+        if !all.clone().all(|v| v.is_finite())
+            || c.p_left[0].partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
+        {
             return Err(ContentError::CameraInfo(
                 "prop3d calibration: a non-finite entry or no focal length".into(),
             ));

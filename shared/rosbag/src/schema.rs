@@ -626,7 +626,8 @@ mod tests {
             MsgType::Calibration,
             MsgType::FrameLatency,
         ] {
-            check(ty, "ros2msg", ty.definition().as_bytes()).expect(ty.name());
+            check(ty, "ros2msg", ty.definition().as_bytes())
+                .unwrap_or_else(|e| panic!("{}: {e}", ty.name()));
         }
     }
 

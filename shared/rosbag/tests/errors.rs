@@ -83,6 +83,8 @@ fn play(path: &Path) -> Vec<Result<u64, String>> {
 }
 
 /// A raw MCAP with one channel of `schema_name` (`encoding`, `text`) on `topic` carrying `messages`.
+// A test fixture writer: each argument is one property of the bag under test.
+#[allow(clippy::too_many_arguments)]
 fn raw_bag(
     path: &Path,
     topic: &str,
@@ -312,7 +314,8 @@ fn ros2idl_schemas_are_accepted() {
 #[test]
 fn a_bad_image_costs_its_frame_with_a_named_error_and_the_replay_goes_on() {
     let dir = tempfile::tempdir().expect("tmp");
-    let cases: [(&str, fn(&mut Vec<u8>)); 3] = [
+    type Corrupt = fn(&mut Vec<u8>);
+    let cases: [(&str, Corrupt); 3] = [
         ("yuv422", |b| {
             *b = image_msg(8, 4, "yuv422", 16, &[0; 64]);
         }),
