@@ -371,6 +371,20 @@ pub fn evaluate(
     };
     let obj = root.join("object/training");
     let mut rows = Vec::new();
+    // The pairs of the split, for the progress bar (the loop below checks each line).
+    let in_split = |l: &&str| {
+        let s = l.split_whitespace().nth(2).unwrap_or("");
+        !l.starts_with('#')
+            && !l.trim().is_empty()
+            && match split {
+                Split::All => true,
+                Split::Train => s == "train",
+                Split::Val => s == "val",
+            }
+    };
+    let total = text.lines().filter(in_split).count();
+    let total = if limit > 0 { total.min(limit) } else { total } + if extra { 2 } else { 0 };
+    let bar = prop3d_telemetry::progress::bar(total as u64, "pairs");
     for (i, line) in text.lines().enumerate() {
         if line.starts_with('#') || line.trim().is_empty() {
             continue;
@@ -395,6 +409,7 @@ pub fn evaluate(
             break;
         }
         let png = format!("{id}.png");
+        bar.inc();
         rows.push(eval_pair(
             &mut m,
             format!("object {id} ({stereo_id}, {s})"),
@@ -405,6 +420,7 @@ pub fn evaluate(
     }
     let mut extras = Vec::new();
     if extra {
+        bar.inc();
         let s15 = root.join("stereo2015");
         extras.push(eval_pair(
             &mut m,
@@ -413,6 +429,7 @@ pub fn evaluate(
             &s15.join("image_3/000000_10.png"),
             &s15.join("disp_occ_0/000000_10.png"),
         )?);
+        bar.inc();
         let s12 = root.join("stereo2012");
         extras.push(eval_pair(
             &mut m,

@@ -12,6 +12,9 @@ use clap::Parser;
 struct Cli {
     #[command(flatten)]
     stage: prop3d_config::StageArgs,
+    /// Log lines as `text` (default) or `json` (one object per line); else `PROP3D_LOG_FORMAT`.
+    #[arg(long, value_name = "text|json", value_parser = prop3d_telemetry::LogFormat::parse_arg)]
+    log_format: Option<prop3d_telemetry::LogFormat>,
     /// Overrides the mode of the config file.
     #[arg(long, value_enum)]
     mode: Option<prop3d_depth::config::Mode>,
@@ -19,12 +22,14 @@ struct Cli {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    prop3d_telemetry::init("prop3d-depth");
-    match prop3d_depth::stage::daemon::run(&cli.stage, cli.mode) {
+    prop3d_telemetry::init_with("prop3d-depth", cli.log_format);
+    let code = match prop3d_depth::stage::daemon::run(&cli.stage, cli.mode) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("{e:#}");
             ExitCode::FAILURE
         }
-    }
+    };
+    prop3d_telemetry::trace::finish();
+    code
 }

@@ -305,7 +305,8 @@ impl DepthProcessor {
                 .map_err(depth)?;
             let stereo = self.projectors(frame_id, &calib)?.stereo;
             let (points, _) = rest.as_chunks_mut::<4>();
-            n_stereo = stereo.project(disp, w, Some(&self.gray_l), &self.cfg.cloud, points);
+            n_stereo = tracing::trace_span!("stereo cloud")
+                .in_scope(|| stereo.project(disp, w, Some(&self.gray_l), &self.cfg.cloud, points));
             n_disp = w * h;
         }
         let mut at = n_disp + 4 * n_stereo;
@@ -317,7 +318,9 @@ impl DepthProcessor {
             }
             let lidar = self.projectors(frame_id, &lh.calib)?.lidar;
             let (points, _) = out[at..].as_chunks_mut::<4>();
-            n_lidar = lidar.project(&self.lidar_in[..pts.len()], w, h, &self.cfg.cloud, points);
+            n_lidar = tracing::trace_span!("lidar cloud").in_scope(|| {
+                lidar.project(&self.lidar_in[..pts.len()], w, h, &self.cfg.cloud, points)
+            });
             at += 4 * n_lidar;
         }
         if let Some((sh, payload)) = input.stereo {

@@ -254,7 +254,9 @@ pub fn collect_samples(
         .map(|(id, _)| id)
         .take(limit.unwrap_or(usize::MAX))
         .collect();
+    let bar = prop3d_telemetry::progress::bar(ids.len() as u64, "frames");
     for id in ids {
+        bar.inc();
         let frame = depth.depth_frame(&obj, &id, Mode::Hybrid, None)?;
         let cam = frame.camera()?;
         let mut est = label_estimator(cfg, frame.size(), &id)?;

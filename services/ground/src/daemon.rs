@@ -197,7 +197,8 @@ impl prop3d_stage::Processor for Processor {
         depth: &Received<DepthFrame>,
         out: Out<'_, GroundPlaneMsg>,
     ) -> Result<(), Drop> {
-        let result = self.estimate(depth.header(), depth.payload())?;
+        let result = tracing::trace_span!("ground plane")
+            .in_scope(|| self.estimate(depth.header(), depth.payload()))?;
         if result.flags & crate::FLAG_FALLBACK != 0 {
             self.fallbacks += 1;
             if self.fallbacks % WARN_EVERY == 1 {

@@ -12,16 +12,21 @@ use clap::Parser;
 struct Cli {
     #[command(flatten)]
     stage: prop3d_config::StageArgs,
+    /// Log lines as `text` (default) or `json` (one object per line); else `PROP3D_LOG_FORMAT`.
+    #[arg(long, value_name = "text|json", value_parser = prop3d_telemetry::LogFormat::parse_arg)]
+    log_format: Option<prop3d_telemetry::LogFormat>,
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    prop3d_telemetry::init("prop3d-ground");
-    match prop3d_ground::daemon::run(&cli.stage) {
+    prop3d_telemetry::init_with("prop3d-ground", cli.log_format);
+    let code = match prop3d_ground::daemon::run(&cli.stage) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("{e:#}");
             ExitCode::FAILURE
         }
-    }
+    };
+    prop3d_telemetry::trace::finish();
+    code
 }

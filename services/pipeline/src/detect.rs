@@ -188,7 +188,9 @@ pub fn run(a: &DetectArgs) -> Result<()> {
         .map(|_| LatencyRecorder::new(ids.len()))
         .collect();
     let mut text = String::new();
+    let bar = prop3d_telemetry::progress::bar(ids.len() as u64, "detect");
     for id in &ids {
+        bar.message(id.clone());
         let input = reader.read_object(
             &dir,
             id,
@@ -223,15 +225,17 @@ pub fn run(a: &DetectArgs) -> Result<()> {
             };
             let path = dir.join(format!("{id}.txt"));
             std::fs::write(&path, &text).with_context(|| format!("writing {}", path.display()))?;
-            println!(
-                "{id}: {n} proposals, {} scored, {} detections; scoring {:.1} ms (prep {:.1}, network {:.1}, decode+nms {:.1})",
-                s.scored,
-                dets.len(),
-                s.prep_ms + s.infer_ms + s.decode_ms,
-                s.prep_ms,
-                s.infer_ms,
-                s.decode_ms
-            );
+            prop3d_telemetry::progress::suspend(|| {
+                println!(
+                    "{id}: {n} proposals, {} scored, {} detections; scoring {:.1} ms (prep {:.1}, network {:.1}, decode+nms {:.1})",
+                    s.scored,
+                    dets.len(),
+                    s.prep_ms + s.infer_ms + s.decode_ms,
+                    s.prep_ms,
+                    s.infer_ms,
+                    s.decode_ms
+                )
+            });
         }
         if let Some(pdir) = &a.proposals_out {
             text.clear();
@@ -239,7 +243,9 @@ pub fn run(a: &DetectArgs) -> Result<()> {
             let p = pdir.join(format!("{id}.txt"));
             std::fs::write(&p, &text).with_context(|| format!("writing {}", p.display()))?;
         }
+        bar.inc();
     }
+    drop(bar);
     println!(
         "{} frames (ms)            p50        p99        max",
         ids.len()

@@ -102,7 +102,9 @@ pub fn train<P: Problem>(
     let mut g2 = vec![[1e-8f32; 4]; w.len()];
     let mut avg = vec![[0f64; 4]; w.len()];
     let mut n_avg = 0usize;
+    let bar = prop3d_telemetry::progress::bar(cfg.epochs as u64, "epochs");
     for epoch in 0..cfg.epochs {
+        bar.inc();
         // Fisher-Yates with xorshift.
         for i in (1..n).rev() {
             rng ^= rng << 13;

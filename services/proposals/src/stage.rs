@@ -388,8 +388,10 @@ impl ProposalStage {
     ) -> Result<ProcessStats, Error> {
         let t0 = std::time::Instant::now();
         let plane = RoadPlane::new(plane)?;
-        let build = self.grids.build(points, plane, camera)?;
+        let build = tracing::trace_span!("voxel grids")
+            .in_scope(|| self.grids.build(points, plane, camera))?;
         let t1 = std::time::Instant::now();
+        let _energy = tracing::trace_span!("3d box energies").entered();
         let d = self.grids.dims();
         let ns = self.slots.len();
         let grids = &self.grids;
@@ -427,7 +429,10 @@ impl ProposalStage {
         camera: Camera,
         out: &mut [Proposal],
     ) -> Result<(usize, ProcessStats), Error> {
-        let mut stats = self.score(points, plane, camera)?;
+        // Spans for `prop3d run --trace` (disabled callsites otherwise).
+        let mut stats = tracing::trace_span!("proposal energies")
+            .in_scope(|| self.score(points, plane, camera))?;
+        let _select = tracing::trace_span!("proposal selection").entered();
         let t2 = std::time::Instant::now();
         let Some((plane, camera)) = self.grids.frame_geometry() else {
             return Err(Error::BadInput {
@@ -557,6 +562,7 @@ impl ProposalStage {
             groups: n_groups,
         };
         // NMS: groups in parallel, each into its own chunk of `out`.
+        let _nms = tracing::trace_span!("nms").entered();
         self.groups
             .par_iter_mut()
             .enumerate()

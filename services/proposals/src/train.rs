@@ -246,7 +246,9 @@ pub fn train_priors(args: &PriorsArgs, frames: &mut dyn FrameSource) -> Result<(
     let ids = split_lidar_frames(&p)?;
     let mut dist = Vec::new();
     let mut used = 0;
+    let bar = prop3d_telemetry::progress::bar(ids.len() as u64, "priors");
     for id in &ids {
+        bar.inc();
         let f = frames.load(&p.frames, id, Mode::Lidar)?;
         if f.plane_flags & 1 == 0 {
             continue;
@@ -392,7 +394,9 @@ impl KittiProblem {
         let (mut skipped, mut used) = (0, 0);
         let spec = stage.grids().spec().clone();
         let d = stage.grids().dims();
+        let bar = prop3d_telemetry::progress::bar(ids.len() as u64, "frames");
         for id in ids {
+            bar.inc();
             let f = frames.load(dir, id, mode)?;
             let camera = f.camera;
             stage

@@ -335,6 +335,8 @@ impl Scorer {
         out: &mut [Detection],
     ) -> Result<ScoreStats, ScoringError> {
         let t0 = Instant::now();
+        // Spans for `prop3d run --trace` (disabled callsites otherwise).
+        let prep = tracing::trace_span!("scoring prep").entered();
         let (w, h) = (frame.width, frame.height);
         if w == 0 || h == 0 || !(frame.channels == 1 || frame.channels == 3) {
             return Err(ScoringError::BadFrame {
@@ -406,6 +408,8 @@ impl Scorer {
         }
         stats.prep_ms = t0.elapsed().as_secs_f64() * 1e3;
 
+        drop(prep);
+        let infer = tracing::trace_span!("inference").entered();
         let t1 = Instant::now();
         let inf = |e: ort::Error| ScoringError::Inference(e.to_string());
         let image = TensorRef::from_array_view(([1usize, 3, oh, ow], &self.resampler.image[..]))
@@ -451,7 +455,9 @@ impl Scorer {
         }
         .map_err(inf)?;
         stats.infer_ms = t1.elapsed().as_secs_f64() * 1e3;
+        drop(infer);
 
+        let _decode = tracing::trace_span!("decode and nms").entered();
         let t2 = Instant::now();
         for (name, per, dst) in [
             ("cls_prob", N_CLASSES, &mut self.probs),

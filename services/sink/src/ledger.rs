@@ -231,6 +231,13 @@ impl Ledger {
             REJECTED => self.done.rejected += 1,
             _ => self.done.lost += 1,
         }
+        // Frames that did not make it are instants on the ledger track of the trace.
+        match st {
+            DELIVERED => {}
+            SKIPPED => prop3d_telemetry::trace::verdict("skipped", self.base),
+            REJECTED => prop3d_telemetry::trace::verdict("rejected", self.base),
+            _ => prop3d_telemetry::trace::verdict("lost", self.base),
+        }
         if st != UNKNOWN {
             self.tally[st as usize] -= 1;
         }

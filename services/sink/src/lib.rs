@@ -344,6 +344,16 @@ fn handle<M: Message>(
             tracing::error!(path = %path.display(), "cannot write results: {e}");
         }
     }
+    // The sink's slice of the frame in the trace (`prop3d run --trace`): received to handled.
+    let f = r.frame();
+    prop3d_telemetry::trace::frame(
+        StageId::Sink as u32,
+        "sink",
+        f.frame_id,
+        f.source_seq,
+        r.received_ns,
+        now_ns(),
+    );
 }
 
 fn absorb_all(telemetry: &Sub<StatsMsg>, report: &mut Report) {

@@ -12,18 +12,23 @@ use clap::Parser;
 struct Cli {
     #[command(flatten)]
     stage: prop3d_config::StageArgs,
+    /// Log lines as `text` (default) or `json` (one object per line); else `PROP3D_LOG_FORMAT`.
+    #[arg(long, value_name = "text|json", value_parser = prop3d_telemetry::LogFormat::parse_arg)]
+    log_format: Option<prop3d_telemetry::LogFormat>,
     #[command(flatten)]
     overrides: prop3d_sink::Overrides,
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    prop3d_telemetry::init("prop3d-sink");
-    match prop3d_sink::main(&cli.stage, &cli.overrides) {
+    prop3d_telemetry::init_with("prop3d-sink", cli.log_format);
+    let code = match prop3d_sink::main(&cli.stage, &cli.overrides) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("{e:#}");
             ExitCode::FAILURE
         }
-    }
+    };
+    prop3d_telemetry::trace::finish();
+    code
 }

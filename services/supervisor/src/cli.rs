@@ -14,7 +14,7 @@ Exit codes:
      directory or swap, a stage that failed to start, a bad input file of an offline command; and
      `run` when no frame reached the sink (every frame rejected or lost)
   2  bad command-line arguments (usage)
-  3  `status` / `top`: no pipeline is running with that bus prefix";
+  3  `status` / `top` / `topic`: no pipeline is running with that bus prefix";
 
 #[derive(Debug, Parser)]
 #[command(
@@ -26,6 +26,10 @@ Exit codes:
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
+    /// Log lines as `text` (default) or `json`, one object per line (tracing-subscriber's format); the
+    /// stages a pipeline starts log the same way. `PROP3D_LOG_FORMAT` does the same.
+    #[arg(long, global = true, value_name = "text|json", value_parser = prop3d_telemetry::LogFormat::parse_arg)]
+    pub log_format: Option<prop3d_telemetry::LogFormat>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -63,6 +67,9 @@ pub enum Command {
     /// Detections of a frame (or a split): depth, ground, proposals and CNN scoring in one process,
     /// written as KITTI result files.
     Detect(prop3d_pipeline::detect::DetectArgs),
+    /// Look at the topics of a running pipeline: `list`, `echo <topic>`, `hz <topic>` (as `ros2 topic`).
+    #[command(subcommand)]
+    Topic(crate::topic::TopicCmd),
     /// Learn a model file under deploy/models/.
     #[command(subcommand)]
     Train(TrainCmd),
@@ -113,6 +120,10 @@ pub struct RunArgs {
     /// nothing is skipped (frame-by-frame comparisons, evaluation through the pipeline).
     #[arg(long)]
     pub lockstep: bool,
+    /// Write a Chrome trace JSON of the run here at the end (open it in ui.perfetto.dev): a slice per
+    /// frame per stage process, flows from source to sink, dropped and lost frames, stage internals.
+    #[arg(long, value_name = "FILE", conflicts_with = "in_process")]
+    pub trace: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -183,6 +194,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Status(a) => crate::status::run(&a),
         Command::Top(a) => crate::status::top(&a),
         Command::Swap(a) => crate::supervise::request_swap(&a),
+        Command::Topic(t) => crate::topic::run(&t),
         Command::Stage(s) => run_stage(&s.name, &s.stage).map(|()| ExitCode::SUCCESS),
         Command::Eval(a) => prop3d_kitti::cli::run(&a).map(|()| ExitCode::SUCCESS),
         Command::Depth(a) => prop3d_depth::cli::run(&a).map(|()| ExitCode::SUCCESS),

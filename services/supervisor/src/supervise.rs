@@ -360,6 +360,10 @@ fn spawn(name: &str, launch: &Launch, prefix: &str) -> anyhow::Result<Child> {
         .env("PROP3D_CONFIG", config)
         .env("PROP3D_INSTANCE", name)
         .env("PROP3D_STAGE", name);
+    if let Some(dir) = crate::trace::stage_dir() {
+        // `prop3d run --trace`: the stage records its frames and spans there (crate::trace).
+        cmd.env(prop3d_telemetry::trace::TRACE_DIR_ENV, dir);
+    }
     if let Some(n) = run.threads {
         cmd.env("RAYON_NUM_THREADS", n.to_string());
     }
@@ -692,8 +696,10 @@ fn check_no_new_code(
     }
     if stage == "scoring" {
         let lib = |f: &ConfigFile| -> anyhow::Result<Option<PathBuf>> {
-            Ok(f.section::<prop3d_scoring::daemon::ScoringSection>("scoring")?
-                .ort_library)
+            Ok(
+                f.section::<prop3d_scoring::daemon::ScoringSection>("scoring")?
+                    .ort_library,
+            )
         };
         let theirs = lib(file)?;
         let ours = lib(&ConfigFile::read(running)?)?;
@@ -1056,6 +1062,11 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
             Err(e) => bail!("{}: cannot reset the run state: {e}", dir.join(f).display()),
         }
     }
+    let trace = a
+        .trace
+        .as_deref()
+        .map(|out| crate::trace::Trace::start(&dir, out))
+        .transpose()?;
     let config_path = dir.join("pipeline.toml");
     prop3d_config::rundir::write_file(&dir, "pipeline.toml", text.as_bytes(), 0o640)
         .with_context(|| format!("writing {}", config_path.display()))?;
@@ -1209,7 +1220,8 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                 ready_timeout,
             );
             let text = answer_text(&req, &result);
-            if let Err(e) = prop3d_config::rundir::write_file(&dir, "swap.done", text.as_bytes(), 0o640)
+            if let Err(e) =
+                prop3d_config::rundir::write_file(&dir, "swap.done", text.as_bytes(), 0o640)
             {
                 tracing::warn!("cannot answer the swap request: {e}");
             }
@@ -1290,6 +1302,10 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     bus.cleanup_dead_nodes();
     tracing::info!("pipeline stopped");
     crate::status::remove(&dir);
+    if let Some(trace) = &trace {
+        // Every stage has stopped and written its events: one file for Perfetto.
+        tracing::info!("{}", trace.finish()?);
+    }
     if !stages.iter().any(|s| s.name == "sink") {
         return Ok(ExitCode::SUCCESS);
     }

@@ -80,11 +80,13 @@ fn with_log<T>(f: impl FnOnce(&mut DropLog) -> T) -> T {
 
 /// Records that this process dropped `frame` by policy (newest-wins, a join, the freshness bound).
 pub fn report_skipped(frame: &FrameHeader) {
+    prop3d_telemetry::trace::dropped("skipped", frame.frame_id, frame.source_seq);
     report_run(frame.source_seq, frame.source_seq + 1, LedgerKind::Skipped);
 }
 
 /// Records that this process dropped `frame` as bad input.
 pub fn report_rejected(frame: &FrameHeader) {
+    prop3d_telemetry::trace::dropped("rejected", frame.frame_id, frame.source_seq);
     report_run(frame.source_seq, frame.source_seq + 1, LedgerKind::Rejected);
 }
 

@@ -352,6 +352,7 @@ impl Bus {
             topic: full,
             stage,
             seq: 0,
+            traced: is_frame_topic(topic.name).then_some(topic.name),
         })
     }
 
@@ -386,12 +387,63 @@ impl Bus {
         })
     }
 
+    /// The topic's service if it exists, opened but never created (tools that inspect a running
+    /// pipeline must not leave services behind): its publishers and subscribers now. An error when it
+    /// exists with other types (a process of another wire version made it).
+    pub fn probe<M: Message>(&self, topic: Topic<M>) -> Result<Option<TopicInfo>, BusError> {
+        let full = self.service_name(topic);
+        let name = ServiceName::new(&full).map_err(|e| BusError::Name {
+            topic: full.clone(),
+            reason: format!("{e:?}"),
+        })?;
+        let exists = Svc::does_exist(
+            &name,
+            self.node.config(),
+            MessagingPattern::PublishSubscribe,
+        )
+        .map_err(|e| BusError::Service {
+            topic: full.clone(),
+            reason: format!("{e:?}"),
+        })?;
+        if !exists {
+            return Ok(None);
+        }
+        let service = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<[M::Elem]>()
+            .user_header::<M::Header>()
+            .open()
+            .map_err(|e| BusError::Service {
+                topic: full.clone(),
+                reason: format!("{e:?}"),
+            })?;
+        let (d, s) = (service.dynamic_config(), service.static_config());
+        Ok(Some(TopicInfo {
+            publishers: d.number_of_publishers(),
+            subscribers: d.number_of_subscribers(),
+            history: s.history_size(),
+            buffer: s.subscriber_max_buffer_size(),
+        }))
+    }
+
     /// Removes the shared-memory resources of processes that died without cleaning up (kill -9).
     /// Returns how many dead nodes were cleaned up.
     pub fn cleanup_dead_nodes(&self) -> usize {
         let state = self.node.try_cleanup_dead_nodes();
         state.cleanups as usize
     }
+}
+
+/// A topic of a running pipeline, as [`Bus::probe`] finds it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TopicInfo {
+    pub publishers: usize,
+    pub subscribers: usize,
+    /// Messages a new subscriber gets from before it subscribed.
+    pub history: usize,
+    /// Messages a subscriber's buffer holds (newest wins beyond).
+    pub buffer: usize,
 }
 
 /// Why [`Pub::publish`] did not send.
@@ -412,6 +464,20 @@ pub struct Pub<M: Message> {
     topic: String,
     stage: StageId,
     seq: u64,
+    /// The topic's name when its messages are frames (not telemetry, the ledger or control): each one
+    /// published is a slice in the trace (`prop3d run --trace`).
+    traced: Option<&'static str>,
+}
+
+/// Whether messages on `name` are frames of the pipeline (what a trace shows as a stage's slice).
+fn is_frame_topic(name: &str) -> bool {
+    ![
+        TELEMETRY.name,
+        LEDGER.name,
+        SCORING_CONTROL.name,
+        SCORING_CONTROL_REPLY.name,
+    ]
+    .contains(&name)
 }
 
 impl<M: Message> Pub<M> {
@@ -444,7 +510,9 @@ impl<M: Message> Pub<M> {
         let mut sample = unsafe { sample.assume_init() };
         let frame = M::frame_mut(sample.user_header_mut());
         frame.seq = self.seq;
-        frame.push_stamp(self.stage, received_ns, now_ns());
+        let published_ns = now_ns();
+        frame.push_stamp(self.stage, received_ns, published_ns);
+        let (frame_id, source_seq) = (frame.frame_id, frame.source_seq);
         M::validate(sample.user_header(), sample.payload()).map_err(|source| {
             BusError::Malformed {
                 topic: self.topic.clone(),
@@ -456,6 +524,16 @@ impl<M: Message> Pub<M> {
             reason: format!("{e:?}"),
         })?;
         self.seq += 1;
+        if let Some(name) = self.traced {
+            prop3d_telemetry::trace::frame(
+                self.stage as u32,
+                name,
+                frame_id,
+                source_seq,
+                received_ns,
+                published_ns,
+            );
+        }
         // A failed wake-up only delays the subscriber to its next tick; the sample is already delivered.
         if let Err(e) = self.notifier.notify() {
             tracing::debug!(topic = %self.topic, "notify failed: {e:?}");

@@ -231,10 +231,14 @@ impl Sgm {
         right: &[u8],
         disp: &mut [f32],
     ) -> Result<(), DepthError> {
+        let _sgm = tracing::trace_span!("sgm").entered();
         self.compute_raw(left, right, disp)?;
         let t = Instant::now();
         let (post, cfg) = (&mut self.post, &self.cfg);
-        rayon::scope(|_| post.run(disp, cfg));
+        rayon::scope(|_| {
+            let _s = tracing::trace_span!("sgm post").entered();
+            post.run(disp, cfg)
+        });
         self.timings.post = t.elapsed();
         Ok(())
     }
@@ -253,24 +257,27 @@ impl Sgm {
         // Run everything on a pool thread: a `rayon::join` from outside the pool is injected and the
         // caller sleeps on a latch, which costs two thread wake-ups for each of pass 2's row joins.
         rayon::scope(|_| {
+            // Spans for `prop3d run --trace` (disabled callsites otherwise): the phases on this pool
+            // thread's track.
+            let _raw = tracing::trace_span!("sgm raw").entered();
             let t0 = Instant::now();
-            self.census(left, right);
+            tracing::trace_span!("sgm census").in_scope(|| self.census(left, right));
             let t1 = Instant::now();
             if self.cfg.paths == Paths::Eight {
-                self.pass1_eight();
+                tracing::trace_span!("sgm paths 1").in_scope(|| self.pass1_eight());
                 let t2 = Instant::now();
-                self.pass2(disp);
+                tracing::trace_span!("sgm paths 2").in_scope(|| self.pass2(disp));
                 self.timings.vertical = t2 - t1;
                 self.timings.horizontal = t2.elapsed();
             } else {
-                self.vertical_four();
+                tracing::trace_span!("sgm vertical").in_scope(|| self.vertical_four());
                 let t2 = Instant::now();
-                self.horizontal_four(disp);
+                tracing::trace_span!("sgm horizontal").in_scope(|| self.horizontal_four(disp));
                 self.timings.vertical = t2 - t1;
                 self.timings.horizontal = t2.elapsed();
             }
             let t3 = Instant::now();
-            self.lr_check(disp);
+            tracing::trace_span!("sgm lr check").in_scope(|| self.lr_check(disp));
             self.timings.census = t1 - t0;
             self.timings.lr_check = t3.elapsed();
         });

@@ -685,8 +685,11 @@ impl DetectionReport {
 pub fn evaluate_detections(frames: &[Frame]) -> DetectionReport {
     let ev = evaluable(frames);
     let mut curves = Vec::new();
+    let bar =
+        prop3d_telemetry::progress::bar((Class::ALL.len() * Metric::ALL.len()) as u64, "eval");
     for (ci, &class) in Class::ALL.iter().enumerate() {
         for metric in Metric::ALL {
+            bar.inc();
             if !metric.allowed(&ev, ci) {
                 continue;
             }

@@ -87,7 +87,9 @@ pub fn load_frames(
         });
     }
     let mut frames = Vec::with_capacity(list.len());
+    let bar = prop3d_telemetry::progress::bar(list.len() as u64, "eval read");
     for id in &list {
+        bar.inc();
         let g = gt.frame(id)?;
         let rp = results.join(format!("{id}.txt"));
         let det = if allow_missing && !rp.exists() {
