@@ -393,10 +393,7 @@ impl Source {
         let lidar_points = match self.lidar {
             Some(_) => {
                 let n = prop3d_kitti::velodyne_point_count(&f.velodyne)?;
-                let max = self
-                    .cfg
-                    .max_lidar_points
-                    .min(prop3d_frames::MAX_LIDAR_POINTS);
+                let max = self.cfg.max_lidar_points.min(prop3d_frames::MAX_LIDAR_POINTS);
                 if n == 0 {
                     return Err(FrameError::Bad {
                         path: f.velodyne.clone(),
@@ -485,14 +482,19 @@ impl Source {
             // Decoded straight into the loan, which is not cleared first: the decoder writes every byte
             // or fails (and then nothing is sent). The loan is shared memory that iceoryx2 created
             // zero-filled and only image bytes were written to since (`publish_in_place`).
-            p.publish_in_place(views * n, header, captured, |_, bytes: &mut [u8]| {
-                let (l, r) = bytes.split_at_mut(n);
-                prop3d_kitti::decode_png_into(left, l)?;
-                if views == 2 {
-                    prop3d_kitti::decode_png_into(right, r)?;
-                }
-                Ok::<(), FrameError>(())
-            })
+            p.publish_in_place(
+                views * n,
+                header,
+                captured,
+                |_, bytes: &mut [u8]| {
+                    let (l, r) = bytes.split_at_mut(n);
+                    prop3d_kitti::decode_png_into(left, l)?;
+                    if views == 2 {
+                        prop3d_kitti::decode_png_into(right, r)?;
+                    }
+                    Ok::<(), FrameError>(())
+                },
+            )
             .map_err(publish_err)?;
         }
         self.next_frame_id += 1;
@@ -896,16 +898,10 @@ mod tests {
             assert!(Rate::parse(&cfg.rate).is_some(), "{text}");
         }
         let e = source("[source]\nrate = true\n").expect_err("a boolean");
-        assert!(
-            e.contains("p.toml") && e.contains("frames per second"),
-            "{e}"
-        );
+        assert!(e.contains("p.toml") && e.contains("frames per second"), "{e}");
         // The limits have their defaults, and can be set.
         let cfg = source("[source]\nmax_width = 640\nmax_height = 480\n").expect("limits");
         assert_eq!((cfg.max_width, cfg.max_height), (640, 480));
-        assert_eq!(
-            SourceConfig::default().max_lidar_points,
-            prop3d_frames::MAX_LIDAR_POINTS
-        );
+        assert_eq!(SourceConfig::default().max_lidar_points, prop3d_frames::MAX_LIDAR_POINTS);
     }
 }

@@ -29,21 +29,13 @@ fn a_bad_key_of_a_stage_section_names_the_users_file_and_line() {
     let cfg = tmp.path().join("mine.toml");
     // The stage section starts on line 9 (after the 8 lines of `lidar`); its bad key is on line 10.
     for (extra, line, said) in [
-        (
-            "[depth]\nwidht = 640\n",
-            10,
-            "[depth]: unknown field `widht`",
-        ),
+        ("[depth]\nwidht = 640\n", 10, "[depth]: unknown field `widht`"),
         (
             "[depth.sgm]\np1 = \"eight\"\n",
             10,
             "[depth]: invalid type: string \"eight\"",
         ),
-        (
-            "[ground]\nransac = 3\n",
-            10,
-            "[ground]: unknown field `ransac`",
-        ),
+        ("[ground]\nransac = 3\n", 10, "[ground]: unknown field `ransac`"),
         (
             "[proposals]\nk = -1\n",
             10,

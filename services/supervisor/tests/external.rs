@@ -354,11 +354,7 @@ fn exec_runs_a_command_in_place_of_the_built_in_stage_with_its_environment_and_l
     let pipeline = Pipeline::start(dir.path(), &p, &config, &[]);
     pipeline.wait_delivered(3, Duration::from_secs(120));
     let run = pipeline.run_dir();
-    assert_eq!(
-        mode_of(&run),
-        0o750,
-        "the run directory is its user's (and its group may read)"
-    );
+    assert_eq!(mode_of(&run), 0o750, "the run directory is its user's (and its group may read)");
 
     let pid = pipeline.wait_pid("depth", None);
     let argv = proc_cmdline(pid);
@@ -570,11 +566,7 @@ fn exec_is_refused_from_files_and_requests_another_user_could_write() {
     let pipeline = Pipeline::start(dir.path(), &p, &lidar_pipeline(""), &[]);
     pipeline.wait_delivered(2, Duration::from_secs(120));
     let run = pipeline.run_dir();
-    assert_eq!(
-        mode_of(&run),
-        0o750,
-        "the run directory is its user's (and its group may read)"
-    );
+    assert_eq!(mode_of(&run), 0o750, "the run directory is its user's (and its group may read)");
     let depth = pipeline.wait_pid("depth", None);
 
     // Another user cannot reach it to ask (the folder above it open to all, as /tmp/prop3d would be).

@@ -285,11 +285,7 @@ fn a_control_request_cannot_change_ort_library_or_exec() {
 
     // A swap's config file that loads another ONNX Runtime: refused, the scoring stage keeps serving.
     let evil = conf.join("evil.toml");
-    std::fs::write(
-        &evil,
-        format!("{base}[scoring]\nort_library = \"evil.so\"\n"),
-    )
-    .expect("cfg");
+    std::fs::write(&evil, format!("{base}[scoring]\nort_library = \"evil.so\"\n")).expect("cfg");
     let out = running.swap(&["scoring", "--config", &evil.to_string_lossy()]);
     let said = stderr(&out);
     assert!(!out.status.success(), "{said}");
@@ -320,11 +316,7 @@ fn a_control_request_cannot_change_ort_library_or_exec() {
         )),
         "{said}"
     );
-    assert_eq!(
-        running.pid("scoring"),
-        Some(scoring),
-        "scoring was replaced"
-    );
+    assert_eq!(running.pid("scoring"), Some(scoring), "scoring was replaced");
     assert_eq!(running.pid("depth"), Some(depth), "depth was replaced");
 
     // A member of the operators' group may swap a stage, but not name a command to run.

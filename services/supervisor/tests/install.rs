@@ -83,11 +83,7 @@ fn install_stages_a_tree_that_runs_end_to_end_and_uninstalls_to_nothing() {
     let said = text(&out);
     assert!(out.status.success(), "install.sh failed:\n{said}");
     // Nothing outside DESTDIR: the system steps are printed, not run.
-    for step in [
-        "useradd --system",
-        "systemctl daemon-reload",
-        "chown root:prop3d",
-    ] {
+    for step in ["useradd --system", "systemctl daemon-reload", "chown root:prop3d"] {
         assert!(said.contains(step), "{step:?} not printed:\n{said}");
     }
     for f in [
@@ -113,8 +109,8 @@ fn install_stages_a_tree_that_runs_end_to_end_and_uninstalls_to_nothing() {
     ] {
         assert!(dest.join(f).is_file(), "{f} not installed:\n{said}");
     }
-    let unit =
-        std::fs::read_to_string(dest.join("usr/lib/systemd/system/prop3d.service")).expect("unit");
+    let unit = std::fs::read_to_string(dest.join("usr/lib/systemd/system/prop3d.service"))
+        .expect("unit");
     assert!(
         unit.contains("ExecStart=/usr/bin/prop3d run --config /etc/prop3d/pipeline.toml"),
         "{unit}"
@@ -138,21 +134,9 @@ fn install_stages_a_tree_that_runs_end_to_end_and_uninstalls_to_nothing() {
     assert_eq!(mode & 0o777, 0o640, "the config is not for everyone");
 
     // A second install over it is refused (the manifest says what is there).
-    let again = install(&[
-        "--no-build",
-        "--bin",
-        bin,
-        "--destdir",
-        &dest_s,
-        "--prefix",
-        "/usr",
-    ]);
+    let again = install(&["--no-build", "--bin", bin, "--destdir", &dest_s, "--prefix", "/usr"]);
     assert!(!again.status.success(), "{}", text(&again));
-    assert!(
-        text(&again).contains("--uninstall first"),
-        "{}",
-        text(&again)
-    );
+    assert!(text(&again).contains("--uninstall first"), "{}", text(&again));
 
     // --- run the staged tree, away from the repository, with nothing pointing into it
     let run_root = tmp.path().join("run");
@@ -236,10 +220,9 @@ fn install_stages_a_tree_that_runs_end_to_end_and_uninstalls_to_nothing() {
             assert!(o.status.success(), "{u}: exposure over 4.5:\n{said}");
             // verify checks that ExecStart's binary exists: point it at the staged one (--root= would
             // need a whole system's units in the staged tree).
-            let unit = std::fs::read_to_string(&path).expect("unit").replace(
-                "/usr/bin/prop3d",
-                &dest.join("usr/bin/prop3d").to_string_lossy(),
-            );
+            let unit = std::fs::read_to_string(&path)
+                .expect("unit")
+                .replace("/usr/bin/prop3d", &dest.join("usr/bin/prop3d").to_string_lossy());
             let checked = tmp.path().join(u);
             std::fs::write(&checked, unit).expect("unit copy");
             let o = Command::new("systemd-analyze")

@@ -480,11 +480,8 @@ mod tests {
             "{e}"
         );
         // The line of the user's file is named.
-        let f = ConfigFile::parse(
-            p,
-            "# a comment\n[sink]\n\n[source]\nrate_hz = 5.0\nname = 7\n",
-        )
-        .expect("parse");
+        let f = ConfigFile::parse(p, "# a comment\n[sink]\n\n[source]\nrate_hz = 5.0\nname = 7\n")
+            .expect("parse");
         let e = f.section::<S>("source").expect_err("bad type").to_string();
         assert!(e.starts_with("x.toml:6: [source]: "), "{e}");
 

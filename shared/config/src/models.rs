@@ -126,11 +126,7 @@ mod tests {
         // above the executable (target/.../deps/).
         assert_eq!(installed_data_dir(), None);
         let data = data_dir().expect("the source tree's deploy/");
-        assert!(
-            data.join("config/default.toml").is_file(),
-            "{}",
-            data.display()
-        );
+        assert!(data.join("config/default.toml").is_file(), "{}", data.display());
         assert!(data_path("sample/kitti/odometry").is_dir());
     }
 

@@ -213,8 +213,7 @@ fn group(name: &str) -> Option<(u32, Vec<String>)> {
     let mut gr: libc::group = unsafe { core::mem::zeroed() };
     let mut out: *mut libc::group = core::ptr::null_mut();
     // SAFETY: every pointer is valid for the call, and the buffer's length is passed.
-    let rc =
-        unsafe { libc::getgrnam_r(c.as_ptr(), &mut gr, buf.as_mut_ptr(), buf.len(), &mut out) };
+    let rc = unsafe { libc::getgrnam_r(c.as_ptr(), &mut gr, buf.as_mut_ptr(), buf.len(), &mut out) };
     if rc != 0 || out.is_null() {
         return None;
     }
@@ -367,10 +366,7 @@ mod tests {
         std::os::unix::fs::symlink(&victim, &tmp_name).expect("link");
         std::os::unix::fs::symlink(&victim, d.join("status.json")).expect("link");
         write_file(&d, "status.json", b"{}", 0o640).expect("write");
-        assert_eq!(
-            std::fs::read_to_string(&victim).expect("victim"),
-            "precious"
-        );
+        assert_eq!(std::fs::read_to_string(&victim).expect("victim"), "precious");
         let meta = std::fs::symlink_metadata(d.join("status.json")).expect("meta");
         assert!(meta.is_file(), "the link was replaced by the file");
         assert_eq!(mode_of(&meta) & 0o777, 0o640);
@@ -383,10 +379,7 @@ mod tests {
         std::os::unix::fs::symlink(&victim, d.join("ledger.state")).expect("link");
         let e = open_state(&d.join("ledger.state")).expect_err("a link");
         assert_eq!(e.raw_os_error(), Some(libc::ELOOP), "{e}");
-        assert_eq!(
-            std::fs::read_to_string(&victim).expect("victim"),
-            "precious"
-        );
+        assert_eq!(std::fs::read_to_string(&victim).expect("victim"), "precious");
         let _ = std::fs::remove_dir_all(&d);
     }
 

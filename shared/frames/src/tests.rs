@@ -355,11 +355,7 @@ fn non_finite_points_inverted_or_outside_boxes_and_bad_scores_are_refused() {
                 2 => p.z = v,
                 _ => p.reflectance = v,
             }
-            assert_eq!(
-                refused::<LidarScan>(&lh, p),
-                Some("non-finite point"),
-                "{k} {v}"
-            );
+            assert_eq!(refused::<LidarScan>(&lh, p), Some("non-finite point"), "{k} {v}");
         }
     }
     // Proposals: boxes inside the image the header names, not inverted.
@@ -382,20 +378,10 @@ fn non_finite_points_inverted_or_outside_boxes_and_bad_scores_are_refused() {
         bbox2d: [0.0, 0.0, 1241.0, 374.0],
         ..p
     };
-    assert_eq!(
-        refused::<ProposalSet>(&ph, edge),
-        None,
-        "clipped to the image"
-    );
+    assert_eq!(refused::<ProposalSet>(&ph, edge), None, "clipped to the image");
     for (b, why) in [
-        (
-            [680.0, 170.0, 600.0, 220.0],
-            "inverted 2D box (x2 < x1 or y2 < y1)",
-        ),
-        (
-            [600.0, 220.0, 680.0, 170.0],
-            "inverted 2D box (x2 < x1 or y2 < y1)",
-        ),
+        ([680.0, 170.0, 600.0, 220.0], "inverted 2D box (x2 < x1 or y2 < y1)"),
+        ([600.0, 220.0, 680.0, 170.0], "inverted 2D box (x2 < x1 or y2 < y1)"),
         ([-50.0, 170.0, 680.0, 220.0], "2D box outside the image"),
         ([600.0, 170.0, 1300.0, 220.0], "2D box outside the image"),
         ([600.0, 170.0, 680.0, 400.0], "2D box outside the image"),
@@ -452,10 +438,7 @@ fn non_finite_points_inverted_or_outside_boxes_and_bad_scores_are_refused() {
         bbox2d: [600.0, 170.0, 9000.0, 220.0],
         ..d
     };
-    assert_eq!(
-        refused::<DetectionSet>(&dh, far),
-        Some("2D box outside the image")
-    );
+    assert_eq!(refused::<DetectionSet>(&dh, far), Some("2D box outside the image"));
 }
 
 #[test]

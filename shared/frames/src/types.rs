@@ -300,9 +300,10 @@ impl Message for LidarScan {
     }
     fn validate_elements(_h: &LidarHeader, payload: &[LidarPoint]) -> Result<(), WireError> {
         // A NaN or infinite point would poison every accumulator downstream (voxel grids, the plane fit).
-        match payload.iter().position(|p| {
-            !(p.x.is_finite() && p.y.is_finite() && p.z.is_finite() && p.reflectance.is_finite())
-        }) {
+        match payload
+            .iter()
+            .position(|p| !(p.x.is_finite() && p.y.is_finite() && p.z.is_finite() && p.reflectance.is_finite()))
+        {
             Some(index) => Err(WireError::BadElement {
                 message: Self::NAME,
                 index,

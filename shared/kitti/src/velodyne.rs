@@ -79,10 +79,7 @@ mod tests {
         assert!(matches!(e, KittiError::VelodyneLength { len: 20, .. }));
         assert!(velodyne_point_count(&p).is_err());
         // Nothing finite to use: empty, or every point NaN or infinite.
-        for pts in [
-            vec![],
-            vec![[f32::NAN, 0.0, 0.0, 1.0], [1.0, f32::INFINITY, 2.0, 0.5]],
-        ] {
+        for pts in [vec![], vec![[f32::NAN, 0.0, 0.0, 1.0], [1.0, f32::INFINITY, 2.0, 0.5]]] {
             write_velodyne(&p, &pts).expect("write");
             let e = read_velodyne(&p).expect_err("no finite point");
             assert!(
