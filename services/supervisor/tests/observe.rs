@@ -337,7 +337,10 @@ fn topic_tools_watch_a_running_pipeline() {
         .and_then(|r| r.split(' ').next())
         .and_then(|r| r.parse().ok())
         .unwrap_or_else(|| panic!("{report}"));
-    assert!((2.0..=15.0).contains(&rate), "six stages at ~1 Hz each: {report}");
+    assert!(
+        (2.0..=15.0).contains(&rate),
+        "six stages at ~1 Hz each: {report}"
+    );
     let seen: u64 = last
         .split("messages: ")
         .nth(1)
