@@ -369,6 +369,10 @@ fn spawn(name: &str, launch: &Launch, prefix: &str) -> anyhow::Result<Child> {
         .env("PROP3D_CONFIG", config)
         .env("PROP3D_INSTANCE", name)
         .env("PROP3D_STAGE", name);
+    if let Some(dir) = crate::trace::stage_dir() {
+        // `prop3d run --trace`: the stage records its frames and spans there (crate::trace).
+        cmd.env(prop3d_telemetry::trace::TRACE_DIR_ENV, dir);
+    }
     if let Some(n) = run.threads {
         cmd.env("RAYON_NUM_THREADS", n.to_string());
     }
@@ -1067,6 +1071,11 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
             Err(e) => bail!("{}: cannot reset the run state: {e}", dir.join(f).display()),
         }
     }
+    let trace = a
+        .trace
+        .as_deref()
+        .map(|out| crate::trace::Trace::start(&dir, out))
+        .transpose()?;
     let config_path = dir.join("pipeline.toml");
     prop3d_config::rundir::write_file(&dir, "pipeline.toml", text.as_bytes(), 0o640)
         .with_context(|| format!("writing {}", config_path.display()))?;
@@ -1312,6 +1321,10 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     bus.cleanup_dead_nodes();
     tracing::info!("pipeline stopped");
     crate::status::remove(&dir);
+    if let Some(trace) = &trace {
+        // Every stage has stopped and written its events: one file for Perfetto.
+        tracing::info!("{}", trace.finish()?);
+    }
     if let Some(Err(e)) = recorded {
         return Err(e);
     }
