@@ -131,7 +131,9 @@ pub fn merge(dir: &Path) -> anyhow::Result<(Value, String)> {
         processes.push(process);
     }
     // Flows: each frame's slices in pipeline order (stage, then time), an arrow from each to the next.
-    let mut by_frame: BTreeMap<u64, Vec<(u64, f64, f64, u64, u64)>> = BTreeMap::new();
+    // Per frame id: (stage rank, ts, dur, pid, tid) of each of its slices.
+    type Slice = (u64, f64, f64, u64, u64);
+    let mut by_frame: BTreeMap<u64, Vec<Slice>> = BTreeMap::new();
     for e in &events {
         if e["cat"] != prop3d_telemetry::trace::CAT_FRAME {
             continue;
