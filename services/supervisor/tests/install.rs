@@ -83,7 +83,11 @@ fn install_stages_a_tree_that_runs_end_to_end_and_uninstalls_to_nothing() {
     let said = text(&out);
     assert!(out.status.success(), "install.sh failed:\n{said}");
     // Nothing outside DESTDIR: the system steps are printed, not run.
-    for step in ["useradd --system", "systemctl daemon-reload", "chown root:prop3d"] {
+    for step in [
+        "useradd --system",
+        "systemctl daemon-reload",
+        "chown root:prop3d",
+    ] {
         assert!(said.contains(step), "{step:?} not printed:\n{said}");
     }
     for f in [
@@ -109,8 +113,8 @@ fn install_stages_a_tree_that_runs_end_to_end_and_uninstalls_to_nothing() {
     ] {
         assert!(dest.join(f).is_file(), "{f} not installed:\n{said}");
     }
-    let unit = std::fs::read_to_string(dest.join("usr/lib/systemd/system/prop3d.service"))
-        .expect("unit");
+    let unit =
+        std::fs::read_to_string(dest.join("usr/lib/systemd/system/prop3d.service")).expect("unit");
     assert!(
         unit.contains("ExecStart=/usr/bin/prop3d run --config /etc/prop3d/pipeline.toml"),
         "{unit}"
@@ -134,9 +138,21 @@ fn install_stages_a_tree_that_runs_end_to_end_and_uninstalls_to_nothing() {
     assert_eq!(mode & 0o777, 0o640, "the config is not for everyone");
 
     // A second install over it is refused (the manifest says what is there).
-    let again = install(&["--no-build", "--bin", bin, "--destdir", &dest_s, "--prefix", "/usr"]);
+    let again = install(&[
+        "--no-build",
+        "--bin",
+        bin,
+        "--destdir",
+        &dest_s,
+        "--prefix",
+        "/usr",
+    ]);
     assert!(!again.status.success(), "{}", text(&again));
-    assert!(text(&again).contains("--uninstall first"), "{}", text(&again));
+    assert!(
+        text(&again).contains("--uninstall first"),
+        "{}",
+        text(&again)
+    );
 
     // --- run the staged tree, away from the repository, with nothing pointing into it
     let run_root = tmp.path().join("run");
@@ -201,6 +217,8 @@ fn install_stages_a_tree_that_runs_end_to_end_and_uninstalls_to_nothing() {
     if let Ok(o) = Command::new("systemd-analyze").arg("--version").output()
         && o.status.success()
     {
+        let runbook =
+            std::fs::read_to_string(repo().join("docs/runbook.md")).expect("docs/runbook.md");
         for u in [
             "prop3d.service",
             "prop3d-source.service",
@@ -218,11 +236,32 @@ fn install_stages_a_tree_that_runs_end_to_end_and_uninstalls_to_nothing() {
                 .expect("systemd-analyze");
             let said = text(&o);
             assert!(o.status.success(), "{u}: exposure over 4.5:\n{said}");
+            // The runbook's table says what this unit scores (it had drifted once: keep it true).
+            let exposure = said
+                .lines()
+                .find_map(|l| l.split_once(&format!("Overall exposure level for {u}: ")))
+                .and_then(|(_, r)| r.split_whitespace().next())
+                .unwrap_or_else(|| panic!("{u}: no overall exposure in:\n{said}"))
+                .to_string();
+            let stem = u.trim_start_matches("prop3d").trim_end_matches(".service");
+            let row = runbook
+                .lines()
+                .find(|l| {
+                    l.starts_with("| `prop3d")
+                        && (l.starts_with(&format!("| `{u}`"))
+                            || (!stem.is_empty() && l.contains(&stem[1..]) && l.contains("/")))
+                })
+                .unwrap_or_else(|| panic!("docs/runbook.md has no exposure row for {u}"));
+            assert!(
+                row.contains(&format!("| {exposure} ")),
+                "{u} scores {exposure}, docs/runbook.md says: {row}"
+            );
             // verify checks that ExecStart's binary exists: point it at the staged one (--root= would
             // need a whole system's units in the staged tree).
-            let unit = std::fs::read_to_string(&path)
-                .expect("unit")
-                .replace("/usr/bin/prop3d", &dest.join("usr/bin/prop3d").to_string_lossy());
+            let unit = std::fs::read_to_string(&path).expect("unit").replace(
+                "/usr/bin/prop3d",
+                &dest.join("usr/bin/prop3d").to_string_lossy(),
+            );
             let checked = tmp.path().join(u);
             std::fs::write(&checked, unit).expect("unit copy");
             let o = Command::new("systemd-analyze")

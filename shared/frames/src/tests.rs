@@ -81,6 +81,18 @@ fn stereo_validation_checks_sizes() {
     let mut bad = h;
     bad.calib.p3 = bad.calib.p2; // no baseline
     assert!(StereoFrame::validate(&bad, &payload).is_err());
+    // Finite P2/P3 whose difference overflows: an infinite baseline (the KITTI calibration fuzz
+    // harness's finding, fuzz/regressions/kitti_calib/infinite-baseline.txt, on the wire).
+    let mut bad = h;
+    bad.calib.p2[3] = 1e308;
+    bad.calib.p3[3] = -1e308;
+    assert!(matches!(
+        StereoFrame::validate(&bad, &payload),
+        Err(WireError::OutOfRange {
+            field: "calib.p3",
+            ..
+        })
+    ));
     let mut bad = h;
     bad.calib.r0_rect[4] = f64::NAN;
     assert!(matches!(

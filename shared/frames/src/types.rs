@@ -108,12 +108,13 @@ impl Calib {
                 expected: "focal length > 0",
             });
         }
-        if need_stereo && self.baseline_m() <= 0.0 {
+        // Not `<= 0.0`: a NaN or infinite baseline (finite P2/P3 whose difference overflows) is refused too.
+        if need_stereo && !(self.baseline_m() > 0.0 && self.baseline_m().is_finite()) {
             return Err(WireError::OutOfRange {
                 message,
                 field: "calib.p3",
                 value: 0,
-                expected: "a positive stereo baseline from P2/P3",
+                expected: "a positive, finite stereo baseline from P2/P3",
             });
         }
         Ok(())

@@ -97,7 +97,7 @@ impl Calibration {
             matrix: "Tr_velo_to_cam",
             reason: "R0_rect * Tr_velo_to_cam is singular",
         })?;
-        Ok(Self {
+        let c = Self {
             p2,
             p3,
             r0_rect,
@@ -105,7 +105,28 @@ impl Calibration {
             velo_to_rect: v2r4.fixed_view::<3, 4>(0, 0).into_owned(),
             rect_to_velo: r2v4.fixed_view::<3, 4>(0, 0).into_owned(),
             p2_left_inv,
-        })
+        };
+        // Finite entries can still derive infinite ones (P2[3] = 1e308 and P3[3] = -1e308 make an
+        // infinite baseline, so depth = f * B / d is infinite for every pixel): refuse those too.
+        if !c.baseline().is_finite() {
+            return Err(GeometryError::Degenerate {
+                matrix: "P3",
+                reason: "the stereo baseline from P2/P3 is not finite",
+            });
+        }
+        for (matrix, values) in [
+            ("P2", c.p2_left_inv.as_slice()),
+            ("Tr_velo_to_cam", c.velo_to_rect.as_slice()),
+            ("Tr_velo_to_cam", c.rect_to_velo.as_slice()),
+        ] {
+            if !values.iter().all(|v| v.is_finite()) {
+                return Err(GeometryError::Degenerate {
+                    matrix,
+                    reason: "a derived transform (inverse or product) is not finite",
+                });
+            }
+        }
+        Ok(c)
     }
 
     /// Builds a calibration from row-major arrays, as in the KITTI text files and the wire `Calib` record.
@@ -437,6 +458,26 @@ mod tests {
             Calibration::from_projections(&p, &p),
             Err(GeometryError::NotFinite { index: 3, .. })
         ));
+    }
+
+    /// Found by the KITTI calibration fuzz harness's property (fuzz/regressions/kitti_calib/
+    /// infinite-baseline.txt): finite entries whose difference overflows gave an infinite baseline,
+    /// accepted, and so infinite depth for every disparity.
+    #[test]
+    fn rejects_finite_matrices_with_an_infinite_baseline() {
+        let mut p2 = [
+            700.0, 0.0, 600.0, 1e308, 0.0, 700.0, 180.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+        ];
+        let mut p3 = p2;
+        p3[3] = -1e308;
+        let e = Calibration::from_projections(&p2, &p3).expect_err("infinite baseline");
+        assert!(e.to_string().contains("baseline"), "{e}");
+        // A tiny focal length against a large offset overflows the same way.
+        p2[3] = 1e300;
+        p3[3] = 0.0;
+        p2[0] = 1e-300;
+        p3[0] = 1e-300;
+        assert!(Calibration::from_projections(&p2, &p3).is_err());
     }
 
     #[test]

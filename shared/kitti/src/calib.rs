@@ -158,7 +158,16 @@ impl OdometryCalib {
 
 /// Reads an odometry / stereo-2012 calibration (`P0..P3` required, `Tr` optional).
 pub fn read_odometry_calib(path: &Path) -> Result<OdometryCalib> {
-    let f = CalibFile::read(path)?;
+    odometry_calib_from(&CalibFile::read(path)?)
+}
+
+/// Parses odometry / stereo-2012 calibration text (see [`read_odometry_calib`]).
+pub fn parse_odometry_calib(path: &Path, text: &str) -> Result<OdometryCalib> {
+    odometry_calib_from(&CalibFile::parse(path, text)?)
+}
+
+fn odometry_calib_from(f: &CalibFile) -> Result<OdometryCalib> {
+    let path = &f.path;
     let p = [
         f.get::<12>("P0")?,
         f.get::<12>("P1")?,
@@ -181,13 +190,30 @@ pub fn read_odometry_calib(path: &Path) -> Result<OdometryCalib> {
 /// `R_rect_00`) and optionally `calib_velo_to_cam.txt` (`R`, `T`; identity when `None`).
 pub fn read_cam_to_cam_calib(cam_to_cam: &Path, velo_to_cam: Option<&Path>) -> Result<Calibration> {
     let f = CalibFile::read(cam_to_cam)?;
+    let g = velo_to_cam.map(CalibFile::read).transpose()?;
+    cam_to_cam_from(&f, g.as_ref())
+}
+
+/// Parses the raw / stereo-2015 calibration pair from text (see [`read_cam_to_cam_calib`]): each file
+/// as its path (for errors) and its text.
+pub fn parse_cam_to_cam_calib(
+    cam_to_cam: (&Path, &str),
+    velo_to_cam: Option<(&Path, &str)>,
+) -> Result<Calibration> {
+    let f = CalibFile::parse(cam_to_cam.0, cam_to_cam.1)?;
+    let g = velo_to_cam
+        .map(|(p, t)| CalibFile::parse(p, t))
+        .transpose()?;
+    cam_to_cam_from(&f, g.as_ref())
+}
+
+fn cam_to_cam_from(f: &CalibFile, velo_to_cam: Option<&CalibFile>) -> Result<Calibration> {
     let p2 = f.get::<12>("P_rect_02")?;
     let p3 = f.get::<12>("P_rect_03")?;
     let r0 = f.get::<9>("R_rect_00")?;
     let tr = match velo_to_cam {
         None => [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0],
-        Some(v) => {
-            let g = CalibFile::read(v)?;
+        Some(g) => {
             let r = g.get::<9>("R")?;
             let t = g.get::<3>("T")?;
             [

@@ -4,7 +4,7 @@
 use crate::error::{KittiError, Result, io_err};
 use image::ImageDecoder;
 use image::codecs::png::PngDecoder;
-use std::io::BufReader;
+use std::io::{BufRead, BufReader, Cursor, Seek};
 use std::path::Path;
 
 /// A row-major interleaved image.
@@ -46,7 +46,11 @@ impl<T: Copy> Image<T> {
 
 fn decoder(path: &Path) -> Result<PngDecoder<BufReader<std::fs::File>>> {
     let f = std::fs::File::open(path).map_err(io_err(path))?;
-    PngDecoder::new(BufReader::new(f)).map_err(|source| KittiError::Png {
+    decoder_of(path, BufReader::new(f))
+}
+
+fn decoder_of<R: BufRead + Seek>(path: &Path, r: R) -> Result<PngDecoder<R>> {
+    PngDecoder::new(r).map_err(|source| KittiError::Png {
         path: path.to_path_buf(),
         source,
     })
@@ -63,20 +67,18 @@ fn channels_of(path: &Path, ct: image::ColorType) -> Result<u32> {
     }
 }
 
-/// Width, height and channels (1 or 3) of an 8-bit grey or RGB PNG, reading only its header.
-pub fn png_info(path: &Path) -> Result<(u32, u32, u32)> {
-    let d = decoder(path)?;
+fn info_of<R: BufRead + Seek>(path: &Path, d: &PngDecoder<R>) -> Result<(u32, u32, u32)> {
     let (w, h) = d.dimensions();
     let c = channels_of(path, d.color_type())?;
     Ok((w, h, c))
 }
 
-/// Decodes an 8-bit grey or RGB PNG into `dst`, which must hold exactly `width * height * channels`
-/// bytes (see [`png_info`]). Returns `(width, height, channels)`. No allocation beyond the decoder's.
-pub fn decode_png_into(path: &Path, dst: &mut [u8]) -> Result<(u32, u32, u32)> {
-    let d = decoder(path)?;
-    let (w, h) = d.dimensions();
-    let c = channels_of(path, d.color_type())?;
+fn decode_into<R: BufRead + Seek>(
+    path: &Path,
+    d: PngDecoder<R>,
+    dst: &mut [u8],
+) -> Result<(u32, u32, u32)> {
+    let (w, h, c) = info_of(path, &d)?;
     let need = w as usize * h as usize * c as usize;
     if dst.len() != need {
         return Err(KittiError::BufferSize {
@@ -92,11 +94,60 @@ pub fn decode_png_into(path: &Path, dst: &mut [u8]) -> Result<(u32, u32, u32)> {
     Ok((w, h, c))
 }
 
-/// Reads an 8-bit grey or RGB PNG.
+/// Width, height and channels (1 or 3) of an 8-bit grey or RGB PNG, reading only its header.
+pub fn png_info(path: &Path) -> Result<(u32, u32, u32)> {
+    info_of(path, &decoder(path)?)
+}
+
+/// [`png_info`] of a PNG in memory (`path` names it in errors).
+pub fn png_info_bytes(path: &Path, png: &[u8]) -> Result<(u32, u32, u32)> {
+    info_of(path, &decoder_of(path, Cursor::new(png))?)
+}
+
+/// Decodes an 8-bit grey or RGB PNG into `dst`, which must hold exactly `width * height * channels`
+/// bytes (see [`png_info`]). Returns `(width, height, channels)`. No allocation beyond the decoder's.
+pub fn decode_png_into(path: &Path, dst: &mut [u8]) -> Result<(u32, u32, u32)> {
+    decode_into(path, decoder(path)?, dst)
+}
+
+/// [`decode_png_into`] from a PNG in memory (`path` names it in errors).
+pub fn decode_png_bytes_into(path: &Path, png: &[u8], dst: &mut [u8]) -> Result<(u32, u32, u32)> {
+    decode_into(path, decoder_of(path, Cursor::new(png))?, dst)
+}
+
+/// Largest image side the allocating readers ([`read_png`], [`read_disparity_png`],
+/// [`read_road_mask`]) accept: they size their buffer from the PNG header, so a 74-byte file claiming
+/// 20000 x 20000 pixels would otherwise cost gigabytes. The same bound as the wire's
+/// `prop3d_frames::MAX_IMAGE_SIDE` (KITTI images are 1242 x 375).
+pub const MAX_IMAGE_SIDE: u32 = 8192;
+
+fn check_side(path: &Path, (w, h): (u32, u32)) -> Result<()> {
+    if w > MAX_IMAGE_SIDE || h > MAX_IMAGE_SIDE {
+        return Err(KittiError::UnsupportedImage {
+            path: path.to_path_buf(),
+            reason: format!(
+                "{w}x{h} pixels in the header, over the {MAX_IMAGE_SIDE}x{MAX_IMAGE_SIDE} limit"
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// Reads an 8-bit grey or RGB PNG (at most [`MAX_IMAGE_SIDE`] a side).
 pub fn read_png(path: &Path) -> Result<Image<u8>> {
     let (w, h, c) = png_info(path)?;
+    check_side(path, (w, h))?;
     let mut img = Image::new(w, h, c);
     decode_png_into(path, &mut img.data)?;
+    Ok(img)
+}
+
+/// [`read_png`] of a PNG in memory (`path` names it in errors).
+pub fn parse_png(path: &Path, png: &[u8]) -> Result<Image<u8>> {
+    let (w, h, c) = png_info_bytes(path, png)?;
+    check_side(path, (w, h))?;
+    let mut img = Image::new(w, h, c);
+    decode_png_bytes_into(path, png, &mut img.data)?;
     Ok(img)
 }
 
@@ -150,11 +201,20 @@ pub fn decode_stereo_pair_into(
     Ok(a)
 }
 
-/// Reads a KITTI disparity PNG (16-bit grey, disparity = value / 256, 0 = no ground truth). Invalid pixels
-/// are 0.0 in the result.
+/// Reads a KITTI disparity PNG (16-bit grey, disparity = value / 256, 0 = no ground truth; at most
+/// [`MAX_IMAGE_SIDE`] a side). Invalid pixels are 0.0 in the result.
 pub fn read_disparity_png(path: &Path) -> Result<Image<f32>> {
-    let d = decoder(path)?;
+    disparity_of(path, decoder(path)?)
+}
+
+/// [`read_disparity_png`] of a PNG in memory (`path` names it in errors).
+pub fn parse_disparity_png(path: &Path, png: &[u8]) -> Result<Image<f32>> {
+    disparity_of(path, decoder_of(path, Cursor::new(png))?)
+}
+
+fn disparity_of<R: BufRead + Seek>(path: &Path, d: PngDecoder<R>) -> Result<Image<f32>> {
     let (w, h) = d.dimensions();
+    check_side(path, (w, h))?;
     if d.color_type() != image::ColorType::L16 {
         return Err(KittiError::UnsupportedImage {
             path: path.to_path_buf(),

@@ -237,7 +237,11 @@ pub fn read_labels(path: &Path) -> Result<Vec<Object>> {
 /// Reads a result file: like [`read_labels`], but every line must have the 16th column (the score),
 /// without which the devkit would not read the line.
 pub fn read_results(path: &Path) -> Result<Vec<Object>> {
-    let text = read_text(path)?;
+    parse_results(path, &read_text(path)?)
+}
+
+/// Parses the text of a result file (see [`read_results`]); `path` names it in errors.
+pub fn parse_results(path: &Path, text: &str) -> Result<Vec<Object>> {
     let mut out = Vec::new();
     for (i, l) in text.lines().enumerate() {
         if l.trim().is_empty() {
@@ -271,7 +275,11 @@ pub fn write_labels(path: &Path, objects: &[Object]) -> Result<()> {
 /// Reads `labels_carpedcyc_all_training.txt`: each line is a frame id followed by a 15-field label.
 /// Returns the objects per frame id (frames without objects are absent).
 pub fn read_labels_all(path: &Path) -> Result<BTreeMap<String, Vec<Object>>> {
-    let text = read_text(path)?;
+    parse_labels_all(path, &read_text(path)?)
+}
+
+/// Parses the text of a `labels_carpedcyc_all_training.txt` (see [`read_labels_all`]).
+pub fn parse_labels_all(path: &Path, text: &str) -> Result<BTreeMap<String, Vec<Object>>> {
     let mut out: BTreeMap<String, Vec<Object>> = BTreeMap::new();
     for (i, l) in text.lines().enumerate() {
         let f: Vec<&str> = l.split_whitespace().collect();

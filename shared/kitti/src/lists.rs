@@ -44,7 +44,11 @@ pub fn parse_plane(path: &Path, text: &str) -> Result<[f64; 4]> {
 
 /// Reads an ImageSets list (`train.txt`, `val.txt`, ...): one frame id per line, blank lines skipped.
 pub fn read_id_list(path: &Path) -> Result<Vec<String>> {
-    let text = read_text(path)?;
+    parse_id_list(path, &read_text(path)?)
+}
+
+/// Parses an ImageSets list (see [`read_id_list`]); `path` names it in errors.
+pub fn parse_id_list(path: &Path, text: &str) -> Result<Vec<String>> {
     let mut ids = Vec::new();
     for (i, line) in text.lines().enumerate() {
         let f: Vec<&str> = line.split_whitespace().collect();

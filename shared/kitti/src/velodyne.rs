@@ -20,6 +20,12 @@ pub fn velodyne_point_count(path: &Path) -> Result<usize> {
 /// [`KittiError::NoFinitePoint`].
 pub fn read_velodyne_into(path: &Path, dst: &mut Vec<[f32; 4]>) -> Result<usize> {
     let bytes = std::fs::read(path).map_err(io_err(path))?;
+    parse_velodyne_into(path, &bytes, dst)
+}
+
+/// Parses the bytes of a Velodyne `.bin` scan into `dst` (cleared first), as [`read_velodyne_into`]
+/// does with a file's contents; `path` names the scan in errors.
+pub fn parse_velodyne_into(path: &Path, bytes: &[u8], dst: &mut Vec<[f32; 4]>) -> Result<usize> {
     if bytes.len() % 16 != 0 {
         return Err(KittiError::VelodyneLength {
             path: path.to_path_buf(),
@@ -79,7 +85,10 @@ mod tests {
         assert!(matches!(e, KittiError::VelodyneLength { len: 20, .. }));
         assert!(velodyne_point_count(&p).is_err());
         // Nothing finite to use: empty, or every point NaN or infinite.
-        for pts in [vec![], vec![[f32::NAN, 0.0, 0.0, 1.0], [1.0, f32::INFINITY, 2.0, 0.5]]] {
+        for pts in [
+            vec![],
+            vec![[f32::NAN, 0.0, 0.0, 1.0], [1.0, f32::INFINITY, 2.0, 0.5]],
+        ] {
             write_velodyne(&p, &pts).expect("write");
             let e = read_velodyne(&p).expect_err("no finite point");
             assert!(
