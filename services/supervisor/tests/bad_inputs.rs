@@ -91,7 +91,7 @@ fn run(tmp: &Path, tag: &str, mode: &str, stages: &str, n: usize) -> (String, co
     let log = format!("{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "prop3d run failed:\n{log}");
     let lines: Vec<String> = stdout.lines().map(str::to_string).collect();
-    (log.clone(), last_counts(&lines))
+    (log, last_counts(&lines))
 }
 
 /// Every `(frame id, file, reason)` is in a warning of the log.
@@ -240,14 +240,14 @@ fn a_replaying_pipeline_rejects_and_counts_every_bad_file_and_keeps_serving() {
             (6, "calib/000006.txt", "Tr_velo_to_cam is degenerate"),
         ],
     );
-    // Depth's refusals name the message and the element (the file is the source's business).
-    let non_finite = log
-        .lines()
-        .filter(|l| l.contains("LidarScan: element 0: non-finite point"))
-        .count();
+    // Depth's refusal names the message and the element (the file is the source's business); its
+    // warnings are rate-limited (one per `prop3d_bus::WARN_EVERY`), so the first one is in the log and
+    // both are in the ledger's count below.
     assert!(
-        non_finite >= 2,
-        "depth did not refuse the NaN and infinite scans:\n{log}"
+        log.lines()
+            .any(|l| l
+                .contains("dropped a malformed message: LidarScan: element 0: non-finite point")),
+        "depth did not refuse the non-finite scan:\n{log}"
     );
     assert_eq!(
         (
