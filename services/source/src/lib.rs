@@ -434,6 +434,17 @@ impl Source {
                     reason: "file changed while reading".into(),
                 });
             }
+            // LidarScan's validate() refuses a non-finite point, and the publisher checks what it built:
+            // say so here, naming the file, rather than as a malformed message on the topic.
+            if let Some(k) = self.scratch.chunks_exact(16).position(|rec| {
+                rec.chunks_exact(4)
+                    .any(|b| !f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_finite())
+            }) {
+                return Err(FrameError::Bad {
+                    path: f.velodyne.clone(),
+                    reason: format!("point {k} is not finite (NaN or infinite); the scan is refused"),
+                });
+            }
             let header = LidarHeader {
                 frame,
                 n_points: n as u32,

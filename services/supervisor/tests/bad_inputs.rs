@@ -3,9 +3,9 @@
 //! alternate between the shipped sample's real frame and the corpus's bad files. Every bad frame is
 //! refused with its file and reason in the log and counted as rejected in the sink's ledger, and the
 //! good frames after each one are still delivered (lockstep, so nothing is skipped and the counts are
-//! exact). The stereo run meets the image and calibration cases at the source; the LIDAR run's scans
-//! reach the depth stage too: the all-NaN and all-infinite scans pass the source (which reads only
-//! their length) and are refused by depth's `validate()` in another process.
+//! exact). The stereo run meets the image and calibration cases at the source; the LIDAR run (source,
+//! depth, sink) meets the scans: every one is refused at the source, naming the file, the non-finite
+//! ones too (they would otherwise be malformed `LidarScan` messages).
 
 mod common;
 
@@ -197,7 +197,7 @@ fn a_replaying_pipeline_rejects_and_counts_every_bad_file_and_keeps_serving() {
         "{c:?}\n{log}"
     );
 
-    // --- LIDAR: scans; the non-finite ones reach depth, which refuses them in its own process
+    // --- LIDAR: scans, refused at the source with their file
     let frames = vec![
         good(),
         Frame {
@@ -237,17 +237,18 @@ fn a_replaying_pipeline_rejects_and_counts_every_bad_file_and_keeps_serving() {
         &[
             (3, "velodyne/000003.bin", "an empty velodyne scan"),
             (4, "velodyne/000004.bin", "not a multiple of 16 bytes"),
+            (
+                1,
+                "velodyne/000001.bin",
+                "point 0 is not finite (NaN or infinite)",
+            ),
+            (
+                5,
+                "velodyne/000005.bin",
+                "point 0 is not finite (NaN or infinite)",
+            ),
             (6, "calib/000006.txt", "Tr_velo_to_cam is degenerate"),
         ],
-    );
-    // Depth's refusal names the message and the element (the file is the source's business); its
-    // warnings are rate-limited (one per `prop3d_bus::WARN_EVERY`), so the first one is in the log and
-    // both are in the ledger's count below.
-    assert!(
-        log.lines()
-            .any(|l| l
-                .contains("dropped a malformed message: LidarScan: element 0: non-finite point")),
-        "depth did not refuse the non-finite scan:\n{log}"
     );
     assert_eq!(
         (
