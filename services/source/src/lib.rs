@@ -442,7 +442,9 @@ impl Source {
             }) {
                 return Err(FrameError::Bad {
                     path: f.velodyne.clone(),
-                    reason: format!("point {k} is not finite (NaN or infinite); the scan is refused"),
+                    reason: format!(
+                        "point {k} is not finite (NaN or infinite); the scan is refused"
+                    ),
                 });
             }
             let header = LidarHeader {
