@@ -217,6 +217,8 @@ fn install_stages_a_tree_that_runs_end_to_end_and_uninstalls_to_nothing() {
     if let Ok(o) = Command::new("systemd-analyze").arg("--version").output()
         && o.status.success()
     {
+        let runbook =
+            std::fs::read_to_string(repo().join("docs/runbook.md")).expect("docs/runbook.md");
         for u in [
             "prop3d.service",
             "prop3d-source.service",
@@ -234,6 +236,26 @@ fn install_stages_a_tree_that_runs_end_to_end_and_uninstalls_to_nothing() {
                 .expect("systemd-analyze");
             let said = text(&o);
             assert!(o.status.success(), "{u}: exposure over 4.5:\n{said}");
+            // The runbook's table says what this unit scores (it had drifted once: keep it true).
+            let exposure = said
+                .lines()
+                .find_map(|l| l.split_once(&format!("Overall exposure level for {u}: ")))
+                .and_then(|(_, r)| r.split_whitespace().next())
+                .unwrap_or_else(|| panic!("{u}: no overall exposure in:\n{said}"))
+                .to_string();
+            let stem = u.trim_start_matches("prop3d").trim_end_matches(".service");
+            let row = runbook
+                .lines()
+                .find(|l| {
+                    l.starts_with("| `prop3d")
+                        && (l.starts_with(&format!("| `{u}`"))
+                            || (!stem.is_empty() && l.contains(&stem[1..]) && l.contains("/")))
+                })
+                .unwrap_or_else(|| panic!("docs/runbook.md has no exposure row for {u}"));
+            assert!(
+                row.contains(&format!("| {exposure} ")),
+                "{u} scores {exposure}, docs/runbook.md says: {row}"
+            );
             // verify checks that ExecStart's binary exists: point it at the staged one (--root= would
             // need a whole system's units in the staged tree).
             let unit = std::fs::read_to_string(&path).expect("unit").replace(
