@@ -303,7 +303,10 @@ pub fn control(data: &[u8]) {
 }
 
 /// Every message's entry point, by target name.
-pub const TARGETS: [(&str, fn(&[u8])); 9] = [
+/// One fuzz entry point: its target name and the function that checks one input.
+pub type Target = (&'static str, fn(&[u8]));
+
+pub const TARGETS: [Target; 9] = [
     ("frames_stereo", stereo),
     ("frames_lidar", lidar),
     ("frames_depth", depth),

@@ -177,7 +177,10 @@ pub fn png(data: &[u8]) {
 }
 
 /// Every KITTI reader's entry point, by target name.
-pub const TARGETS: [(&str, fn(&[u8])); 4] = [
+/// One fuzz entry point: its target name and the function that checks one input.
+pub type Target = (&'static str, fn(&[u8]));
+
+pub const TARGETS: [Target; 4] = [
     ("kitti_labels", labels),
     ("kitti_calib", calib),
     ("kitti_velodyne", velodyne),

@@ -26,7 +26,7 @@ pub fn read_velodyne_into(path: &Path, dst: &mut Vec<[f32; 4]>) -> Result<usize>
 /// Parses the bytes of a Velodyne `.bin` scan into `dst` (cleared first), as [`read_velodyne_into`]
 /// does with a file's contents; `path` names the scan in errors.
 pub fn parse_velodyne_into(path: &Path, bytes: &[u8], dst: &mut Vec<[f32; 4]>) -> Result<usize> {
-    if bytes.len() % 16 != 0 {
+    if !bytes.len().is_multiple_of(16) {
         return Err(KittiError::VelodyneLength {
             path: path.to_path_buf(),
             len: bytes.len() as u64,
