@@ -173,6 +173,8 @@ put 0644 target/onnxruntime/LICENSE "$docdir/onnxruntime/LICENSE"
 put 0644 target/onnxruntime/ThirdPartyNotices.txt "$docdir/onnxruntime/ThirdPartyNotices.txt"
 put 0644 LICENSE "$docdir/LICENSE"
 put 0644 THIRD_PARTY_NOTICES "$docdir/THIRD_PARTY_NOTICES"
+# The pictures' font is compiled into prop3d; its licence goes with it.
+put 0644 shared/viz/fonts/LICENSE-DejaVu.txt "$docdir/dejavu/LICENSE"
 put_tree deploy/models "$sharedir/models"
 for f in deploy/config/*.toml; do put 0644 "$f" "$sharedir/config/$(basename "$f")"; done
 if [[ $sample == 1 ]]; then

@@ -40,6 +40,10 @@ pub struct DetectArgs {
     /// Also write the proposals (score = -energy) here, for the proposals-only baseline.
     #[arg(long)]
     pub proposals_out: Option<PathBuf>,
+    /// Also draw each frame as `<id>.png` here (as `prop3d view`: boxes on the image, bird's-eye view;
+    /// detections with score >= 0.3, ground truth dashed where the folder has labels).
+    #[arg(long)]
+    pub viz: Option<PathBuf>,
     /// The ONNX scoring model (default: deploy/models/scoring-rgb-v1.onnx).
     #[arg(long)]
     pub model: Option<PathBuf>,
@@ -122,6 +126,13 @@ pub fn run(a: &DetectArgs) -> Result<()> {
     if let Some(p) = &a.proposals_out {
         std::fs::create_dir_all(p).with_context(|| format!("creating {}", p.display()))?;
     }
+    let mut painter = match &a.viz {
+        Some(p) => {
+            std::fs::create_dir_all(p).with_context(|| format!("creating {}", p.display()))?;
+            Some(prop3d_viz::FramePainter::new(prop3d_viz::Options::default())?)
+        }
+        None => None,
+    };
     // Without a file: the scorer's own defaults (not the demo's `[scoring]` of default.toml).
     let mut sections = Sections::load(a.config.as_deref())?;
     let params = &mut sections.scoring.params;
@@ -232,6 +243,16 @@ pub fn run(a: &DetectArgs) -> Result<()> {
                 s.infer_ms,
                 s.decode_ms
             );
+        }
+        // The picture of the last scoring pass (the last N of a sweep).
+        if let (Some(p), Some(vdir)) = (painter.as_mut(), &a.viz) {
+            let mut truth = Vec::new();
+            crate::view::kitti_objects(
+                &crate::view::truth(&dir, id).with_context(|| format!("frame {id}"))?,
+                true,
+                &mut truth,
+            );
+            crate::view::paint(p, &pipeline, id, &truth, &vdir.join(format!("{id}.png")))?;
         }
         if let Some(pdir) = &a.proposals_out {
             text.clear();

@@ -12,7 +12,7 @@
 //! - [`offline`]: the frames the stages' learning and evaluation code asks for
 //!   (`prop3d_ground::data::DepthFrames`, `prop3d_proposals::offline::FrameSource`), made by [`Pipeline`].
 //! - The commands that need more than one stage: [`proposals`] (`prop3d proposals`), [`detect`]
-//!   (`prop3d detect`), [`commands`] (`prop3d ground`, `ground-eval`, `train ground|priors|weights`).
+//!   (`prop3d detect`), [`view`] (`prop3d view`, and the pictures of `detect --viz`), [`commands`] (`prop3d ground`, `ground-eval`, `train ground|priors|weights`).
 //!
 //! This crate and `prop3d-supervisor` are the only ones that may depend on stage crates
 //! (docs/ARCHITECTURE.md; `tests/stage_deps.rs` enforces it).
@@ -24,6 +24,7 @@ pub mod detect;
 pub mod frame;
 pub mod offline;
 pub mod proposals;
+pub mod view;
 
 pub use compose::{Pipeline, StageTimes, Stages};
 pub use config::Sections;

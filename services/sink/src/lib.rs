@@ -27,6 +27,7 @@ use prop3d_stage::StatsReporter;
 use prop3d_telemetry::{LatencyRecorder, Summary};
 
 pub mod ledger;
+pub mod viz;
 pub use ledger::Ledger;
 
 /// `[sink]` of a pipeline file.
@@ -42,6 +43,9 @@ pub struct SinkConfig {
     pub per_frame: bool,
     /// Print the summary table this often (seconds; 0 = only at exit).
     pub summary_every_s: f64,
+    /// Pictures: the sink writes `latency.png` (latency over time) here at the end of the run, and
+    /// `prop3d run` starts the painter (`viz`), which draws every frame it gets as `<id>.png`.
+    pub viz: Option<PathBuf>,
 }
 
 impl Default for SinkConfig {
@@ -51,6 +55,7 @@ impl Default for SinkConfig {
             input: "auto".into(),
             per_frame: true,
             summary_every_s: 10.0,
+            viz: None,
         }
     }
 }
@@ -122,7 +127,16 @@ pub struct Report {
     line: String,
     /// Every source frame's fate.
     pub ledger: Ledger,
+    /// Per frame, when `[sink] viz` asks for the latency plot: sensor time, end-to-end and each stage's
+    /// busy time (ns), in arrival order; allocated once, bounded.
+    timeline: Option<Vec<TimelineRow>>,
 }
+
+/// One frame of the latency timeline: sensor time, end-to-end, busy time per stage (ns; 0: not seen).
+type TimelineRow = (u64, u64, [u64; 6]);
+
+/// Frames the latency timeline keeps (a longer run plots its first ones).
+pub const TIMELINE_FRAMES: usize = 1 << 16;
 
 impl Default for Report {
     fn default() -> Self {
@@ -141,7 +155,38 @@ impl Report {
             received: 0,
             line: String::with_capacity(512),
             ledger: Ledger::in_memory(),
+            timeline: None,
         }
+    }
+
+    /// Keeps each frame's latencies from now on, for [`Report::latency_chart`].
+    pub fn keep_timeline(&mut self) {
+        self.timeline = Some(Vec::with_capacity(TIMELINE_FRAMES));
+    }
+
+    /// Latency over time (end-to-end and each stage seen), from [`Report::keep_timeline`] on.
+    pub fn latency_chart(&self, title: &str) -> Option<prop3d_viz::Chart> {
+        let rows = self.timeline.as_ref().filter(|t| !t.is_empty())?;
+        let t0 = rows.iter().map(|r| r.0).min().unwrap_or(0);
+        let secs = |t: u64| t.saturating_sub(t0) as f64 / 1e9;
+        let ms = |ns: u64| ns as f64 / 1e6;
+        let mut series = vec![prop3d_viz::ChartSeries {
+            name: "end-to-end".into(),
+            points: rows.iter().map(|r| (secs(r.0), ms(r.1))).collect(),
+        }];
+        for (k, stage) in StageId::ALL.iter().enumerate() {
+            if self.stage_seen[k] {
+                series.push(prop3d_viz::ChartSeries {
+                    name: stage.name().into(),
+                    points: rows
+                        .iter()
+                        .filter(|r| r.2[k] > 0)
+                        .map(|r| (secs(r.0), ms(r.2[k])))
+                        .collect(),
+                });
+            }
+        }
+        Some(prop3d_viz::latency_chart(title, series))
     }
 
     /// Frames received.
@@ -156,6 +201,7 @@ impl Report {
         self.e2e.record(e2e);
         let stamps = frame.stamps();
         let mut hops = 0u64;
+        let mut busy_by_stage = [0u64; 6];
         self.line.clear();
         let id = if frame.sample_id == FrameHeader::LIVE {
             frame.frame_id
@@ -173,12 +219,18 @@ impl Report {
                 let k = stage as usize - 1;
                 self.stages[k].record(busy);
                 self.stage_seen[k] = true;
+                busy_by_stage[k] = busy.max(1);
                 let _ = write!(self.line, " {} {:.3}", stage.name(), busy as f64 / 1e6);
             }
             let next_received = stamps.get(i + 1).map_or(received_ns, |n| n.received_ns);
             hops += next_received.saturating_sub(s.published_ns);
         }
         self.hops.record(hops);
+        if let Some(t) = self.timeline.as_mut()
+            && t.len() < t.capacity()
+        {
+            t.push((frame.sensor_ts_ns, e2e, busy_by_stage));
+        }
         let _ = write!(self.line, " | ipc {:.3} ms", hops as f64 / 1e6);
         &self.line
     }
@@ -384,6 +436,11 @@ fn run_typed<M: Message>(
     let ledger_sub = bus.subscriber(prop3d_bus::LEDGER)?;
     let mut stats = StatsReporter::new(bus, StageId::Sink, instance)?;
     let mut report = Report::new();
+    if let Some(v) = &cfg.viz {
+        std::fs::create_dir_all(v)
+            .with_context(|| format!("creating the picture directory {}", v.display()))?;
+        report.keep_timeline();
+    }
     let dir = prop3d_config::run_dir(bus.prefix());
     // Created 0750, or checked to be this user's alone (a systemd stage unit makes it itself).
     prop3d_config::rundir::ensure(&dir)?;
@@ -467,6 +524,18 @@ fn run_typed<M: Message>(
     let mut out = std::io::stdout().lock();
     let _ = write!(out, "{}", report.summary(&report.ledger.counts()));
     let _ = out.flush();
+    if let Some(v) = &cfg.viz
+        && let Some(chart) = report.latency_chart(&format!(
+            "latency per frame at the sink, {} frames",
+            report.received()
+        ))
+    {
+        let path = v.join("latency.png");
+        match chart.write_png(&path) {
+            Ok(()) => tracing::info!(path = %path.display(), "latency plot written"),
+            Err(e) => tracing::error!("latency plot: {e}"),
+        }
+    }
     tracing::info!(received = report.received(), "sink finished");
     Ok(())
 }
@@ -480,6 +549,12 @@ pub fn resolve_config(file: &ConfigFile, o: &Overrides) -> anyhow::Result<(SinkC
         && let Some(base) = file.path().parent()
     {
         cfg.output = Some(base.join(dir));
+    }
+    if let Some(dir) = &cfg.viz
+        && dir.is_relative()
+        && let Some(base) = file.path().parent()
+    {
+        cfg.viz = Some(base.join(dir));
     }
     if let Some(d) = &o.output {
         cfg.output = Some(d.clone());

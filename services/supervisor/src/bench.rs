@@ -12,7 +12,7 @@
 //!   stage, per delivered frame over the window from the first delivered frame to the stop (so that
 //!   start-up, such as loading the ONNX model, is not charged to frames).
 //!
-//! It prints a table per run and writes `bench.json` and two SVG plots per run (end-to-end latency over
+//! It prints a table per run and writes `bench.json` and two plots per run, SVG and PNG (end-to-end latency over
 //! time, CPU per stage over time) into `--out`. It asserts no time: the numbers are for the user to read.
 
 use std::io::{BufRead, BufReader};
@@ -679,6 +679,7 @@ pub fn run(a: &BenchArgs) -> anyhow::Result<ExitCode> {
             let path = a.out.join(format!("{stem}-{what}.svg"));
             std::fs::write(&path, p.to_svg())
                 .with_context(|| format!("writing {}", path.display()))?;
+            p.write_png(&path.with_extension("png"))?;
         }
         runs.push(r);
     }

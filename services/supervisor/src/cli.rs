@@ -43,7 +43,7 @@ pub enum Command {
     Swap(SwapArgs),
     /// Benchmark the pipeline on this machine: the split pipeline at each of `--rates` (and the processors
     /// in one process with `--in-process`) for `--duration` seconds each; prints latency, the ledger and
-    /// CPU per stage per delivered frame, and writes bench.json and SVG plots into `--out`.
+    /// CPU per stage per delivered frame, and writes bench.json and plots (SVG, PNG) into `--out`.
     Bench(crate::bench::BenchArgs),
     /// Run one stage process (what `prop3d run` spawns; systemd units may use it too).
     #[command(hide = true)]
@@ -63,6 +63,9 @@ pub enum Command {
     /// Detections of a frame (or a split): depth, ground, proposals and CNN scoring in one process,
     /// written as KITTI result files.
     Detect(prop3d_pipeline::detect::DetectArgs),
+    /// Pictures of frames (`<out>/<id>.png`): boxes on the left image and a bird's-eye view with the
+    /// cloud, the ground plane and a range grid; detections run here, or given as KITTI result files.
+    View(prop3d_pipeline::view::ViewArgs),
     /// Learn a model file under deploy/models/.
     #[command(subcommand)]
     Train(TrainCmd),
@@ -113,6 +116,11 @@ pub struct RunArgs {
     /// nothing is skipped (frame-by-frame comparisons, evaluation through the pipeline).
     #[arg(long)]
     pub lockstep: bool,
+    /// Pictures into DIR (overrides `[sink] viz`): `<id>.png` per frame (boxes on the image and a
+    /// bird's-eye view, drawn by a painter process beside the pipeline, or after each frame with
+    /// --in-process) and `latency.png` at the end.
+    #[arg(long, value_name = "DIR")]
+    pub viz: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -171,6 +179,8 @@ pub fn run_stage(name: &str, args: &StageArgs) -> anyhow::Result<()> {
         "proposals" => prop3d_proposals::daemon::run(args),
         "scoring" => prop3d_scoring::daemon::run(args),
         "sink" => prop3d_sink::main(args, &prop3d_sink::Overrides::default()),
+        // Not a pipeline stage: the picture painter `run --viz` starts beside the stages.
+        "viz" => prop3d_sink::viz::run(args),
         other => anyhow::bail!("unknown stage {other:?} (known: {})", STAGES.join(", ")),
     }
 }
@@ -196,6 +206,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Proposals(a) => prop3d_pipeline::proposals::run(&a).map(|()| ExitCode::SUCCESS),
         Command::Detect(a) => prop3d_pipeline::detect::run(&a).map(|()| ExitCode::SUCCESS),
+        Command::View(a) => prop3d_pipeline::view::run(&a).map(|()| ExitCode::SUCCESS),
         Command::Train(t) => {
             match t {
                 TrainCmd::Ground(a) => {

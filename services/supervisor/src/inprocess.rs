@@ -61,6 +61,20 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     let mut e2e = LatencyRecorder::new(n.max(1));
     let mut ok = 0u64;
     let mut rejected = 0u64;
+    // `--viz` / `[sink] viz`: a picture after each frame (outside the timed stages), latency.png at the end.
+    let (sink_cfg, _) = prop3d_sink::resolve_config(&file, &prop3d_sink::Overrides::default())?;
+    let mut viz = match &sink_cfg.viz {
+        Some(dir) if stages.scoring => {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            Some((
+                dir.clone(),
+                prop3d_viz::FramePainter::new(prop3d_viz::Options::default())?,
+            ))
+        }
+        _ => None,
+    };
+    let mut timeline: Vec<(f64, [u64; 5])> = Vec::with_capacity(if sink_cfg.viz.is_some() { n } else { 0 });
+    let t_start = Instant::now();
     for f in frames.iter().cycle().take(n) {
         let t0 = Instant::now();
         let mut t_depth = 0u64;
@@ -105,6 +119,18 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                     }
                 }
                 println!("{line}");
+                if sink_cfg.viz.is_some() {
+                    timeline.push((
+                        t0.duration_since(t_start).as_secs_f64(),
+                        [dt, t_depth, t_ground, t_proposals, t_scoring],
+                    ));
+                }
+                if let Some((dir, painter)) = viz.as_mut() {
+                    let path = dir.join(format!("{}.png", f.id));
+                    if let Err(e) = prop3d_pipeline::view::paint(painter, &pipeline, &f.id, &[], &path) {
+                        tracing::warn!(frame = %f.id, "no picture: {e:#}");
+                    }
+                }
             }
             Err(e) => {
                 rejected += 1;
@@ -136,5 +162,28 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         );
     }
     println!("frames: published {ok}, received {ok}, skipped 0, lost 0, rejected {rejected}");
+    if let Some(dir) = &sink_cfg.viz
+        && !timeline.is_empty()
+    {
+        let names = ["end-to-end", "depth", "ground", "proposals", "scoring"];
+        let on = [true, stages.depth, stages.ground, stages.proposals, stages.scoring];
+        let series = (0..5)
+            .filter(|&k| on[k])
+            .map(|k| prop3d_viz::ChartSeries {
+                name: names[k].into(),
+                points: timeline
+                    .iter()
+                    .map(|(t, v)| (*t, v[k] as f64 / 1e6))
+                    .collect(),
+            })
+            .collect();
+        let chart = prop3d_viz::latency_chart(
+            &format!("latency per frame, in-process, {ok} frames"),
+            series,
+        );
+        let path = dir.join("latency.png");
+        chart.write_png(&path)?;
+        println!("pictures in {}", dir.display());
+    }
     Ok(ExitCode::SUCCESS)
 }

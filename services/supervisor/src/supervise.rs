@@ -220,6 +220,9 @@ pub fn effective_config(a: &RunArgs) -> anyhow::Result<(toml::Table, PathBuf)> {
     if let Some(o) = &a.output {
         sink.insert("output".into(), path_value(o));
     }
+    if let Some(v) = &a.viz {
+        sink.insert("viz".into(), path_value(v));
+    }
     table.insert("pipeline".into(), toml::Value::Table(pipeline));
     table.insert("source".into(), toml::Value::Table(source));
     table.insert("sink".into(), toml::Value::Table(sink));
@@ -1107,6 +1110,8 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     );
 
     describe_partial(&pipeline.stages, &prefix);
+    // `[sink] viz`: the painter, started before the stages so that it subscribes before any frame.
+    let mut painter = start_painter(&user_view, &pipeline, &config_path, &prefix)?;
     // Downstream first.
     let start_result = (|| -> anyhow::Result<()> {
         for k in (0..stages.len()).rev() {
@@ -1120,6 +1125,9 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     if let Err(e) = start_result {
         for s in stages.iter_mut() {
             stop(s, Duration::from_secs(2));
+        }
+        if let Some(p) = painter.as_mut() {
+            stop(p, Duration::from_secs(2));
         }
         bus.cleanup_dead_nodes();
         return Err(e);
@@ -1285,6 +1293,9 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
     for s in stages.iter_mut().filter(|s| s.name != "source") {
         stop(s, Duration::from_secs(5));
     }
+    if let Some(p) = painter.as_mut() {
+        stop(p, Duration::from_secs(5));
+    }
     absorb(&telemetry, &mut latest);
     write_status(&dir, &pipeline, &prefix, &stages, &latest);
     bus.cleanup_dead_nodes();
@@ -1301,6 +1312,47 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         .map(|t| t.ledger)
         .unwrap_or_default();
     Ok(run_exit_code(&ledger, exit == prop3d_bus::LoopExit::Signal))
+}
+
+/// The picture painter (`prop3d stage viz`, prop3d_sink::viz) when `[sink] viz` is set and the pipeline
+/// has depth frames and detections to draw; it is no stage (not watched, not restarted, not in the
+/// ledger), and stops after the stages.
+fn start_painter(
+    file: &ConfigFile,
+    pipeline: &PipelineSection,
+    config: &Path,
+    prefix: &str,
+) -> anyhow::Result<Option<Stage>> {
+    let (sink, _) = prop3d_sink::resolve_config(file, &prop3d_sink::Overrides::default())?;
+    let Some(dir) = sink.viz else {
+        return Ok(None);
+    };
+    let has = |n: &str| pipeline.stages.iter().any(|s| s == n);
+    if !(has("depth") && has("scoring")) {
+        tracing::warn!(
+            dir = %dir.display(),
+            "[sink] viz: no per-frame pictures without depth and scoring stages (latency.png only)"
+        );
+        return Ok(None);
+    }
+    let launch = Launch {
+        config: config.to_path_buf(),
+        exec: None,
+    };
+    let child = spawn("viz", &launch, prefix)?;
+    tracing::info!(pid = child.id(), dir = %dir.display(), "picture painter started");
+    Ok(Some(Stage {
+        name: "viz".into(),
+        launch,
+        child: Some(child),
+        started: Instant::now(),
+        restarts: 0,
+        backoff: Duration::ZERO,
+        restart_at: None,
+        finished: false,
+        last_exit: None,
+        stats: None,
+    }))
 }
 
 /// `prop3d run` fails when the run delivered nothing, or rejected every frame: a pipeline that cannot

@@ -92,6 +92,7 @@ fn install_stages_a_tree_that_runs_end_to_end_and_uninstalls_to_nothing() {
         "usr/lib/prop3d/libonnxruntime_providers_shared.so",
         "usr/share/doc/prop3d/LICENSE",
         "usr/share/doc/prop3d/THIRD_PARTY_NOTICES",
+        "usr/share/doc/prop3d/dejavu/LICENSE",
         "usr/share/doc/prop3d/onnxruntime/LICENSE",
         "usr/share/doc/prop3d/onnxruntime/ThirdPartyNotices.txt",
         "usr/share/prop3d/models/scoring-rgb-v1.onnx",

@@ -195,6 +195,7 @@ pub const PATH_KEYS: &[(&str, &str, PathKind)] = &[
     ("source", "dataset", PathKind::Data),
     ("source", "ids", PathKind::Data),
     ("sink", "output", PathKind::Near),
+    ("sink", "viz", PathKind::Near),
     ("scoring", "model", PathKind::Data),
     ("scoring", "ort_library", PathKind::Near),
     ("ground", "model", PathKind::Data),

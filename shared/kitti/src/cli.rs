@@ -1,5 +1,5 @@
 //! `prop3d eval`: the KITTI object evaluation (and, with `--proposals`, the paper's proposal recall) as a
-//! command: a table on stdout, a JSON file and SVG plots.
+//! command: a table on stdout, a JSON file and plots (SVG and PNG).
 
 use crate::eval::detection::{Difficulty, Metric, N_SAMPLE_PTS, evaluate_detections};
 use crate::eval::proposals::{ProposalFrame, evaluate_proposals, proposal_json, proposal_table};
@@ -23,7 +23,7 @@ pub struct EvalArgs {
     /// Write the metrics as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
-    /// Write SVG plots into this folder (created if needed).
+    /// Write the plots into this folder (created if needed), each as SVG and PNG.
     #[arg(long)]
     pub plots: Option<PathBuf>,
     /// Evaluate the results as 3D object proposals (oracle recall, AR) instead of detections.
@@ -93,7 +93,11 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     if !out.plots.is_empty()
         && let Some(d) = &args.plots
     {
-        println!("{} plots written to {}", out.plots.len(), d.display());
+        println!(
+            "{} plots written to {} (SVG and PNG)",
+            out.plots.len() / 2,
+            d.display()
+        );
     }
     Ok(())
 }
@@ -105,6 +109,10 @@ fn write_plots(dir: &Path, plots: Vec<(String, Plot)>) -> anyhow::Result<Vec<Pat
         let path = dir.join(format!("{name}.svg"));
         std::fs::write(&path, p.to_svg()).with_context(|| format!("writing {}", path.display()))?;
         out.push(path);
+        // The same figure as PNG, for viewers without SVG.
+        let png = dir.join(format!("{name}.png"));
+        p.write_png(&png)?;
+        out.push(png);
     }
     Ok(out)
 }

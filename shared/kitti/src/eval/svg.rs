@@ -1,5 +1,5 @@
 //! Hand-written SVG line plots (no plotting crate): the devkit's precision-recall figures and the paper's
-//! recall figures.
+//! recall figures; [`Plot::write_png`] draws the same figure as PNG (prop3d-viz).
 
 use std::fmt::Write as _;
 
@@ -199,6 +199,34 @@ impl Plot {
         }
         s.push_str("</svg>\n");
         s
+    }
+}
+
+impl Plot {
+    /// The same figure for the PNG renderer (`prop3d_viz::plot`).
+    pub fn to_chart(&self) -> prop3d_viz::Chart {
+        prop3d_viz::Chart {
+            title: self.title.clone(),
+            x_label: self.x_label.clone(),
+            y_label: self.y_label.clone(),
+            x_range: self.x_range,
+            y_range: self.y_range,
+            log_x: self.log_x,
+            legend_bottom: self.legend_bottom,
+            series: self
+                .series
+                .iter()
+                .map(|s| prop3d_viz::ChartSeries {
+                    name: s.name.clone(),
+                    points: s.points.clone(),
+                })
+                .collect(),
+        }
+    }
+
+    /// Writes the plot as a PNG file (the SVG's figure, rasterised at twice its size).
+    pub fn write_png(&self, path: &std::path::Path) -> Result<(), prop3d_viz::VizError> {
+        self.to_chart().write_png(path)
     }
 }
 
