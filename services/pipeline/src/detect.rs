@@ -129,7 +129,9 @@ pub fn run(a: &DetectArgs) -> Result<()> {
     let mut painter = match &a.viz {
         Some(p) => {
             std::fs::create_dir_all(p).with_context(|| format!("creating {}", p.display()))?;
-            Some(prop3d_viz::FramePainter::new(prop3d_viz::Options::default())?)
+            Some(prop3d_viz::FramePainter::new(
+                prop3d_viz::Options::default(),
+            )?)
         }
         None => None,
     };

@@ -98,7 +98,16 @@ fn a_labelled_box_is_drawn_in_its_class_colour_where_it_projects() {
         let c = o.box3d.corners();
         let mut checked = 0;
         let mut hit = 0;
-        for (a, b) in [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (6, 7), (0, 4), (2, 6)] {
+        for (a, b) in [
+            (0, 1),
+            (1, 2),
+            (2, 3),
+            (3, 0),
+            (4, 5),
+            (6, 7),
+            (0, 4),
+            (2, 6),
+        ] {
             let Some((p, q)) = project_edge(&f.calib, c[a], c[b]) else {
                 continue;
             };
@@ -147,7 +156,11 @@ fn a_labelled_box_is_drawn_in_its_class_colour_where_it_projects() {
     for y in (5..f.image.height - 5).step_by(37) {
         for x in (5..f.image.width - 5).step_by(41) {
             if clear(x, y) {
-                assert_eq!(r.canvas().pixel(ox + x, oy + y), Some(img(x, y)), "({x}, {y})");
+                assert_eq!(
+                    r.canvas().pixel(ox + x, oy + y),
+                    Some(img(x, y)),
+                    "({x}, {y})"
+                );
                 compared += 1;
             }
         }
@@ -255,7 +268,9 @@ fn view_draws_result_files_and_names_bad_input() {
     let mut a = args(sample().join("000107"), &out);
     a.results = Some(results.clone());
     run(&a).expect("prop3d view --results");
-    let png = image::open(out.join("000107.png")).expect("a PNG").to_rgb8();
+    let png = image::open(out.join("000107.png"))
+        .expect("a PNG")
+        .to_rgb8();
     let l = prop3d_viz::Layout::new(1242, 375, &Options::default());
     assert_eq!((png.width(), png.height()), (l.width, l.height));
     // The first labelled car's bottom-front edge, in the car colour, in the written file too.

@@ -48,11 +48,7 @@ pub fn run(args: &StageArgs) -> anyhow::Result<()> {
     let mut written = 0u64;
     tracing::info!(dir = %dir.display(), "painter ready");
     prop3d_bus::wait_loop(
-        &[
-            detections.listener(),
-            depth.listener(),
-            ground.listener(),
-        ],
+        &[detections.listener(), depth.listener(), ground.listener()],
         Duration::from_millis(200),
         |_| {
             while let Ok(Some(g)) = ground.receive() {

@@ -73,7 +73,8 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         }
         _ => None,
     };
-    let mut timeline: Vec<(f64, [u64; 5])> = Vec::with_capacity(if sink_cfg.viz.is_some() { n } else { 0 });
+    let mut timeline: Vec<(f64, [u64; 5])> =
+        Vec::with_capacity(if sink_cfg.viz.is_some() { n } else { 0 });
     let t_start = Instant::now();
     for f in frames.iter().cycle().take(n) {
         let t0 = Instant::now();
@@ -127,7 +128,9 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
                 }
                 if let Some((dir, painter)) = viz.as_mut() {
                     let path = dir.join(format!("{}.png", f.id));
-                    if let Err(e) = prop3d_pipeline::view::paint(painter, &pipeline, &f.id, &[], &path) {
+                    if let Err(e) =
+                        prop3d_pipeline::view::paint(painter, &pipeline, &f.id, &[], &path)
+                    {
                         tracing::warn!(frame = %f.id, "no picture: {e:#}");
                     }
                 }
@@ -166,7 +169,13 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         && !timeline.is_empty()
     {
         let names = ["end-to-end", "depth", "ground", "proposals", "scoring"];
-        let on = [true, stages.depth, stages.ground, stages.proposals, stages.scoring];
+        let on = [
+            true,
+            stages.depth,
+            stages.ground,
+            stages.proposals,
+            stages.scoring,
+        ];
         let series = (0..5)
             .filter(|&k| on[k])
             .map(|k| prop3d_viz::ChartSeries {

@@ -73,7 +73,10 @@ fn run_viz_paints_frames_beside_the_split_pipeline_and_plots_latency() {
         .map(|e| e.file_name().to_string_lossy().into_owned())
         .filter(|n| n.starts_with("0000") && n.ends_with(".png"))
         .collect();
-    assert!(!frames.is_empty(), "no frame pictures: {frames:?}\n{stderr}");
+    assert!(
+        !frames.is_empty(),
+        "no frame pictures: {frames:?}\n{stderr}"
+    );
     for f in &frames {
         let (w, h) = png_size(&viz.join(f));
         assert!(w > 1000 && h > 300, "{f}: {w}x{h}");

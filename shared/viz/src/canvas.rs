@@ -62,7 +62,9 @@ impl Pen {
     fn stroke(&self) -> Stroke {
         Stroke {
             width: self.width,
-            dash: self.dash.and_then(|(a, b)| StrokeDash::new(vec![a, b], 0.0)),
+            dash: self
+                .dash
+                .and_then(|(a, b)| StrokeDash::new(vec![a, b], 0.0)),
             ..Stroke::default()
         }
     }
@@ -88,7 +90,8 @@ impl std::fmt::Debug for Canvas {
 impl Canvas {
     /// A `width x height` canvas filled with `background`.
     pub fn new(width: u32, height: u32, background: Rgba) -> Result<Self, VizError> {
-        let mut pixmap = Pixmap::new(width, height).ok_or(VizError::CanvasSize { width, height })?;
+        let mut pixmap =
+            Pixmap::new(width, height).ok_or(VizError::CanvasSize { width, height })?;
         let font = FontRef::try_from_slice(FONT).map_err(|_| VizError::Font)?;
         pixmap.fill(tiny_skia::Color::from_rgba8(
             background.0,
@@ -235,8 +238,12 @@ impl Canvas {
     /// A filled axis-aligned rectangle.
     pub fn fill_rect(&mut self, x: f32, y: f32, w: f32, h: f32, c: Rgba) {
         if let Some(r) = Rect::from_xywh(x, y, w, h) {
-            self.pixmap
-                .fill_rect(r, &c.paint(), Transform::identity(), self.clip.as_ref().map(|c| &c.0));
+            self.pixmap.fill_rect(
+                r,
+                &c.paint(),
+                Transform::identity(),
+                self.clip.as_ref().map(|c| &c.0),
+            );
         }
     }
 
@@ -286,7 +293,15 @@ impl Canvas {
     /// `text` with its top-left corner at `(x, y)`, `size` px high.
     pub fn text(&mut self, x: f32, y: f32, size: f32, c: Rgba, text: &str) {
         let clip = self.clip.as_ref().map(|c| c.1);
-        draw_text(&mut self.pixmap.as_mut(), &self.font, clip, (x, y), size, c, text);
+        draw_text(
+            &mut self.pixmap.as_mut(),
+            &self.font,
+            clip,
+            (x, y),
+            size,
+            c,
+            text,
+        );
     }
 
     /// `text` on a filled box (a label), top-left at `(x, y)`; returns the box width.

@@ -80,7 +80,8 @@ impl FramePainter {
             reason: e.to_string(),
         })?;
         let h = view.header;
-        let channels = PixelFormat::from_u32(h.image_format).map_or(0, PixelFormat::channels) as u32;
+        let channels =
+            PixelFormat::from_u32(h.image_format).map_or(0, PixelFormat::channels) as u32;
         if view.image.is_empty() || channels == 0 {
             return Err(VizError::Frame {
                 id: f.id.to_string(),
@@ -88,12 +89,13 @@ impl FramePainter {
             });
         }
         let c = &h.calib;
-        let calib = Calibration::from_arrays(&c.p2, &c.p3, &c.r0_rect, &c.tr_velo_to_cam).map_err(
-            |e| VizError::Frame {
-                id: f.id.to_string(),
-                reason: format!("calibration: {e}"),
-            },
-        )?;
+        let calib =
+            Calibration::from_arrays(&c.p2, &c.p3, &c.r0_rect, &c.tr_velo_to_cam).map_err(|e| {
+                VizError::Frame {
+                    id: f.id.to_string(),
+                    reason: format!("calibration: {e}"),
+                }
+            })?;
         let (points, cloud) = match f.cloud {
             Cloud::Stereo => (view.stereo_points, "stereo"),
             Cloud::Lidar => (view.lidar_points, "LIDAR"),

@@ -136,7 +136,13 @@ impl Chart {
             Pen::solid(BLACK, 2.0),
         );
         let w = c.text_width(&self.x_label, 22.0);
-        c.text((x0 + x1) / 2.0 - w / 2.0, H - 50.0, 22.0, BLACK, &self.x_label);
+        c.text(
+            (x0 + x1) / 2.0 - w / 2.0,
+            H - 50.0,
+            22.0,
+            BLACK,
+            &self.x_label,
+        );
         // The y label, written vertically a character at a time (no rotated text).
         let n = self.y_label.chars().count() as f32;
         let mut y = (y0 + y1) / 2.0 - n * 22.0 / 2.0;
@@ -145,7 +151,12 @@ impl Chart {
             c.text(12.0, y, 20.0, BLACK, ch.encode_utf8(&mut b));
             y += 22.0;
         }
-        c.set_clip(Some((x0 as u32, y1 as u32, (x1 - x0) as u32 + 1, (y0 - y1) as u32 + 1)));
+        c.set_clip(Some((
+            x0 as u32,
+            y1 as u32,
+            (x1 - x0) as u32 + 1,
+            (y0 - y1) as u32 + 1,
+        )));
         let mut piece: Vec<(f32, f32)> = Vec::new();
         for (i, s) in self.series.iter().enumerate() {
             let pen = Pen::solid(COLORS[i % COLORS.len()], 4.0);

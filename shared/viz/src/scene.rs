@@ -394,11 +394,7 @@ impl Renderer {
         let bottom = l.height as f32 - 16.0;
         let n_truth = s.objects.iter().filter(|o| o.truth).count();
         let n_det = s.objects.iter().filter(|o| !o.truth).count();
-        let n_drawn = self
-            .order
-            .iter()
-            .filter(|&&i| !s.objects[i].truth)
-            .count();
+        let n_drawn = self.order.iter().filter(|&&i| !s.objects[i].truth).count();
         self.line.clear();
         let _ = write!(
             self.line,
@@ -471,8 +467,12 @@ impl Renderer {
         let origin = l.bev_px(0.0, 0.0);
         let mut r = 10.0;
         while r <= far * 1.5 {
-            self.canvas
-                .circle(origin.0, origin.1, r as f32 * l.px_per_m, Pen::solid(GRID, 1.0));
+            self.canvas.circle(
+                origin.0,
+                origin.1,
+                r as f32 * l.px_per_m,
+                Pen::solid(GRID, 1.0),
+            );
             r += 10.0;
         }
         let side = f64::from(self.opts.bev_side_m);
@@ -518,10 +518,7 @@ impl Renderer {
             };
             self.canvas.polyline(&poly, true, pen);
             let centre = l.bev_px(o.box3d.location[0], o.box3d.location[2]);
-            let front = (
-                (poly[0].0 + poly[1].0) / 2.0,
-                (poly[0].1 + poly[1].1) / 2.0,
-            );
+            let front = ((poly[0].0 + poly[1].0) / 2.0, (poly[0].1 + poly[1].1) / 2.0);
             self.canvas.line(centre, front, tick);
         }
         // Range labels and the legend.
@@ -530,8 +527,13 @@ impl Renderer {
             let (px, py) = l.bev_px(0.0, r);
             self.line.clear();
             let _ = write!(self.line, "{r:.0} m");
-            self.canvas
-                .text(px + 3.0, py - 14.0, 11.0, Rgba(255, 255, 255, 160), &self.line);
+            self.canvas.text(
+                px + 3.0,
+                py - 14.0,
+                11.0,
+                Rgba(255, 255, 255, 160),
+                &self.line,
+            );
             r += 10.0;
         }
         self.line.clear();
