@@ -237,10 +237,14 @@ impl Canvas {
 
     /// A filled axis-aligned rectangle.
     pub fn fill_rect(&mut self, x: f32, y: f32, w: f32, h: f32, c: Rgba) {
+        // Axis-aligned, so without anti-aliasing: tiny-skia 0.11's anti-aliased `fill_rect` trips a
+        // debug assertion on a rectangle with no whole pixel inside (scan/hairline_aa.rs).
         if let Some(r) = Rect::from_xywh(x, y, w, h) {
+            let mut paint = c.paint();
+            paint.anti_alias = false;
             self.pixmap.fill_rect(
                 r,
-                &c.paint(),
+                &paint,
                 Transform::identity(),
                 self.clip.as_ref().map(|c| &c.0),
             );
