@@ -52,7 +52,7 @@ pub enum Command {
     Record(crate::record::RecordArgs),
     /// Benchmark the pipeline on this machine: the split pipeline at each of `--rates` (and the processors
     /// in one process with `--in-process`) for `--duration` seconds each; prints latency, the ledger and
-    /// CPU per stage per delivered frame, and writes bench.json and SVG plots into `--out`.
+    /// CPU per stage per delivered frame, and writes bench.json and plots (SVG, PNG) into `--out`.
     Bench(crate::bench::BenchArgs),
     /// Run one stage process (what `prop3d run` spawns; systemd units may use it too).
     #[command(hide = true)]
@@ -75,6 +75,9 @@ pub enum Command {
     /// Look at the topics of a running pipeline: `list`, `echo <topic>`, `hz <topic>` (as `ros2 topic`).
     #[command(subcommand)]
     Topic(crate::topic::TopicCmd),
+    /// Pictures of frames (`<out>/<id>.png`): boxes on the left image and a bird's-eye view with the
+    /// cloud, the ground plane and a range grid; detections run here, or given as KITTI result files.
+    View(prop3d_pipeline::view::ViewArgs),
     /// Learn a model file under deploy/models/.
     #[command(subcommand)]
     Train(TrainCmd),
@@ -139,6 +142,11 @@ pub struct RunArgs {
     /// frame per stage process, flows from source to sink, dropped and lost frames, stage internals.
     #[arg(long, value_name = "FILE", conflicts_with = "in_process")]
     pub trace: Option<PathBuf>,
+    /// Pictures into DIR (overrides `[sink] viz`): `<id>.png` per frame (boxes on the image and a
+    /// bird's-eye view, drawn by a painter process beside the pipeline, or after each frame with
+    /// --in-process) and `latency.png` at the end.
+    #[arg(long, value_name = "DIR")]
+    pub viz: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -197,6 +205,8 @@ pub fn run_stage(name: &str, args: &StageArgs) -> anyhow::Result<()> {
         "proposals" => prop3d_proposals::daemon::run(args),
         "scoring" => prop3d_scoring::daemon::run(args),
         "sink" => prop3d_sink::main(args, &prop3d_sink::Overrides::default()),
+        // Not a pipeline stage: the picture painter `run --viz` starts beside the stages.
+        "viz" => prop3d_sink::viz::run(args),
         other => anyhow::bail!("unknown stage {other:?} (known: {})", STAGES.join(", ")),
     }
 }
@@ -224,6 +234,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Proposals(a) => prop3d_pipeline::proposals::run(&a).map(|()| ExitCode::SUCCESS),
         Command::Detect(a) => prop3d_pipeline::detect::run(&a).map(|()| ExitCode::SUCCESS),
+        Command::View(a) => prop3d_pipeline::view::run(&a).map(|()| ExitCode::SUCCESS),
         Command::Train(t) => {
             match t {
                 TrainCmd::Ground(a) => {
