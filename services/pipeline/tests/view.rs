@@ -94,6 +94,7 @@ fn a_labelled_box_is_drawn_in_its_class_colour_where_it_projects() {
     let mut bare = Renderer::new(Options::default()).expect("renderer");
     bare.render(&scene(&f, &[], &f.points)).expect("render");
     let car = Class::Car.color();
+    let mut judged = 0;
     for o in &cars {
         let c = o.box3d.corners();
         let mut checked = 0;
@@ -127,13 +128,18 @@ fn a_labelled_box_is_drawn_in_its_class_colour_where_it_projects() {
                 );
             }
         }
-        assert!(checked >= 4, "too few visible edges of {:?}", o.box3d);
+        if checked < 4 {
+            // A car truncated by the image border (000107 has one 4 m away at the right edge).
+            continue;
+        }
+        judged += 1;
         assert!(
             hit * 4 >= checked * 3,
             "{hit} of {checked} projected edges of {:?} in the car colour",
             o.box3d
         );
     }
+    assert!(judged >= 2, "only {judged} cars with enough visible edges");
     // Far from every box the image is the photo, unchanged.
     let img = |x: u32, y: u32| {
         let i = ((y * f.image.width + x) * f.image.channels) as usize;
