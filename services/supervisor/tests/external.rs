@@ -766,6 +766,8 @@ fn python_stage_swapped_in_and_out_loses_no_frame() {
 /// sink accounts for every frame with none lost; `memory_max` caps it too.
 #[test]
 fn python_stage_at_rate_max_reports_every_frame_it_skips() {
+    // The admission bound off (`max_in_flight = 0`): at rate max the source would otherwise wait for
+    // room, and the stage would have nothing to skip.
     let Some(py) = python_command("python_stage_at_rate_max_reports_every_frame_it_skips") else {
         return;
     };
@@ -775,6 +777,7 @@ fn python_stage_at_rate_max_reports_every_frame_it_skips() {
     let config = format!(
         "[pipeline]\nmode = \"stereo\"\nstages = [\"source\", \"depth\", \"sink\"]\n\
          [source]\ndataset = {}\nlayout = \"odometry\"\nrate = \"max\"\nloop = true\nmax_frames = 60\n\
+         max_in_flight = 0\n\
          [sink]\nper_frame = true\nsummary_every_s = 0.0\n\
          [stages.depth]\nexec = {}\nmemory_max = \"4G\"\n",
         sample("odometry"),
