@@ -168,9 +168,11 @@ pub fn stereo(data: &[u8]) {
     let n = h.width as usize * h.height as usize * format.channels();
     assert_eq!(v.left.len(), n);
     assert_eq!(v.right.len(), if h.has_right() { n } else { 0 });
-    assert!(
-        h.calib.focal_px() > 0.0 && h.calib.baseline_m() > 0.0 && h.calib.baseline_m().is_finite()
-    );
+    assert!(h.calib.focal_px() > 0.0);
+    // A left image alone (LIDAR mode) needs no stereo baseline; a pair does.
+    if h.has_right() {
+        assert!(h.calib.baseline_m() > 0.0 && h.calib.baseline_m().is_finite());
+    }
     let _ = sum(v.left) + sum(v.right);
 }
 
