@@ -870,11 +870,7 @@ impl Source {
             if prop3d_bus::shutdown_requested() {
                 return false;
             }
-            if let Some(sub) = &self.ledger_sub {
-                let _ = sub
-                    .listener()
-                    .timed_wait(|_| {}, Duration::from_millis(100));
-            }
+            self.block_on_ledger();
         }
         true
     }
@@ -897,45 +893,22 @@ impl Source {
         }
     }
 
-    /// End of the replay with a sink in the pipeline: stays (its publishers alive) until the sink has
-    /// accounted for every frame this source numbered, up to `lockstep_timeout_s` or a shutdown request,
-    /// blocked on the ledger's event.
-    fn wait_until_accounted(&mut self) {
-        if !self.cfg.has_sink || self.ledger_sub.is_none() {
-            return;
-        }
-        let deadline = now_ns() + (self.cfg.lockstep_timeout_s * 1e9) as u64;
-        loop {
-            self.read_accounted();
-            if self.accounted_end >= self.pos.seq || prop3d_bus::shutdown_requested() {
-                return;
-            }
-            if now_ns() >= deadline {
-                tracing::warn!(
-                    accounted = self.accounted_end,
-                    published = self.pos.seq,
-                    "the sink did not account for every frame in time; stopping anyway"
-                );
-                return;
-            }
-            if let Some(sub) = &self.ledger_sub {
-                let _ = sub
-                    .listener()
-                    .timed_wait(|_| {}, Duration::from_millis(100));
-            }
+    /// Blocks on the ledger's event (no busy polling), woken by every report, for at most 100 ms.
+    fn block_on_ledger(&self) {
+        if let Some(sub) = &self.ledger_sub {
+            let _ = sub
+                .listener()
+                .timed_wait(|_| {}, Duration::from_millis(100));
         }
     }
 
-    /// Lockstep: waits until the sink has accounted for source frame `seq` (delivered or dropped), up to
-    /// `lockstep_timeout_s`. Returns `false` on shutdown. Without lockstep: returns at once.
-    fn wait_for_sink(&mut self, seq: u64) -> bool {
-        if !self.cfg.lockstep || self.ledger_sub.is_none() {
-            return true;
-        }
+    /// Waits until the sink has accounted for every source frame below `end`, up to
+    /// `lockstep_timeout_s` (then warns, naming `what`, and goes on). Returns `false` on shutdown.
+    fn wait_accounted(&mut self, end: u64, what: &str) -> bool {
         let deadline = now_ns() + (self.cfg.lockstep_timeout_s * 1e9) as u64;
         loop {
             self.read_accounted();
-            if self.accounted_end > seq {
+            if self.accounted_end >= end {
                 return true;
             }
             if prop3d_bus::shutdown_requested() {
@@ -943,18 +916,31 @@ impl Source {
             }
             if now_ns() >= deadline {
                 tracing::warn!(
-                    seq,
-                    "lockstep: the sink did not account for the frame in time; going on"
+                    accounted = self.accounted_end,
+                    end,
+                    "the sink did not account for {what} in time; going on"
                 );
                 return true;
             }
-            // A blocking wait on the ledger's event (no busy polling), woken by every report.
-            if let Some(sub) = &self.ledger_sub {
-                let _ = sub
-                    .listener()
-                    .timed_wait(|_| {}, Duration::from_millis(100));
-            }
+            self.block_on_ledger();
         }
+    }
+
+    /// End of the replay with a sink in the pipeline: stays (its publishers alive) until the sink has
+    /// accounted for every frame this source numbered.
+    fn wait_until_accounted(&mut self) {
+        if self.cfg.has_sink && self.ledger_sub.is_some() {
+            self.wait_accounted(self.pos.seq, "every frame at the end of the replay");
+        }
+    }
+
+    /// Lockstep: waits until the sink has accounted for source frame `seq` (delivered or dropped).
+    /// Returns `false` on shutdown. Without lockstep: returns at once.
+    fn wait_for_sink(&mut self, seq: u64) -> bool {
+        if !self.cfg.lockstep || self.ledger_sub.is_none() {
+            return true;
+        }
+        self.wait_accounted(seq + 1, "the frame (lockstep)")
     }
 }
 
