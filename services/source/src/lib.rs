@@ -16,7 +16,11 @@
 //!
 //! Depends on: prop3d-frames, prop3d-bus, prop3d-kitti, prop3d-geometry, prop3d-config, prop3d-rosbag.
 
+pub mod driver;
+mod gate;
 pub mod mcap;
+
+use gate::Gate;
 
 use std::io::Read;
 use std::mem::MaybeUninit;
@@ -33,9 +37,10 @@ use prop3d_frames::{
 use prop3d_kitti::KittiError;
 use prop3d_stage::StatsReporter;
 
-/// The sample that ships with prop3d (KITTI odometry sequence 00, first 5 frames; object frame
-/// 000107): `sample/kitti` of the data folder (`<prefix>/share/prop3d` when installed, the repository's
-/// `deploy/` otherwise; see [`prop3d_config::models`]).
+/// The sample that ships with prop3d (four complete KITTI object val frames in `object-val`, the
+/// default; object frame 000107; odometry sequence 00, first 5 frames): `sample/kitti` of the data
+/// folder (`<prefix>/share/prop3d` when installed, the repository's `deploy/` otherwise; see
+/// [`prop3d_config::models`]).
 pub fn embedded_sample() -> PathBuf {
     prop3d_config::models::data_path("sample/kitti")
 }
@@ -55,10 +60,6 @@ pub enum Layout {
 /// (pipelining across the two cores of the reference machine) while no frame is started that would be
 /// dropped later (docs/benchmarks.md, "Admission at the source").
 pub const DEFAULT_MAX_IN_FLIGHT: u64 = 2;
-
-/// How long the admission bound waits for the sink to account for a frame before it lets one more frame
-/// in anyway (a sink that restarted, or a frame lost in a crash that the sink has not settled yet).
-const ADMISSION_STALL_NS: u64 = 2_000_000_000;
 
 /// `[source]` of a pipeline file.
 #[derive(Debug, Clone, PartialEq, serde::Deserialize)]
@@ -342,11 +343,7 @@ pub struct Source {
     /// Where the replay stands, kept across restarts of the source.
     pos: Position,
     /// Lockstep and the admission bound: the sink's answers.
-    ledger_sub: Option<prop3d_bus::Sub<prop3d_frames::LedgerMsg>>,
-    /// Every source frame below this is accounted for by the sink (as far as it has said).
-    accounted_end: u64,
-    /// When `accounted_end` last moved (or the bound last let a frame in on a stall), CLOCK_MONOTONIC ns.
-    accounted_moved_ns: u64,
+    gate: Gate,
     /// Calibration cache for the odometry layout (one file for the whole sequence).
     calib_cache: Option<(PathBuf, Calib)>,
     /// `layout = "mcap"`: the bag (then `frames` is empty).
@@ -390,11 +387,12 @@ impl Source {
         };
         let stats = StatsReporter::new(bus, StageId::Source, instance)?;
         let pos = Position::open(&prop3d_config::run_dir(bus.prefix()))?;
-        let ledger_sub = if cfg.lockstep || cfg.max_in_flight > 0 || cfg.has_sink {
-            Some(bus.subscriber(prop3d_bus::LEDGER)?)
-        } else {
-            None
-        };
+        let gate = Gate::new(
+            bus,
+            cfg.lockstep || cfg.max_in_flight > 0 || cfg.has_sink,
+            cfg.max_in_flight,
+            pos.seq,
+        )?;
         Ok(Self {
             cfg,
             mode,
@@ -406,10 +404,8 @@ impl Source {
             scratch: Vec::with_capacity(130_000 * 16),
             next_frame_id: now_ns() / 1000,
             calib_cache: None,
-            accounted_end: pos.seq,
-            accounted_moved_ns: now_ns(),
             pos,
-            ledger_sub,
+            gate,
             bag,
         })
     }
@@ -754,13 +750,13 @@ impl Source {
             }
             let i = (self.pos.index % n.max(1)) as usize;
             let seq = self.pos.seq;
-            if period_ns == 0 && !self.cfg.lockstep && !self.wait_for_room(seq) {
+            if period_ns == 0 && !self.cfg.lockstep && !self.gate.wait_for_room(seq) {
                 break;
             }
             // Saved before the frame goes out: a kill in between loses this number (the sink counts it
             // lost) but never publishes one twice.
             self.pos.advance();
-            if period_ns > 0 && !self.cfg.lockstep && !self.admit(seq) {
+            if period_ns > 0 && !self.cfg.lockstep && !self.gate.admit(seq) {
                 // The pipeline is full: this frame is skipped here, not decoded.
                 self.stats.stats_mut().skipped += 1;
                 let entries = [
@@ -838,109 +834,27 @@ impl Source {
         Ok(published)
     }
 
-    /// The admission bound: whether frame `seq` may enter (fewer than `max_in_flight` earlier frames in
-    /// flight). Reads the sink's `Accounted` reports that arrived meanwhile; never blocks.
-    fn admit(&mut self, seq: u64) -> bool {
-        let w = self.cfg.max_in_flight;
-        if w == 0 || self.ledger_sub.is_none() {
-            return true;
-        }
-        self.read_accounted();
-        if seq < self.accounted_end.saturating_add(w) {
-            return true;
-        }
-        let now = now_ns();
-        if now.saturating_sub(self.accounted_moved_ns) > ADMISSION_STALL_NS {
-            // No word from the sink for a while: let one more frame in rather than starve.
-            tracing::debug!(
-                seq,
-                accounted = self.accounted_end,
-                "admission: the sink is silent; admitting"
-            );
-            self.accounted_moved_ns = now;
-            return true;
-        }
-        false
-    }
-
-    /// Rate max: nothing arrives on its own, so a frame that finds the pipeline full waits for room
-    /// (blocked on the ledger's event) instead of being skipped. Returns `false` on shutdown.
-    fn wait_for_room(&mut self, seq: u64) -> bool {
-        while !self.admit(seq) {
-            if prop3d_bus::shutdown_requested() {
-                return false;
-            }
-            self.block_on_ledger();
-        }
-        true
-    }
-
-    /// Takes the sink's `Accounted` reports that arrived meanwhile into `accounted_end`; never blocks.
-    fn read_accounted(&mut self) {
-        let Some(sub) = &self.ledger_sub else {
-            return;
-        };
-        while let Ok(Some(r)) = sub.receive() {
-            if r.header().stage != StageId::Sink as u32 {
-                continue;
-            }
-            for e in r.payload() {
-                if e.kind == LedgerKind::Accounted as u32 && e.end_seq > self.accounted_end {
-                    self.accounted_end = e.end_seq;
-                    self.accounted_moved_ns = now_ns();
-                }
-            }
-        }
-    }
-
-    /// Blocks on the ledger's event (no busy polling), woken by every report, for at most 100 ms.
-    fn block_on_ledger(&self) {
-        if let Some(sub) = &self.ledger_sub {
-            let _ = sub
-                .listener()
-                .timed_wait(|_| {}, Duration::from_millis(100));
-        }
-    }
-
-    /// Waits until the sink has accounted for every source frame below `end`, up to
-    /// `lockstep_timeout_s` (then warns, naming `what`, and goes on). Returns `false` on shutdown.
-    fn wait_accounted(&mut self, end: u64, what: &str) -> bool {
-        let deadline = now_ns() + (self.cfg.lockstep_timeout_s * 1e9) as u64;
-        loop {
-            self.read_accounted();
-            if self.accounted_end >= end {
-                return true;
-            }
-            if prop3d_bus::shutdown_requested() {
-                return false;
-            }
-            if now_ns() >= deadline {
-                tracing::warn!(
-                    accounted = self.accounted_end,
-                    end,
-                    "the sink did not account for {what} in time; going on"
-                );
-                return true;
-            }
-            self.block_on_ledger();
-        }
-    }
-
     /// End of the replay with a sink in the pipeline: stays (its publishers alive) until the sink has
     /// accounted for every frame this source numbered.
     fn wait_until_accounted(&mut self) {
-        if self.cfg.has_sink && self.ledger_sub.is_some() {
-            self.wait_accounted(self.pos.seq, "every frame at the end of the replay");
+        if self.cfg.has_sink {
+            let end = self.pos.seq;
+            self.gate.wait_accounted(
+                end,
+                self.cfg.lockstep_timeout_s,
+                "every frame at the end of the replay",
+            );
         }
     }
 
     /// Lockstep: waits until the sink has accounted for source frame `seq` (delivered or dropped).
     /// Returns `false` on shutdown. Without lockstep: returns at once.
     fn wait_for_sink(&mut self, seq: u64) -> bool {
-        if !self.cfg.lockstep || self.ledger_sub.is_none() {
+        if !self.cfg.lockstep {
             return true;
         }
-        self.wait_accounted(seq + 1, "the frame (lockstep)")
+        self.gate
+            .wait_accounted(seq + 1, self.cfg.lockstep_timeout_s, "the frame (lockstep)")
     }
 }
 
@@ -948,14 +862,14 @@ impl Source {
 /// `<run dir>/source.state` so that a restarted source continues with the next sample and numbers its
 /// frames on without a gap.
 #[derive(Debug)]
-struct Position {
+pub(crate) struct Position {
     seq: u64,
     index: u64,
     file: std::fs::File,
 }
 
 impl Position {
-    fn open(dir: &Path) -> anyhow::Result<Self> {
+    pub(crate) fn open(dir: &Path) -> anyhow::Result<Self> {
         use std::os::unix::fs::FileExt;
         // Created 0750, or checked to be this user's alone (a systemd stage unit makes it itself).
         prop3d_config::rundir::ensure(dir)?;
@@ -980,7 +894,7 @@ impl Position {
         Ok(Self { seq, index, file })
     }
 
-    fn advance(&mut self) {
+    pub(crate) fn advance(&mut self) {
         use std::os::unix::fs::FileExt;
         self.seq += 1;
         self.index += 1;

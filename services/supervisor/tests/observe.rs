@@ -316,7 +316,7 @@ fn topic_tools_watch_a_running_pipeline() {
     let shown = text(&depth.stdout);
     assert!(depth.status.success(), "{shown}{}", text(&depth.stderr));
     assert!(
-        shown.contains("depth: stereo, disparity 1241x376"),
+        shown.contains("depth: stereo, disparity 1242x375"),
         "{shown}"
     );
 

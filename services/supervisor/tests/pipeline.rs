@@ -49,23 +49,20 @@ fn the_default_pipeline_runs_the_embedded_sample_as_separate_processes() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "stdout:\n{stdout}\nstderr:\n{stderr}");
     let (published, received, skipped, lost) = summary_counts(&stdout);
-    assert_eq!(published, 5, "{stdout}");
+    assert_eq!(published, 4, "{stdout}");
     assert_eq!(lost, 0, "{stdout}");
     // Frames are delivered or skipped by a stage that fell behind (newest wins; with two consumers of the
-    // depth frame, one frame can be skipped twice, so the counts need not add up to 5).
-    assert!((1..=5).contains(&received), "{stdout}");
+    // depth frame, one frame can be skipped twice, so the counts need not add up to 4).
+    assert!((1..=4).contains(&received), "{stdout}");
     assert!(
-        received == 5 || skipped > 0,
+        received == 4 || skipped > 0,
         "frames vanished without a count:\n{stdout}"
     );
     assert!(
         stdout.contains("end-to-end") && stdout.contains("stage depth"),
         "{stdout}"
     );
-    let frame_lines = stdout
-        .lines()
-        .filter(|l| l.starts_with("frame 0000"))
-        .count();
+    let frame_lines = stdout.lines().filter(|l| l.starts_with("frame 00")).count();
     assert_eq!(frame_lines as u64, received, "{stdout}");
     // Separate processes: the supervisor reported a distinct pid for each stage.
     assert!(
@@ -82,7 +79,50 @@ fn the_in_process_baseline_runs_the_same_sample() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}");
     let (published, received, _, _) = summary_counts(&stdout);
-    assert_eq!((published, received), (5, 5));
+    assert_eq!((published, received), (4, 4));
+}
+
+/// The bundled sample carries stereo and LIDAR for every frame: each mode of the embedded default
+/// delivers detections out of the box (issue 17, part 7), written as KITTI result files.
+#[test]
+fn every_mode_of_the_embedded_default_delivers_detections() {
+    for mode in ["lidar", "hybrid"] {
+        let dir = tempfile::tempdir().expect("tmp");
+        let results = dir.path().join("results");
+        let p = prefix(mode);
+        let out = run_to_end(
+            &[
+                "run",
+                "--bus-prefix",
+                &p,
+                "--mode",
+                mode,
+                "--lockstep",
+                "--max-frames",
+                "2",
+                "--output",
+                results.to_str().expect("utf8"),
+            ],
+            dir.path(),
+        );
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{mode}:\n{stdout}\n{stderr}");
+        assert_eq!(
+            summary_counts(&stdout),
+            (2, 2, 0, 0),
+            "{mode}: every frame delivered:\n{stdout}"
+        );
+        // The first two frames of the sample, each with at least one car found.
+        for id in ["000035", "000360"] {
+            let text = std::fs::read_to_string(results.join(format!("{id}.txt")))
+                .unwrap_or_else(|e| panic!("{mode}: {id}.txt: {e}\n{stderr}"));
+            assert!(
+                text.lines().any(|l| l.starts_with("Car ")),
+                "{mode}: no car in {id}.txt:\n{text}"
+            );
+        }
+    }
 }
 
 fn write(path: &Path, bytes: &[u8]) {

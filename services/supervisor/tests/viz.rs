@@ -66,7 +66,7 @@ fn run_viz_paints_frames_beside_the_split_pipeline_and_plots_latency() {
     assert!(stderr.contains("picture painter started"), "{stderr}");
     let (w, h) = png_size(&viz.join("latency.png"));
     assert_eq!((w, h), (960, 680));
-    // The embedded odometry frames are 000000, 000001, ...: in lockstep the painter sees both.
+    // The embedded frames are 000035, 000360, ...: in lockstep the painter sees both.
     let frames: Vec<_> = std::fs::read_dir(&viz)
         .expect("viz dir")
         .filter_map(|e| e.ok())
@@ -96,7 +96,7 @@ fn run_in_process_viz_paints_every_frame() {
         .expect("run");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
-    for f in ["000000.png", "000001.png", "latency.png"] {
+    for f in ["000035.png", "000360.png", "latency.png"] {
         assert!(viz.join(f).is_file(), "{f} missing");
     }
 }
