@@ -50,6 +50,10 @@ pub struct DetectArgs {
     /// Proposals per class from the proposal stage.
     #[arg(long, default_value_t = 2000)]
     pub k: usize,
+    /// The proposal stage's energies: class-dependent (the paper's default) or the class-independent
+    /// "Ours-G" (one group for all classes; the network still scores every class).
+    #[arg(long, value_enum, default_value = "class-dependent")]
+    pub variant: prop3d_proposals::cli::VariantArg,
     /// Proposals the network scores per frame (shared between the classes).
     #[arg(long, conflicts_with = "top_n_sweep")]
     pub top_n: Option<usize>,
@@ -162,6 +166,7 @@ pub fn run(a: &DetectArgs) -> Result<()> {
         sections.scoring.model.clone_from(&a.model);
     }
     sections.proposals.k = a.k;
+    sections.proposals.variant = a.variant.into();
     let model_path = sections.scoring.model_path();
     let (upscale, top_n) = (
         sections.scoring.params.upscale,

@@ -279,6 +279,91 @@ fn detect_writes_kitti_results_for_a_frame_and_names_what_is_missing() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("nope.onnx"));
 }
 
+/// The class-independent variant ("Ours-G") through `prop3d detect`, and its proposals evaluated as the
+/// paper does: class-agnostic recall, where a proposal of any class may recall an object of any class.
+#[test]
+fn detect_runs_the_class_independent_variant_and_eval_scores_it_class_agnostic() {
+    let d = tempfile::tempdir().expect("tmp");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let sample = root.join("deploy/sample/kitti/object-val/training");
+    let ids = d.path().join("ids.txt");
+    std::fs::write(&ids, "000035\n").expect("ids");
+    let detect = |variant: &str| {
+        let props = d.path().join(format!("props-{variant}"));
+        let out = prop3d()
+            .arg("detect")
+            .arg("--frame")
+            .arg(sample.join("000035"))
+            .args(["--mode", "lidar", "--k", "500", "--variant", variant])
+            .arg("--out")
+            .arg(d.path().join(format!("det-{variant}")))
+            .arg("--proposals-out")
+            .arg(&props)
+            .output()
+            .expect("detect");
+        assert!(
+            out.status.success(),
+            "{variant}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let text = std::fs::read_to_string(props.join("000035.txt")).expect("proposals");
+        (props, text.lines().count())
+    };
+    let (dependent, n_dep) = detect("class-dependent");
+    let (independent, n_ind) = detect("class-independent");
+    // K per group: three groups against one.
+    assert!(n_dep > n_ind && n_ind > 0, "{n_dep} {n_ind}");
+    let recall = |results: &Path, agnostic: bool| {
+        let json = d.path().join("r.json");
+        let mut c = prop3d();
+        c.arg("eval")
+            .arg("--labels")
+            .arg(sample.join("label_2_partial"))
+            .arg("--results")
+            .arg(results)
+            .arg("--ids")
+            .arg(&ids)
+            .arg("--proposals")
+            .arg("--json")
+            .arg(&json);
+        if agnostic {
+            c.arg("--class-agnostic");
+        }
+        let out = c.output().expect("eval");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parse");
+        assert_eq!(v["class_agnostic"], agnostic);
+        v["car"]["recall3d025_at_2000"]
+            .as_f64()
+            .expect("car recall")
+    };
+    // With every proposal counted (3 x 500 < 2000), agnostic recall can only be higher: each proposal
+    // that counted for its class still counts. (At a smaller N it can be lower: the other classes'
+    // proposals take places in the one list.)
+    let by_class = recall(&dependent, false);
+    let agnostic = recall(&dependent, true);
+    assert!(agnostic >= by_class, "{agnostic} < {by_class}");
+    let ours_g = recall(&independent, true);
+    assert!((0.0..=100.0).contains(&ours_g), "{ours_g}");
+    // --class-agnostic belongs to --proposals.
+    let out = prop3d()
+        .arg("eval")
+        .arg("--labels")
+        .arg(sample.join("label_2_partial"))
+        .arg("--results")
+        .arg(&dependent)
+        .arg("--class-agnostic")
+        .output()
+        .expect("eval");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--proposals"));
+}
+
 /// `prop3d bench`: one split run and the in-process run on the embedded sample, short. The JSON has both
 /// runs with their ledger (balanced), latency and the CPU of each stage process, and the plots are SVG.
 /// No time is asserted: only that the benchmark measured something and wrote it down.

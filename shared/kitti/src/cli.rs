@@ -2,7 +2,9 @@
 //! command: a table on stdout, a JSON file and plots (SVG and PNG).
 
 use crate::eval::detection::{Difficulty, Metric, N_SAMPLE_PTS, evaluate_detections};
-use crate::eval::proposals::{ProposalFrame, evaluate_proposals, proposal_json, proposal_table};
+use crate::eval::proposals::{
+    ProposalFrame, evaluate_proposals, evaluate_proposals_agnostic, proposal_json, proposal_table,
+};
 use crate::eval::svg::{Plot, Series};
 use crate::eval::{GroundTruth, detection_json, detection_table, load_frames};
 use anyhow::Context as _;
@@ -29,6 +31,10 @@ pub struct EvalArgs {
     /// Evaluate the results as 3D object proposals (oracle recall, AR) instead of detections.
     #[arg(long)]
     pub proposals: bool,
+    /// With --proposals: one ranked list of all proposals, whatever their class, recalls every class's
+    /// objects (the paper's evaluation of the class-independent variant, "Ours-G").
+    #[arg(long, requires = "proposals")]
+    pub class_agnostic: bool,
     /// Read a missing result file as "no detections" (the devkit refuses it).
     #[arg(long)]
     pub allow_missing: bool,
@@ -62,12 +68,27 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalOutput> {
                 proposals: f.det,
             })
             .collect();
-        let r = evaluate_proposals(&pf);
+        let r = if args.class_agnostic {
+            evaluate_proposals_agnostic(&pf)
+        } else {
+            evaluate_proposals(&pf)
+        };
         let plots = match &args.plots {
             Some(dir) => write_plots(dir, proposal_plots(&r))?,
             None => Vec::new(),
         };
-        (proposal_table(&r, ids.len()), proposal_json(&r), plots)
+        let mut table = proposal_table(&r, ids.len());
+        let mut json = proposal_json(&r);
+        if args.class_agnostic {
+            table.insert_str(
+                0,
+                "Class-agnostic: every proposal counts for every class.\n",
+            );
+        }
+        if let Some(m) = json.as_object_mut() {
+            m.insert("class_agnostic".into(), args.class_agnostic.into());
+        }
+        (table, json, plots)
     } else {
         let r = evaluate_detections(&frames);
         let plots = match &args.plots {

@@ -31,6 +31,7 @@ fn eval_writes_json_and_plots() {
         plots: Some(plots.clone()),
         proposals: false,
         allow_missing: false,
+        class_agnostic: false,
     };
     run(&args).expect("run");
     let v: serde_json::Value =
@@ -73,6 +74,7 @@ fn eval_against_all_labels_file() {
         plots: None,
         proposals: false,
         allow_missing: false,
+        class_agnostic: false,
     };
     let out = evaluate(&args).expect("evaluate");
     // The all-labels file has the same Car rows for these frames, so the Car counts agree with label_2;
@@ -99,6 +101,7 @@ fn proposals_mode_and_missing_results() {
         plots: Some(plots.clone()),
         proposals: true,
         allow_missing: false,
+        class_agnostic: false,
     };
     let out = evaluate(&args).expect("proposals");
     let car = &out.json["car"];

@@ -20,6 +20,7 @@ fn args(labels: PathBuf, results: PathBuf, ids: PathBuf) -> EvalArgs {
         plots: None,
         proposals: false,
         allow_missing: false,
+        class_agnostic: false,
     }
 }
 

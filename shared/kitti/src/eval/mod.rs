@@ -104,7 +104,8 @@ pub fn load_frames(
 
 /// The JSON of a detection report: `{class: {metric: {"easy": x, "moderate": y, "hard": z}}}` in percent,
 /// with the metric keys `ap2d_r11 ap2d_r40 aos_r11 aos_r40 apbev_r11 apbev_r40 ap3d_r11 ap3d_r40
-/// ap3d025_r40 alp1m_r40 alp2m_r40`. A metric the detections do not allow (e.g. no 3D boxes, or AOS with
+/// ap3d025_r11 ap3d025_r40 alp1m_r11 alp1m_r40 alp2m_r11 alp2m_r40` (the paper's tables use 11 recall
+/// points, the KITTI server 40). A metric the detections do not allow (e.g. no 3D boxes, or AOS with
 /// `alpha = -10`) is `null`.
 pub fn detection_json(r: &DetectionReport) -> serde_json::Value {
     use serde_json::{Map, Value, json};
@@ -136,8 +137,11 @@ pub fn detection_json(r: &DetectionReport) -> serde_json::Value {
         m.insert("apbev_r40".into(), triple(ap(Metric::Bev, true)));
         m.insert("ap3d_r11".into(), triple(ap(Metric::Box3d, false)));
         m.insert("ap3d_r40".into(), triple(ap(Metric::Box3d, true)));
+        m.insert("ap3d025_r11".into(), triple(ap(Metric::Box3d025, false)));
         m.insert("ap3d025_r40".into(), triple(ap(Metric::Box3d025, true)));
+        m.insert("alp1m_r11".into(), triple(ap(Metric::Alp1m, false)));
         m.insert("alp1m_r40".into(), triple(ap(Metric::Alp1m, true)));
+        m.insert("alp2m_r11".into(), triple(ap(Metric::Alp2m, false)));
         m.insert("alp2m_r40".into(), triple(ap(Metric::Alp2m, true)));
         root.insert(class.key().into(), Value::Object(m));
     }
@@ -188,11 +192,8 @@ pub fn detection_table(r: &DetectionReport, n_frames: usize) -> String {
         };
         for metric in Metric::ALL {
             let c = r.get(class, metric);
-            let interps: &[bool] = match metric {
-                Metric::Image | Metric::Bev | Metric::Box3d => &[false, true],
-                _ => &[true],
-            };
-            for &r40 in interps {
+            // Every metric at both interpolations: R11 as in the paper's tables, R40 as the KITTI server.
+            for r40 in [false, true] {
                 let name = format!("{} {}", metric.label(), if r40 { "R40" } else { "R11" });
                 let v =
                     c.map(|c| [0, 1, 2].map(|i| if r40 { c[i].ap_r40() } else { c[i].ap_r11() }));
@@ -218,3 +219,42 @@ pub fn detection_table(r: &DetectionReport, n_frames: usize) -> String {
 
 /// The difficulty levels, re-exported for callers that index report arrays.
 pub const DIFFICULTIES: [Difficulty; 3] = Difficulty::ALL;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::label::ObjectType;
+    use detection::evaluate_detections;
+    use prop3d_geometry::{Box2d, Box3d};
+
+    #[test]
+    fn every_metric_is_reported_at_11_and_at_40_recall_points() {
+        // One car detected once: the devkit sets a single precision sample, so AP_R11 = 100/11 and
+        // AP_R40 = 0 for every metric, which tells the two interpolations apart.
+        let car = |score| Object {
+            kind: ObjectType::Car,
+            truncated: 0.0,
+            occluded: 0,
+            alpha: 0.3,
+            bbox: Box2d::new(100.0, 100.0, 160.0, 160.0),
+            box3d: Box3d::new([0.0, 1.6, 20.0], 1.5, 1.6, 4.0, 0.2),
+            score,
+        };
+        let frames = vec![Frame {
+            gt: vec![car(None)],
+            det: vec![car(Some(0.9))],
+        }];
+        let r = evaluate_detections(&frames);
+        let j = detection_json(&r);
+        for key in ["ap2d", "apbev", "ap3d", "ap3d025", "alp1m", "alp2m"] {
+            let v = |interp: &str| j["car"][format!("{key}_{interp}")]["easy"].as_f64();
+            let (r11, r40) = (v("r11").expect(key), v("r40").expect(key));
+            assert!((r11 - 100.0 / 11.0).abs() < 1e-9, "{key}: R11 {r11}");
+            assert_eq!(r40, 0.0, "{key}: R40");
+        }
+        let t = detection_table(&r, 1);
+        for row in ["AP3D@0.25 R11", "ALP<1m R11", "ALP<2m R11", "ALP<2m R40"] {
+            assert!(t.contains(row), "{row} in\n{t}");
+        }
+    }
+}

@@ -3,7 +3,9 @@
 //! (AR) over IoU 0.5..1, and recall against distance.
 //!
 //! A ground-truth object is recalled by the top `N` proposals when at least one of them, of the same class,
-//! overlaps it with IoU `>=` the threshold. Proposals are ranked by score, highest first (ties keep file
+//! overlaps it with IoU `>=` the threshold. Class-agnostic ([`evaluate_proposals_agnostic`]; the paper's
+//! evaluation of the class-independent "Ours-G"): one ranked list of every proposal, whatever its class,
+//! recalls the objects of each class. Proposals are ranked by score, highest first (ties keep file
 //! order). Ground truth is counted as in the detection evaluation: objects of the class that pass the
 //! difficulty filter; neighbour classes, too-hard objects and DontCare are not counted.
 
@@ -114,11 +116,16 @@ pub fn average_recall(best: &[f64]) -> f64 {
 
 /// Best overlaps of every ground-truth object of `class` counted at some difficulty, with the mask of the
 /// difficulties that count it (bit `d` for `Difficulty::ALL[d]`).
-fn frame_bests(f: &ProposalFrame, class: Class, grid: &[usize]) -> Vec<(u8, GtBest)> {
+fn frame_bests(
+    f: &ProposalFrame,
+    class: Class,
+    grid: &[usize],
+    agnostic: bool,
+) -> Vec<(u8, GtBest)> {
     let mut props: Vec<&Object> = f
         .proposals
         .iter()
-        .filter(|p| p.kind == class.object_type())
+        .filter(|p| agnostic || p.kind == class.object_type())
         .collect();
     // Stable sort: ties keep file order.
     props.sort_by(|a, b| b.score.unwrap_or(0.0).total_cmp(&a.score.unwrap_or(0.0)));
@@ -176,8 +183,18 @@ fn frac(hits: usize, n: usize) -> f64 {
     if n == 0 { 0.0 } else { hits as f64 / n as f64 }
 }
 
-/// Evaluates the proposals of every class.
+/// Evaluates the proposals of every class: an object is recalled by proposals of its own class.
 pub fn evaluate_proposals(frames: &[ProposalFrame]) -> Vec<ClassRecall> {
+    evaluate(frames, false)
+}
+
+/// Evaluates proposals class-agnostically: the top `N` of all proposals of a frame, whatever class they
+/// carry, recall the objects of every class (the paper's recall of the class-independent variant).
+pub fn evaluate_proposals_agnostic(frames: &[ProposalFrame]) -> Vec<ClassRecall> {
+    evaluate(frames, true)
+}
+
+fn evaluate(frames: &[ProposalFrame], agnostic: bool) -> Vec<ClassRecall> {
     let max_props = frames.iter().map(|f| f.proposals.len()).max().unwrap_or(0);
     let grid = candidate_grid(max_props);
     let ious = iou_grid();
@@ -186,7 +203,7 @@ pub fn evaluate_proposals(frames: &[ProposalFrame]) -> Vec<ClassRecall> {
         .map(|&class| {
             let all: Vec<(u8, GtBest)> = frames
                 .par_iter()
-                .flat_map_iter(|f| frame_bests(f, class, &grid))
+                .flat_map_iter(|f| frame_bests(f, class, &grid, agnostic))
                 .collect();
             let bests: [Vec<GtBest>; 3] = [0, 1, 2].map(|d| {
                 all.iter()
@@ -384,6 +401,48 @@ mod tests {
             box3d: Box3d::new(loc, 1.5, 1.6, 4.0, 0.0),
             score,
         }
+    }
+
+    #[test]
+    fn class_agnostic_recall_counts_every_proposal_for_every_class() {
+        // A car and a pedestrian, each covered exactly by a proposal of the other class, and one
+        // car proposal elsewhere.
+        let car_box = Box2d::new(100.0, 100.0, 200.0, 200.0);
+        let ped_box = Box2d::new(400.0, 100.0, 440.0, 200.0);
+        let car = obj(ObjectType::Car, car_box, [0.0, 1.6, 20.0], None);
+        let ped = obj(ObjectType::Pedestrian, ped_box, [8.0, 1.6, 20.0], None);
+        let frames = vec![ProposalFrame {
+            gt: vec![car, ped],
+            proposals: vec![
+                obj(ObjectType::Pedestrian, car_box, [0.0, 1.6, 20.0], Some(0.9)),
+                obj(ObjectType::Car, ped_box, [8.0, 1.6, 20.0], Some(0.8)),
+                obj(
+                    ObjectType::Car,
+                    Box2d::new(700.0, 100.0, 800.0, 200.0),
+                    [16.0, 1.6, 20.0],
+                    Some(0.7),
+                ),
+            ],
+        }];
+        let at = |c: &ClassRecall, n: usize| c.recall2d[1][c.count_index(n).expect("in grid")];
+        let by_class = evaluate_proposals(&frames);
+        assert_eq!(
+            at(&by_class[0], 100),
+            0.0,
+            "a pedestrian proposal is no car"
+        );
+        assert_eq!(
+            at(&by_class[1], 100),
+            0.0,
+            "a car proposal is no pedestrian"
+        );
+        let agnostic = evaluate_proposals_agnostic(&frames);
+        // One list for both classes, ranked by score: the car is covered by the first proposal, the
+        // pedestrian by the second.
+        assert_eq!(at(&agnostic[0], 1), 1.0);
+        assert_eq!(at(&agnostic[1], 1), 0.0);
+        assert_eq!(at(&agnostic[1], 2), 1.0);
+        assert_eq!(agnostic[0].n_gt, by_class[0].n_gt);
     }
 
     #[test]
