@@ -43,11 +43,19 @@ pub struct ProposalsSection {
     pub image_height: u32,
 }
 
+/// `[proposals.grid] beam_fill_deg` of the pipeline: the vertical beam spacing of KITTI's Velodyne
+/// HDL-64E (26.9 degrees over 64 beams, 0.42). Chosen on the train split (docs/evaluation.md, "Why LIDAR
+/// recall was lower"); it applies to LIDAR clouds only, stereo points are dense.
+pub const DEFAULT_LIDAR_BEAM_FILL_DEG: f32 = 0.4;
+
 impl Default for ProposalsSection {
     fn default() -> Self {
         let s = StageConfig::default();
         Self {
-            grid: s.grid,
+            grid: GridSpec {
+                beam_fill_deg: DEFAULT_LIDAR_BEAM_FILL_DEG,
+                ..s.grid
+            },
             k: s.k,
             nms_delta: s.nms_delta,
             variant: s.variant,
@@ -61,6 +69,15 @@ impl Default for ProposalsSection {
 }
 
 impl ProposalsSection {
+    /// The stage's configuration for a cloud of `cloud`: the beam fill applies to LIDAR clouds only.
+    pub fn stage_config_for(&self, cloud: CloudKind) -> StageConfig {
+        let mut c = self.stage_config();
+        if cloud != CloudKind::Lidar {
+            c.grid.beam_fill_deg = 0.0;
+        }
+        c
+    }
+
     pub fn stage_config(&self) -> StageConfig {
         StageConfig {
             grid: self.grid.clone(),
@@ -101,7 +118,7 @@ impl Processor {
         let model = ProposalModel::load(&dir, section.variant, cloud)
             .with_context(|| format!("loading the proposal model from {}", dir.display()))?;
         let (w, h) = (section.image_width.max(1242), section.image_height.max(376));
-        let stage = ProposalStage::new(section.stage_config(), &model, w, h)
+        let stage = ProposalStage::new(section.stage_config_for(cloud), &model, w, h)
             .context("creating the proposal stage")?;
         Ok(Self {
             stage,

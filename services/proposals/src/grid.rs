@@ -55,6 +55,10 @@ pub struct GridSpec {
     pub layers: usize,
     /// Downsampling of the free-space depth image relative to image_2.
     pub depth_downsample: u32,
+    /// A scanning LIDAR's vertical beam spacing (degrees): each point fills the voxel layers within
+    /// `range * tan(beam_fill_deg / 2)` above and below it, the gap to the neighbouring beams, so that a
+    /// far object's rings fill its box as a near one's do. 0 (the default): a point fills its own voxel.
+    pub beam_fill_deg: f32,
 }
 
 impl Default for GridSpec {
@@ -72,6 +76,7 @@ impl Default for GridSpec {
             below_road_layers: 4,
             layers: 18,
             depth_downsample: 2,
+            beam_fill_deg: 0.0,
         }
     }
 }
@@ -517,6 +522,7 @@ impl VoxelGrids {
         let s = self.spec.voxel_m;
         let inv = 1.0 / s;
         let below = self.spec.below_road_layers as f32;
+        let fill_tan = (self.spec.beam_fill_deg.max(0.0).to_radians() / 2.0).tan();
         let mut stats = BuildStats::default();
         for p in points {
             let fx = ((p[0] - self.spec.x_min) * inv).floor();
@@ -535,11 +541,21 @@ impl VoxelGrids {
                 stats.points_outside += 1;
                 continue;
             }
-            let idx = (ix * nl + fl as usize) * nz + iz;
             stats.points_in_grid += 1;
-            if self.occ[idx] == 0 {
-                self.occ[idx] = 1;
-                self.occupied.push(idx as u32);
+            let (lo, hi) = if fill_tan > 0.0 {
+                let e = (p[0] * p[0] + p[2] * p[2]).sqrt() * fill_tan;
+                let lo = (((h - e) * inv).floor() + below).max(0.0) as usize;
+                let hi = (((h + e) * inv).floor() + below).min(nl as f32 - 1.0) as usize;
+                (lo, hi)
+            } else {
+                (fl as usize, fl as usize)
+            };
+            for l in lo..=hi {
+                let idx = (ix * nl + l) * nz + iz;
+                if self.occ[idx] == 0 {
+                    self.occ[idx] = 1;
+                    self.occupied.push(idx as u32);
+                }
             }
         }
         stats.occupied_voxels = self.occupied.len();

@@ -675,3 +675,54 @@ fn sort_key_orders_as_total_cmp_then_id() {
     let bits = |x: &[(f32, u32)]| x.iter().map(|p| (p.0.to_bits(), p.1)).collect::<Vec<_>>();
     assert_eq!(bits(&v), bits(&want));
 }
+
+#[test]
+fn a_lidar_point_fills_the_gap_to_its_neighbouring_beams_by_range() {
+    // Flat road 1.65 m below the camera; one point 1 m above it (mid-layer: layers are 0.2 m, 4 below
+    // the road), near and far.
+    let plane = RoadPlane::new([0.0, -1.0, 0.0, 1.65]).expect("plane");
+    let y = 1.65 - 1.1;
+    let occupied = |fill_deg: f32, z: f32| {
+        let spec = GridSpec {
+            beam_fill_deg: fill_deg,
+            ..GridSpec::default()
+        };
+        let mut g = VoxelGrids::new(spec, &[], 1242, 375).expect("grids");
+        g.build(&[[0.1, y, z, 0.0]], plane, camera())
+            .expect("build")
+            .occupied_voxels
+    };
+    // Off: a point fills its own voxel, at any range.
+    assert_eq!((occupied(0.0, 10.0), occupied(0.0, 60.0)), (1, 1));
+    // 0.4 degrees: +-0.035 m at 10 m stays in the voxel; +-0.21 m at 60 m reaches the next layer on
+    // each side (the beams of a 64-line LIDAR are 0.42 m apart there).
+    assert_eq!(occupied(0.4, 10.0), 1);
+    assert_eq!(occupied(0.4, 60.0), 3);
+    // Never outside the grid's layers: a point on the top layer fills downwards only.
+    let spec = GridSpec {
+        beam_fill_deg: 2.0,
+        ..GridSpec::default()
+    };
+    let top = 1.65 - (spec.layers - spec.below_road_layers) as f32 * spec.voxel_m + 0.1;
+    let mut g = VoxelGrids::new(spec, &[], 1242, 375).expect("grids");
+    let s = g
+        .build(&[[0.1, top, 60.0, 0.0]], plane, camera())
+        .expect("build");
+    assert!(s.occupied_voxels > 1 && s.points_in_grid == 1, "{s:?}");
+}
+
+#[test]
+fn the_pipeline_fills_lidar_clouds_only() {
+    use crate::daemon::{DEFAULT_LIDAR_BEAM_FILL_DEG, ProposalsSection};
+    use crate::model::CloudKind;
+    let s = ProposalsSection::default();
+    assert_eq!(
+        s.stage_config_for(CloudKind::Lidar).grid.beam_fill_deg,
+        DEFAULT_LIDAR_BEAM_FILL_DEG
+    );
+    // Stereo points are dense: no fill, whatever the section says.
+    assert_eq!(
+        s.stage_config_for(CloudKind::Stereo).grid.beam_fill_deg,
+        0.0
+    );
+}

@@ -20,7 +20,7 @@ use crate::model::{
 use crate::offline::FrameSource;
 use crate::priors::{gaussian_mle, height_above, height_prior};
 use crate::ssvm::{self, Pair, Problem, SsvmConfig};
-use crate::stage::{CandidateBox, ProposalStage, StageConfig};
+use crate::stage::{CandidateBox, ProposalStage};
 use crate::templates::{ClusterConfig, cluster_templates};
 
 /// The shared KITTI folder (`shared/data/kitti`), found above this crate.
@@ -638,7 +638,13 @@ pub fn train_weights(args: &WeightsArgs, frames: &mut dyn FrameSource) -> Result
         &WeightsFile::initial(),
         variant,
     );
-    let stage = ProposalStage::new(StageConfig::default(), &model, 1242, 376)?;
+    // The grid as the pipeline builds it for this mode's cloud (the LIDAR beam fill included).
+    let stage = ProposalStage::new(
+        crate::daemon::ProposalsSection::default().stage_config_for(cloud),
+        &model,
+        1242,
+        376,
+    )?;
     let t0 = std::time::Instant::now();
     let mut problem =
         KittiProblem::new(stage, frames, args.mode, &p.frames, &ids, &labels, variant)?;
