@@ -1159,6 +1159,12 @@ pub fn run(a: &RunArgs) -> anyhow::Result<ExitCode> {
         if let Some(r) = recorder {
             let _ = r.finish();
         }
+        if prop3d_bus::shutdown_requested() {
+            // A stop asked for while starting (Ctrl-C, `systemctl stop`) is a stop, not a failure: the
+            // stages that were up are stopped, and nothing had been published yet.
+            tracing::info!("stopped during start-up: {e:#}");
+            return Ok(ExitCode::SUCCESS);
+        }
         return Err(e);
     }
     tracing::info!("all stages ready");

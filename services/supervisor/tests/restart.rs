@@ -299,3 +299,53 @@ fn the_scoring_model_is_swapped_inside_the_running_stage() {
     assert!(stderr.contains("scoring now serves"), "{stderr}");
     assert_nothing_lost(&stdout);
 }
+
+/// SIGTERM while the stages are still starting (`systemctl stop` right after start, Ctrl-C at once) is a
+/// stop, not a failure: exit 0, the stages that were up stopped, nothing left in /dev/shm. The depth
+/// stage here is a command that never becomes ready, so the stop is sure to come during start-up.
+#[test]
+fn a_stop_during_start_up_exits_0_and_leaves_no_shared_memory() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().expect("tmp");
+    let p = prefix("early-stop");
+    let before = shm_entries();
+    let cfg = dir.path().join("p.toml");
+    std::fs::write(
+        &cfg,
+        "[pipeline]\nstages = [\"source\", \"depth\", \"sink\"]\n[stages.depth]\nexec = \"sleep 60\"\n",
+    )
+    .expect("config");
+    let mut sup = Guard(
+        prop3d()
+            .args([
+                "run",
+                "--config",
+                cfg.to_str().expect("utf8"),
+                "--bus-prefix",
+                &p,
+            ])
+            .env("PROP3D_RUN_DIR", dir.path())
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn"),
+    );
+    // The depth command never becomes ready (the supervisor would wait `ready_timeout_s`, 30 s): any
+    // moment after the supervisor's first steps is during start-up.
+    std::thread::sleep(Duration::from_secs(3));
+    signal(sup.0.id(), libc::SIGTERM);
+    let st = common::wait_at_most(&mut sup.0, Duration::from_secs(60), "prop3d run");
+    let mut stderr = String::new();
+    let _ = sup
+        .0
+        .stderr
+        .take()
+        .expect("stderr")
+        .read_to_string(&mut stderr);
+    assert!(st.success(), "{st}\n{stderr}");
+    assert!(stderr.contains("stopped during start-up"), "{stderr}");
+    let after = shm_entries();
+    let leaked: Vec<_> = after.iter().filter(|e| !before.contains(e)).collect();
+    assert!(leaked.is_empty(), "left in /dev/shm: {leaked:?}\n{stderr}");
+}
