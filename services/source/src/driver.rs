@@ -163,6 +163,23 @@ pub enum DriverError {
     },
 }
 
+impl DriverError {
+    /// The error of publishing frame `seq`'s `what`: the bus's, or the driver's fill function's.
+    fn publishing<E>(seq: u64, what: &'static str, e: PublishError<E>) -> Self
+    where
+        E: Into<Box<dyn std::error::Error + Send + Sync>>,
+    {
+        match e {
+            PublishError::Bus(source) => Self::Bus { seq, source },
+            PublishError::Fill(e) => Self::Fill {
+                seq,
+                what,
+                source: e.into(),
+            },
+        }
+    }
+}
+
 /// A driver's ports and counters.
 #[derive(Debug)]
 pub struct Driver {
@@ -379,14 +396,7 @@ impl Frame<'_> {
             let (l, r) = bytes.split_at_mut(n);
             fill(l, r)
         })
-        .map_err(|e| match e {
-            PublishError::Bus(source) => DriverError::Bus { seq, source },
-            PublishError::Fill(e) => DriverError::Fill {
-                seq,
-                what: "images",
-                source: e.into(),
-            },
-        })?;
+        .map_err(|e| DriverError::publishing(seq, "images", e))?;
         self.sent_stereo = true;
         Ok(())
     }
@@ -426,14 +436,7 @@ impl Frame<'_> {
             calib,
         };
         p.publish_in_place(n_points, header, self.started_ns, |_, points| fill(points))
-            .map_err(|e| match e {
-                PublishError::Bus(source) => DriverError::Bus { seq, source },
-                PublishError::Fill(e) => DriverError::Fill {
-                    seq,
-                    what: "sweep",
-                    source: e.into(),
-                },
-            })?;
+            .map_err(|e| DriverError::publishing(seq, "sweep", e))?;
         self.sent_lidar = true;
         Ok(())
     }
