@@ -26,12 +26,76 @@ fn main() -> ExitCode {
         Ok(code) => code,
         Err(e) => {
             // The whole chain, so that a config error names file, section and key.
-            tracing::error!("{e:#}");
-            eprintln!("error: {e:#}");
+            let msg = chain_message(&e);
+            tracing::error!("{msg}");
+            eprintln!("error: {msg}");
             ExitCode::FAILURE
         }
     };
     // A stage started by `prop3d run --trace` leaves its events for the supervisor's merge.
     prop3d_telemetry::trace::finish();
     code
+}
+
+/// The error's whole chain, `a: b: c`, each cause once. Many errors display as `{path}: {source}` and
+/// also give that source as their cause; `{e:#}` would then print the cause twice ("No such file or
+/// directory (os error 2): No such file or directory (os error 2)").
+fn chain_message(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let msg = cause.to_string();
+        if out.ends_with(&msg) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&msg);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::chain_message;
+
+    /// As the workspace's `#[error("{path}: {source}")]` errors: the source in the message and as cause.
+    #[derive(Debug)]
+    struct FileError {
+        path: String,
+        source: std::io::Error,
+    }
+
+    impl std::fmt::Display for FileError {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            write!(f, "{}: {}", self.path, self.source)
+        }
+    }
+
+    impl std::error::Error for FileError {
+        fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+            Some(&self.source)
+        }
+    }
+
+    #[test]
+    fn a_cause_the_message_already_shows_is_not_repeated() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
+        let e = anyhow::Error::new(FileError {
+            path: "/x.mcap".into(),
+            source: io,
+        })
+        .context("--replay /x.mcap: reading its camera info");
+        assert_eq!(
+            format!("{e:#}"),
+            "--replay /x.mcap: reading its camera info: /x.mcap: no such file: no such file"
+        );
+        assert_eq!(
+            chain_message(&e),
+            "--replay /x.mcap: reading its camera info: /x.mcap: no such file"
+        );
+        // A chain without repetition is printed as anyhow does.
+        let plain = anyhow::anyhow!("inner").context("outer");
+        assert_eq!(chain_message(&plain), format!("{plain:#}"));
+    }
 }
