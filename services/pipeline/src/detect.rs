@@ -44,7 +44,7 @@ pub struct DetectArgs {
     /// detections with score >= 0.3, ground truth dashed where the folder has labels).
     #[arg(long)]
     pub viz: Option<PathBuf>,
-    /// The ONNX scoring model (default: deploy/models/scoring-rgb-v1.onnx).
+    /// The ONNX scoring model (default: deploy/models/scoring-rgb-v1.backbone.onnx, the split RGB network).
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Proposals per class from the proposal stage.

@@ -44,7 +44,7 @@ pub struct ViewArgs {
     /// Pipeline TOML (its stage sections, as `prop3d detect --config`).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// The ONNX scoring model (default: the config's, else deploy/models/scoring-rgb-v1.onnx).
+    /// The ONNX scoring model (default: the config's, else deploy/models/scoring-rgb-v1.backbone.onnx).
     #[arg(long)]
     pub model: Option<PathBuf>,
 }

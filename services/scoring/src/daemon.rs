@@ -31,7 +31,7 @@ use crate::scorer::{FrameInput, Scorer, ScoringError, ScoringParams};
 /// How long a proposal set waits for its depth frame (or the reverse) when the other topic is silent.
 const JOIN_TIMEOUT: Duration = Duration::from_secs(1);
 /// The shipped model file, under deploy/models.
-pub const DEFAULT_MODEL: &str = "scoring-rgb-v1.onnx";
+pub const DEFAULT_MODEL: &str = "scoring-rgb-v1.backbone.onnx";
 
 /// `[scoring]` of a pipeline TOML: the model and the stage's own keys, and the scorer's
 /// [`ScoringParams`] (`upscale`, `top_n`, ... in the same section). An unknown key is an error naming it
@@ -39,7 +39,8 @@ pub const DEFAULT_MODEL: &str = "scoring-rgb-v1.onnx";
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(try_from = "toml::Table")]
 pub struct ScoringSection {
-    /// The ONNX model (default: deploy/models/scoring-rgb-v1.onnx of the installation).
+    /// The ONNX model (default: deploy/models/scoring-rgb-v1.backbone.onnx of the installation, the split RGB
+    /// network; the fused scoring-rgb-v1.onnx scores the same).
     pub model: Option<PathBuf>,
     /// The ONNX Runtime library (default: ORT_DYLIB_PATH, then the install locations).
     pub ort_library: Option<PathBuf>,

@@ -135,13 +135,36 @@ pub fn build_session(
     model: &Path,
     opts: SessionOptions,
 ) -> Result<(Session, bool), RuntimeError> {
+    if !model.is_file() {
+        return Err(RuntimeError::Model {
+            path: model.to_path_buf(),
+            reason: "no such file".into(),
+        });
+    }
+    build(env, model, opts, None)
+}
+
+/// As [`build_session`], from the bytes of `model` already read (and checked) by the caller: what
+/// runs is what was checked, whatever happens to the file afterwards.
+pub fn build_session_from_memory(
+    env: &Environment,
+    model: &Path,
+    bytes: &[u8],
+    opts: SessionOptions,
+) -> Result<(Session, bool), RuntimeError> {
+    build(env, model, opts, Some(bytes))
+}
+
+fn build(
+    env: &Environment,
+    model: &Path,
+    opts: SessionOptions,
+    bytes: Option<&[u8]>,
+) -> Result<(Session, bool), RuntimeError> {
     let err = |reason: String| RuntimeError::Model {
         path: model.to_path_buf(),
         reason,
     };
-    if !model.is_file() {
-        return Err(err("no such file".into()));
-    }
     let mut builder = Session::builder(env)
         .map_err(|e| err(e.to_string()))?
         .with_optimization_level(GraphOptimizationLevel::All)
@@ -172,8 +195,10 @@ pub fn build_session(
             cuda = true;
         }
     }
-    let session = builder
-        .commit_from_file(model)
-        .map_err(|e| err(e.to_string()))?;
+    let session = match bytes {
+        Some(b) => builder.commit_from_memory(b),
+        None => builder.commit_from_file(model),
+    }
+    .map_err(|e| err(e.to_string()))?;
     Ok((session, cuda))
 }

@@ -18,6 +18,7 @@ use serde::Deserialize;
 use crate::boxes::{KittiBox, context_box, decode, nms_per_class, select_top};
 use crate::contract::{self, Channels, ContractError, ModelInfo, N_CLASSES, N_DELTAS};
 use crate::image::Resampler;
+use crate::roi_align::{RoiAlign, RoiAlignSpec};
 use crate::runtime::{self, RuntimeError, SessionOptions};
 
 /// The context box is the proposal box grown by this factor (segDeepM, paper Sec. 4.1).
@@ -201,6 +202,52 @@ pub fn lidar_disparity_into(
     }
 }
 
+/// Loads the head a backbone names, from the backbone's directory, after checking its sha256.
+fn load_head(
+    env: &ort::environment::Environment,
+    backbone: &Path,
+    si: &contract::SplitInfo,
+    opts: SessionOptions,
+) -> Result<SplitHead, ScoringError> {
+    use sha2::Digest;
+    let path = backbone.parent().unwrap_or(Path::new(".")).join(&si.head);
+    let model_err = |reason: String| {
+        ScoringError::Runtime(RuntimeError::Model {
+            path: path.clone(),
+            reason,
+        })
+    };
+    let bytes = std::fs::read(&path).map_err(|e| {
+        model_err(format!(
+            "the head that {} names (`prop3d.head`): {e}",
+            backbone.display()
+        ))
+    })?;
+    let sha = format!("{:x}", sha2::Sha256::digest(&bytes));
+    if sha != si.head_sha256 {
+        return Err(model_err(format!(
+            "sha256 {sha}, but its backbone {} was split with the head of sha256 {} \
+             (`prop3d.head_sha256`): the two files do not belong together",
+            backbone.display(),
+            si.head_sha256
+        )));
+    }
+    let (session, _) = runtime::build_session_from_memory(env, &path, &bytes, opts)?;
+    let order = contract::check_head(&session).map_err(|source| ScoringError::Contract {
+        path: path.clone(),
+        source,
+    })?;
+    Ok(SplitHead {
+        session,
+        path,
+        order,
+        spec: si.roi_align,
+        pool: RoiAlign::default(),
+        pooled: Vec::new(),
+        context_pooled: Vec::new(),
+    })
+}
+
 /// Timings of one frame (ms).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct ScoreStats {
@@ -219,6 +266,8 @@ pub struct Scorer {
     /// Position in the session's inputs of image, rois, context_rois (and disparity, camera, plane):
     /// the inputs go in positionally, without a per-frame list of names.
     order: [usize; 6],
+    /// A split model: its head session and the pooling between the two (`session` is the backbone).
+    split: Option<SplitHead>,
     path: PathBuf,
     cuda: bool,
     params: ScoringParams,
@@ -233,6 +282,20 @@ pub struct Scorer {
     probs: Vec<f32>,
     deltas: Vec<f32>,
     orient: Vec<f32>,
+}
+
+/// The second half of a split model (`MODEL_CONTRACT.md`, "Split models").
+#[derive(Debug)]
+struct SplitHead {
+    session: Session,
+    path: PathBuf,
+    /// Positions of `pooled` and `context_pooled` in the head's inputs.
+    order: [usize; 2],
+    spec: RoiAlignSpec,
+    pool: RoiAlign,
+    /// [N, C, out_h, out_w] of the proposal boxes and of the context boxes.
+    pooled: Vec<f32>,
+    context_pooled: Vec<f32>,
 }
 
 /// The raw network outputs of the last scored frame, row r for the r-th selected proposal.
@@ -265,17 +328,21 @@ impl Scorer {
             path: model.to_path_buf(),
             source,
         })?;
-        let order = contract::input_order(&session, info.channels).map_err(|source| {
-            ScoringError::Contract {
+        let order =
+            contract::input_order(&session, &info).map_err(|source| ScoringError::Contract {
                 path: model.to_path_buf(),
                 source,
-            }
-        })?;
+            })?;
+        let split = match &info.split {
+            Some(si) => Some(load_head(env, model, si, opts)?),
+            None => None,
+        };
         let n = params.top_n;
         let mut scorer = Self {
             session,
             info,
             order,
+            split,
             path: model.to_path_buf(),
             cuda,
             params: params.clone(),
@@ -356,6 +423,11 @@ impl Scorer {
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// The head file of a split model (`None` for a model with RoIAlign in its graph).
+    pub fn head_path(&self) -> Option<&Path> {
+        self.split.as_ref().map(|h| h.path.as_path())
     }
 
     pub fn params(&self) -> &ScoringParams {
@@ -505,9 +577,69 @@ impl Scorer {
         let inf = |e: ort::Error| ScoringError::Inference(e.to_string());
         let image = TensorRef::from_array_view(([1usize, 3, oh, ow], &self.resampler.image[..]))
             .map_err(inf)?;
-        let rois = TensorRef::from_array_view(([n, 4usize], &self.rois[..])).map_err(inf)?;
-        let ctx = TensorRef::from_array_view(([n, 4usize], &self.context[..])).map_err(inf)?;
-        let outputs = if hha {
+        let outputs = if let Some(sp) = self.split.as_mut() {
+            // Backbone, RoIAlign here, head.
+            let feats = if hha {
+                let disp = TensorRef::from_array_view((
+                    [1usize, 1, oh, ow],
+                    &self.resampler.disparity[..],
+                ))
+                .map_err(inf)?;
+                let cam = TensorRef::from_array_view(([5usize], &camera[..])).map_err(inf)?;
+                let pl = TensorRef::from_array_view(([4usize], &plane[..])).map_err(inf)?;
+                let mut slots: [Option<SessionInputValue<'_>>; 4] = Default::default();
+                for (k, v) in [
+                    (0, image.into()),
+                    (3, disp.into()),
+                    (4, cam.into()),
+                    (5, pl.into()),
+                ] {
+                    if let Some(slot) = slots.get_mut(self.order[k]) {
+                        *slot = Some(v);
+                    }
+                }
+                let [Some(a), Some(b), Some(c), Some(d)] = slots else {
+                    return Err(ScoringError::Inference("backbone input order".into()));
+                };
+                self.session.run([a, b, c, d])
+            } else {
+                self.session.run([SessionInputValue::from(image)])
+            }
+            .map_err(inf)?;
+            let (shape, data) = feats["features"]
+                .try_extract_tensor::<f32>()
+                .map_err(|e| ScoringError::Inference(format!("output `features`: {e}")))?;
+            let dims = match shape[..] {
+                [1, c, fh, fw] if c > 0 && fh > 0 && fw > 0 => {
+                    (c as usize, fh as usize, fw as usize)
+                }
+                _ => {
+                    return Err(ScoringError::Inference(format!(
+                        "output `features` has shape {shape:?}, expected [1, C, H, W]"
+                    )));
+                }
+            };
+            sp.pool.set_features(data, dims.0, dims.1, dims.2);
+            drop(feats);
+            let len = n * dims.0 * sp.spec.bins();
+            sp.pooled.resize(len, 0.0);
+            sp.context_pooled.resize(len, 0.0);
+            sp.pool.pool(&sp.spec, dims, &self.rois, &mut sp.pooled);
+            sp.pool
+                .pool(&sp.spec, dims, &self.context, &mut sp.context_pooled);
+            let shape = [n, dims.0, sp.spec.out_h, sp.spec.out_w];
+            let a = TensorRef::from_array_view((shape, &sp.pooled[..])).map_err(inf)?;
+            let b = TensorRef::from_array_view((shape, &sp.context_pooled[..])).map_err(inf)?;
+            let mut slots: [Option<SessionInputValue<'_>>; 2] = Default::default();
+            slots[sp.order[0]] = Some(a.into());
+            slots[sp.order[1]] = Some(b.into());
+            let [Some(a), Some(b)] = slots else {
+                return Err(ScoringError::Inference("head input order".into()));
+            };
+            sp.session.run([a, b]).map_err(inf)?
+        } else if hha {
+            let rois = TensorRef::from_array_view(([n, 4usize], &self.rois[..])).map_err(inf)?;
+            let ctx = TensorRef::from_array_view(([n, 4usize], &self.context[..])).map_err(inf)?;
             let disp =
                 TensorRef::from_array_view(([1usize, 1, oh, ow], &self.resampler.disparity[..]))
                     .map_err(inf)?;
@@ -530,8 +662,10 @@ impl Scorer {
             let [Some(a), Some(b), Some(c), Some(d), Some(e), Some(f)] = slots else {
                 return Err(ScoringError::Inference("input order".into()));
             };
-            self.session.run([a, b, c, d, e, f])
+            self.session.run([a, b, c, d, e, f]).map_err(inf)?
         } else {
+            let rois = TensorRef::from_array_view(([n, 4usize], &self.rois[..])).map_err(inf)?;
+            let ctx = TensorRef::from_array_view(([n, 4usize], &self.context[..])).map_err(inf)?;
             let mut slots: [Option<SessionInputValue<'_>>; 3] = Default::default();
             for (k, v) in [image.into(), rois.into(), ctx.into()]
                 .into_iter()
@@ -542,9 +676,8 @@ impl Scorer {
             let [Some(a), Some(b), Some(c)] = slots else {
                 return Err(ScoringError::Inference("input order".into()));
             };
-            self.session.run([a, b, c])
-        }
-        .map_err(inf)?;
+            self.session.run([a, b, c]).map_err(inf)?
+        };
         stats.infer_ms = t1.elapsed().as_secs_f64() * 1e3;
         drop(infer);
 

@@ -50,8 +50,9 @@ fn every_card_states_the_sha256_of_its_file() {
         );
         checked.push(path);
     }
-    // The eight shipped files: ground MLP, templates, priors, two weight sets, three networks.
-    assert_eq!(checked.len(), 8, "{checked:?}");
+    // The ten shipped files: ground MLP, templates, priors, two weight sets, three networks, and the
+    // RGB network's split pair (backbone and head).
+    assert_eq!(checked.len(), 10, "{checked:?}");
 }
 
 #[test]

@@ -1,0 +1,170 @@
+//! Split models (`MODEL_CONTRACT.md`, "Split models"): a backbone, RoIAlign in Rust, a head. The tiny
+//! pairs in tests/data were made from tiny-rgb.onnx and tiny-rgbhha.onnx by
+//! `services/scoring/train/split_roi_align.py`; they must score exactly what the fused models score
+//! (ONNX Runtime's RoiAlign in the graph), and a pair that does not belong together is refused.
+
+mod common;
+
+use prop3d_frames::Proposal;
+use prop3d_scoring::contract::Channels;
+use prop3d_scoring::{FrameInput, Scorer, ScoringParams};
+
+fn params(upscale: f32) -> ScoringParams {
+    ScoringParams {
+        score_threshold: 0.0,
+        upscale,
+        threads: 1,
+        ..ScoringParams::default()
+    }
+}
+
+/// The frame's proposals plus boxes that reach past every border, tiny boxes and one-pixel-wide boxes,
+/// so that the pooling's clamping and its out-of-map samples are all exercised.
+fn proposals(f: &common::Frame) -> Vec<Proposal> {
+    let mut out = f.proposals.clone();
+    let (w, h) = (f.width as f32, f.height as f32);
+    let template = out[0];
+    let mut push = |b: [f32; 4]| {
+        out.push(Proposal {
+            bbox2d: b,
+            ..template
+        })
+    };
+    for k in 0..40 {
+        let t = k as f32 / 40.0;
+        push([t * w - 30.0, t * h - 20.0, t * w + 60.0, t * h + 40.0]);
+        push([w - 10.0 - t * 50.0, h - 5.0, w + 20.0, h + 30.0]);
+        push([-25.0, -15.0 + t * 100.0, 5.0 + t * 300.0, 10.0 + t * 200.0]);
+        push([t * w, 150.0, t * w + 1.0, 151.0]);
+    }
+    push([0.0, 0.0, w, h]);
+    out
+}
+
+fn frame_input<'a>(f: &'a common::Frame, disparity: &'a [f32]) -> FrameInput<'a> {
+    FrameInput {
+        pixels: &f.pixels,
+        width: f.width,
+        height: f.height,
+        channels: 3,
+        calib: &f.calib,
+        disparity: Some(disparity),
+        plane: Some([0.0, -1.0, 0.0, 1.65]),
+        lidar_points: None,
+    }
+}
+
+#[test]
+fn a_split_model_scores_exactly_what_its_fused_model_scores() {
+    let f = common::frame();
+    let props = proposals(&f);
+    // A disparity ramp, so that the HHA model's extra inputs matter.
+    let disparity: Vec<f32> = (0..f.width * f.height)
+        .map(|i| 5.0 + ((i % f.width) as f32 * 0.03) + (i / f.width) as f32 * 0.1)
+        .collect();
+    for (fused, split, channels) in [
+        ("tiny-rgb.onnx", "tiny-rgb.backbone.onnx", Channels::Rgb),
+        (
+            "tiny-rgbhha.onnx",
+            "tiny-rgbhha.backbone.onnx",
+            Channels::RgbHha,
+        ),
+    ] {
+        for upscale in [1.0, 1.5] {
+            let p = ScoringParams {
+                top_n: props.len(),
+                ..params(upscale)
+            };
+            let mut a = Scorer::load(&common::model(fused), &p, None).expect("fused");
+            let mut b = Scorer::load(&common::model(split), &p, None).expect("split");
+            assert_eq!(b.info().channels, channels);
+            assert_eq!(a.head_path(), None);
+            let head = b.head_path().expect("a split model has a head");
+            assert!(
+                head.ends_with(split.replace("backbone", "head")),
+                "{head:?}"
+            );
+            let (mut da, mut db) = (Vec::new(), Vec::new());
+            let input = frame_input(&f, &disparity);
+            a.score(&input, &props, &mut da).expect("score fused");
+            b.score(&input, &props, &mut db).expect("score split");
+            let (ra, rb) = (a.last_outputs(), b.last_outputs());
+            assert_eq!(ra.selected, rb.selected);
+            assert_eq!(ra.selected.len(), props.len());
+            for (name, x, y) in [
+                ("cls_prob", ra.cls_prob, rb.cls_prob),
+                ("box_deltas", ra.box_deltas, rb.box_deltas),
+                ("orientation", ra.orientation, rb.orientation),
+            ] {
+                assert_eq!(x.len(), y.len(), "{fused} {name}");
+                let worst = x
+                    .iter()
+                    .zip(y)
+                    .map(|(p, q)| (p - q).abs())
+                    .fold(0.0f32, f32::max);
+                // The pooling repeats ONNX Runtime's arithmetic term for term; allow the last bit.
+                assert!(
+                    worst <= 1e-5,
+                    "{fused} s={upscale} {name}: max diff {worst}"
+                );
+            }
+            assert_eq!(da, db, "{fused} s={upscale}: the detections differ");
+        }
+    }
+}
+
+fn copy_pair(dir: &std::path::Path, backbone: &str, head_from: &str, head_as: &str) {
+    std::fs::copy(common::model(backbone), dir.join(backbone)).expect("copy backbone");
+    std::fs::copy(common::model(head_from), dir.join(head_as)).expect("copy head");
+}
+
+#[test]
+fn a_head_that_does_not_belong_to_its_backbone_is_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    // The HHA model's head under the name the RGB backbone expects.
+    copy_pair(
+        dir.path(),
+        "tiny-rgb.backbone.onnx",
+        "tiny-rgbhha.head.onnx",
+        "tiny-rgb.head.onnx",
+    );
+    let e = Scorer::load(
+        &dir.path().join("tiny-rgb.backbone.onnx"),
+        &params(1.0),
+        None,
+    )
+    .expect_err("a foreign head");
+    let msg = format!("{e:#}");
+    assert!(
+        msg.contains("tiny-rgb.head.onnx") && msg.contains("sha256") && msg.contains("belong"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn a_missing_head_and_a_head_loaded_alone_get_named_errors() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::copy(
+        common::model("tiny-rgb.backbone.onnx"),
+        dir.path().join("tiny-rgb.backbone.onnx"),
+    )
+    .expect("copy");
+    let e = Scorer::load(
+        &dir.path().join("tiny-rgb.backbone.onnx"),
+        &params(1.0),
+        None,
+    )
+    .expect_err("no head");
+    let msg = format!("{e:#}");
+    assert!(
+        msg.contains("tiny-rgb.head.onnx") && msg.contains("prop3d.head"),
+        "{msg}"
+    );
+    let e = Scorer::load(&common::model("tiny-rgb.head.onnx"), &params(1.0), None)
+        .expect_err("a head alone");
+    let msg = format!("{e:#}");
+    assert!(
+        msg.contains("tiny-rgb.head.onnx") && msg.contains("load its backbone"),
+        "{msg}"
+    );
+}
