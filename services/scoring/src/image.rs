@@ -61,6 +61,20 @@ impl Resampler {
         self.image.resize(3 * self.out_w * self.out_h, 0.0);
     }
 
+    /// Keeps rows `[top, top + rows)` of the three planes of [`Self::image`], packed at its start
+    /// (`[3, rows, out_w]`): the network's input when it runs on a row band. The next
+    /// [`Self::upscale`] rewrites the whole buffer.
+    pub fn crop_rows(&mut self, top: usize, rows: usize) {
+        let (ow, oh) = (self.out_w, self.out_h);
+        debug_assert!(top + rows <= oh);
+        let plane = ow * oh;
+        for c in 0..3 {
+            let src = c * plane + top * ow;
+            // Each plane's band moves to an offset at or below where it is: memmove order is safe.
+            self.image.copy_within(src..src + rows * ow, c * rows * ow);
+        }
+    }
+
     /// Upscales an interleaved 8-bit image with `channels` 1 (grey, replicated) or 3 (RGB) into
     /// [`Self::image`]. `pixels.len()` must be `w * h * channels`.
     pub fn upscale(&mut self, pixels: &[u8], w: u32, h: u32, channels: usize, s: f32) {

@@ -56,6 +56,14 @@ pub struct ScoringParams {
     pub spin: bool,
     /// The 2D box of a detection (used by per-class NMS and the KITTI 2D metrics).
     pub box2d: Box2dSource,
+    /// Run the network on the band of rows the frame's boxes need, not the whole image: from the
+    /// highest to the lowest box (context boxes included), grown by `row_band_margin`, its top on the
+    /// backbone's stride grid so that the feature grid stays where it was. The sky above the highest
+    /// box and the bonnet below the lowest cost nothing then.
+    pub row_band: bool,
+    /// Source pixels kept above and below the boxes in the band (the features near a cut edge see zero
+    /// padding instead of the image).
+    pub row_band_margin: f32,
 }
 
 impl Default for ScoringParams {
@@ -70,6 +78,8 @@ impl Default for ScoringParams {
             cuda: true,
             spin: false,
             box2d: Box2dSource::Proposal,
+            row_band: true,
+            row_band_margin: 32.0,
         }
     }
 }
@@ -92,6 +102,12 @@ impl ScoringParams {
         }
         if self.max_detections == 0 || self.max_detections > 16384 {
             return Err(bad("max_detections", "must be in 1..=16384"));
+        }
+        if !(self.row_band_margin.is_finite() && (0.0..=4096.0).contains(&self.row_band_margin)) {
+            return Err(bad(
+                "row_band_margin",
+                "must be in 0..=4096 (source pixels)",
+            ));
         }
         Ok(())
     }
@@ -202,6 +218,35 @@ pub fn lidar_disparity_into(
     }
 }
 
+/// The band of rows `(top, height)` of an `oh`-row image that holds every box (`x1 y1 x2 y2`) of
+/// `rois` and `context` grown by `margin`, its top a multiple of `stride`; at least two strides high.
+fn row_band(
+    rois: &[f32],
+    context: &[f32],
+    margin: f32,
+    stride: usize,
+    oh: usize,
+) -> (usize, usize) {
+    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+    for b in rois.chunks_exact(4).chain(context.chunks_exact(4)) {
+        lo = lo.min(b[1]);
+        hi = hi.max(b[3]);
+    }
+    if !(lo.is_finite() && hi.is_finite()) {
+        return (0, oh);
+    }
+    let mut top = ((lo - margin).max(0.0) as usize / stride * stride).min(oh);
+    let mut bottom = ((hi + margin).ceil().max(0.0) as usize).min(oh);
+    let min_h = (2 * stride).min(oh);
+    if bottom < top + min_h {
+        bottom = (top + min_h).min(oh);
+        if bottom < top + min_h {
+            top = (bottom - min_h) / stride * stride;
+        }
+    }
+    (top, bottom - top)
+}
+
 /// Loads the head a backbone names, from the backbone's directory, after checking its sha256.
 fn load_head(
     env: &ort::environment::Environment,
@@ -253,6 +298,8 @@ fn load_head(
 pub struct ScoreStats {
     pub scored: usize,
     pub kept: usize,
+    /// Rows of the network's input (the upscaled height, or the row band).
+    pub rows: usize,
     pub prep_ms: f64,
     pub infer_ms: f64,
     pub decode_ms: f64,
@@ -535,12 +582,41 @@ impl Scorer {
             self.context.extend(c.iter().map(|v| v * s));
         }
         let n = self.selected.len();
+        // The row band: the network sees rows [band0, band0 + oh) of the upscaled image.
+        let (band0, oh) = if self.params.row_band {
+            let stride = self
+                .info
+                .split
+                .as_ref()
+                .map_or(16.0, |si| (1.0 / si.roi_align.spatial_scale).round());
+            row_band(
+                &self.rois,
+                &self.context,
+                self.params.row_band_margin * s,
+                stride.max(1.0) as usize,
+                oh,
+            )
+        } else {
+            (0, oh)
+        };
+        if band0 > 0 || oh < self.resampler.out_h {
+            self.resampler.crop_rows(band0, oh);
+            for b in self
+                .rois
+                .chunks_exact_mut(4)
+                .chain(self.context.chunks_exact_mut(4))
+            {
+                b[1] -= band0 as f32;
+                b[3] -= band0 as f32;
+            }
+        }
+        stats.rows = oh;
         let hha = self.info.channels == Channels::RgbHha;
         let (fx, fy) = (frame.calib.p2[0] as f32, frame.calib.p2[5] as f32);
         let (cx, cy) = (frame.calib.p2[2] as f32, frame.calib.p2[6] as f32);
         let baseline = calib.baseline() as f32;
         // As in training (train/dataset.py): the intrinsics scaled by s.
-        let camera = [fx * s, fy * s, cx * s, cy * s, baseline];
+        let camera = [fx * s, fy * s, cx * s, cy * s - band0 as f32, baseline];
         let plane = frame.plane.unwrap_or([0.0, -1.0, 0.0, 1.65]);
         if hha {
             match frame.disparity {
@@ -575,16 +651,22 @@ impl Scorer {
         let infer = tracing::trace_span!("inference").entered();
         let t1 = Instant::now();
         let inf = |e: ort::Error| ScoringError::Inference(e.to_string());
-        let image = TensorRef::from_array_view(([1usize, 3, oh, ow], &self.resampler.image[..]))
-            .map_err(inf)?;
+        let image =
+            TensorRef::from_array_view(([1usize, 3, oh, ow], &self.resampler.image[..3 * oh * ow]))
+                .map_err(inf)?;
+        let disparity: &[f32] = if hha {
+            self.resampler
+                .disparity
+                .get(band0 * ow..(band0 + oh) * ow)
+                .ok_or_else(|| ScoringError::Inference("disparity band".into()))?
+        } else {
+            &[]
+        };
         let outputs = if let Some(sp) = self.split.as_mut() {
             // Backbone, RoIAlign here, head.
             let feats = if hha {
-                let disp = TensorRef::from_array_view((
-                    [1usize, 1, oh, ow],
-                    &self.resampler.disparity[..],
-                ))
-                .map_err(inf)?;
+                let disp =
+                    TensorRef::from_array_view(([1usize, 1, oh, ow], disparity)).map_err(inf)?;
                 let cam = TensorRef::from_array_view(([5usize], &camera[..])).map_err(inf)?;
                 let pl = TensorRef::from_array_view(([4usize], &plane[..])).map_err(inf)?;
                 let mut slots: [Option<SessionInputValue<'_>>; 4] = Default::default();
@@ -640,9 +722,7 @@ impl Scorer {
         } else if hha {
             let rois = TensorRef::from_array_view(([n, 4usize], &self.rois[..])).map_err(inf)?;
             let ctx = TensorRef::from_array_view(([n, 4usize], &self.context[..])).map_err(inf)?;
-            let disp =
-                TensorRef::from_array_view(([1usize, 1, oh, ow], &self.resampler.disparity[..]))
-                    .map_err(inf)?;
+            let disp = TensorRef::from_array_view(([1usize, 1, oh, ow], disparity)).map_err(inf)?;
             let cam = TensorRef::from_array_view(([5usize], &camera[..])).map_err(inf)?;
             let pl = TensorRef::from_array_view(([4usize], &plane[..])).map_err(inf)?;
             let mut slots: [Option<SessionInputValue<'_>>; 6] = Default::default();
@@ -774,8 +854,8 @@ impl Scorer {
 }
 
 #[cfg(test)]
-mod lidar_disparity_tests {
-    use super::lidar_disparity_into;
+mod tests {
+    use super::{lidar_disparity_into, row_band};
 
     #[test]
     fn the_nearest_point_of_a_pixel_wins_and_points_behind_or_outside_are_dropped() {
@@ -819,5 +899,27 @@ mod lidar_disparity_tests {
         assert_eq!(out[5 * 10 + 5], 10.0);
         assert_eq!(out[5 * 10 + 7], 5.0);
         assert_eq!(out.iter().filter(|d| **d > 0.0).count(), 2);
+    }
+
+    #[test]
+    fn the_row_band_holds_every_box_and_starts_on_the_stride_grid() {
+        // Boxes between rows 150 and 250 of a 375-row image, margin 32: rows 112 (118 floored to 16)
+        // to 282.
+        let rois = [10.0, 160.0, 50.0, 200.0, 300.0, 170.0, 400.0, 250.0];
+        let ctx = [0.0, 150.0, 60.0, 210.0, 280.0, 150.0, 420.0, 250.0];
+        assert_eq!(row_band(&rois, &ctx, 32.0, 16, 375), (112, 170));
+        // The margin reaches past both edges: the whole image.
+        assert_eq!(row_band(&rois, &ctx, 400.0, 16, 375), (0, 375));
+        // A flat box keeps two strides of rows, also at the bottom edge.
+        assert_eq!(
+            row_band(&[0.0, 100.0, 9.0, 100.0], &[], 0.0, 16, 375),
+            (96, 32)
+        );
+        assert_eq!(
+            row_band(&[0.0, 374.0, 9.0, 375.0], &[], 0.0, 16, 375),
+            (336, 39)
+        );
+        // No box: the whole image.
+        assert_eq!(row_band(&[], &[], 32.0, 16, 375), (0, 375));
     }
 }

@@ -168,3 +168,64 @@ fn a_missing_head_and_a_head_loaded_alone_get_named_errors() {
         "{msg}"
     );
 }
+
+/// The row band (`row_band`): the network runs on the rows the boxes need. The tiny models see about
+/// 20 pixels around a feature, less than the margin, so the band must give what the whole image gives;
+/// for the HHA models that also checks the camera's principal point moves with the band.
+#[test]
+fn the_row_band_scores_what_the_whole_image_scores() {
+    let f = common::frame();
+    // The frame's boxes only (they lie between rows ~150 and ~300), so that the band is a real cut.
+    let props = f.proposals.clone();
+    let disparity: Vec<f32> = (0..f.width * f.height)
+        .map(|i| 5.0 + ((i % f.width) as f32 * 0.03) + (i / f.width) as f32 * 0.1)
+        .collect();
+    for model in [
+        "tiny-rgb.onnx",
+        "tiny-rgb.backbone.onnx",
+        "tiny-rgbhha.onnx",
+        "tiny-rgbhha.backbone.onnx",
+    ] {
+        for upscale in [1.0, 1.5] {
+            let whole = ScoringParams {
+                top_n: props.len(),
+                row_band: false,
+                ..params(upscale)
+            };
+            let band = ScoringParams {
+                row_band: true,
+                row_band_margin: 32.0,
+                ..whole.clone()
+            };
+            let mut a = Scorer::load(&common::model(model), &whole, None).expect("load");
+            let mut b = Scorer::load(&common::model(model), &band, None).expect("load");
+            let (mut da, mut db) = (Vec::new(), Vec::new());
+            let input = frame_input(&f, &disparity);
+            let sa = a.score(&input, &props, &mut da).expect("whole");
+            let sb = b.score(&input, &props, &mut db).expect("band");
+            let full = (f.height as f32 * upscale) as usize;
+            assert_eq!(sa.rows, full, "{model}");
+            assert!(
+                sb.rows < full * 3 / 4,
+                "{model} s={upscale}: the band has {} of {full} rows",
+                sb.rows
+            );
+            let (ra, rb) = (a.last_outputs(), b.last_outputs());
+            for (name, x, y) in [
+                ("cls_prob", ra.cls_prob, rb.cls_prob),
+                ("box_deltas", ra.box_deltas, rb.box_deltas),
+                ("orientation", ra.orientation, rb.orientation),
+            ] {
+                let worst = x
+                    .iter()
+                    .zip(y)
+                    .map(|(p, q)| (p - q).abs())
+                    .fold(0.0f32, f32::max);
+                assert!(
+                    worst <= 1e-4,
+                    "{model} s={upscale} {name}: max diff {worst}"
+                );
+            }
+        }
+    }
+}
