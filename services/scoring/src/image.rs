@@ -61,31 +61,68 @@ impl Resampler {
         self.image.resize(3 * self.out_w * self.out_h, 0.0);
     }
 
-    /// Keeps rows `[top, top + rows)` of the three planes of [`Self::image`], packed at its start
-    /// (`[3, rows, out_w]`): the network's input when it runs on a row band. The next
-    /// [`Self::upscale`] rewrites the whole buffer.
-    pub fn crop_rows(&mut self, top: usize, rows: usize) {
-        let (ow, oh) = (self.out_w, self.out_h);
-        debug_assert!(top + rows <= oh);
-        let plane = ow * oh;
-        for c in 0..3 {
-            let src = c * plane + top * ow;
-            // Each plane's band moves to an offset at or below where it is: memmove order is safe.
-            self.image.copy_within(src..src + rows * ow, c * rows * ow);
-        }
+    /// Sizes the buffers for a `w x h` image upscaled by `s` and returns the upscaled size.
+    pub fn prepare_for(&mut self, w: u32, h: u32, s: f32) -> (usize, usize) {
+        self.prepare(w, h, s);
+        (self.out_w, self.out_h)
     }
 
     /// Upscales an interleaved 8-bit image with `channels` 1 (grey, replicated) or 3 (RGB) into
     /// [`Self::image`]. `pixels.len()` must be `w * h * channels`.
     pub fn upscale(&mut self, pixels: &[u8], w: u32, h: u32, channels: usize, s: f32) {
+        let (_, oh) = self.prepare_for(w, h, s);
+        self.upscale_band(pixels, w, h, channels, s, 0..oh);
+    }
+
+    /// As [`Self::upscale`], but only the upscaled image's rows `band` (clamped to it), packed at the start
+    /// of [`Self::image`] as `[3, rows, out_w]`: the network's input when it runs on a row band (the
+    /// rows outside it are never computed).
+    pub fn upscale_band(
+        &mut self,
+        pixels: &[u8],
+        w: u32,
+        h: u32,
+        channels: usize,
+        s: f32,
+        band: std::ops::Range<usize>,
+    ) {
         self.prepare(w, h, s);
-        let (ow, oh) = (self.out_w, self.out_h);
-        let plane = ow * oh;
+        let ow = self.out_w;
+        let top = band.start.min(self.out_h);
+        let rows = band.end.min(self.out_h).saturating_sub(top);
+        let plane = ow * rows;
         let stride = w as usize * channels;
         const INV: f32 = 1.0 / 255.0;
         let (r_plane, rest) = self.image.split_at_mut(plane);
-        let (g_plane, b_plane) = rest.split_at_mut(plane);
-        for (y, ty) in self.ys.iter().enumerate() {
+        let (g_plane, rest) = rest.split_at_mut(plane);
+        let b_plane = &mut rest[..plane];
+        if s == 1.0 {
+            // Every tap is the pixel itself with weight 1 (`x * 1 + y * 0` is exactly `x`): the same
+            // values as the general loop, without the arithmetic.
+            for y in 0..rows {
+                let src = &pixels[(top + y) * stride..][..stride];
+                let base = y * ow;
+                let (r, g, b) = (
+                    &mut r_plane[base..base + ow],
+                    &mut g_plane[base..base + ow],
+                    &mut b_plane[base..base + ow],
+                );
+                if channels == 3 {
+                    for (((px, r), g), b) in src.chunks_exact(3).zip(r).zip(g).zip(b) {
+                        *r = px[0] as f32 * INV;
+                        *g = px[1] as f32 * INV;
+                        *b = px[2] as f32 * INV;
+                    }
+                } else {
+                    for (((&v, r), g), b) in src.iter().zip(r).zip(g).zip(b) {
+                        let v = v as f32 * INV;
+                        (*r, *g, *b) = (v, v, v);
+                    }
+                }
+            }
+            return;
+        }
+        for (y, ty) in self.ys[top..top + rows].iter().enumerate() {
             let row0 = &pixels[ty.i0 as usize * stride..][..stride];
             let row1 = &pixels[ty.i1 as usize * stride..][..stride];
             let wy1 = ty.w1;
@@ -191,5 +228,32 @@ mod tests {
         assert_eq!(r.disparity[2], 0.0);
         assert_eq!(r.disparity[6], 0.0);
         assert_eq!(r.disparity[8], 6.0);
+    }
+
+    /// A band is the same rows as the whole upscale, packed, for the direct path (s = 1, RGB and grey)
+    /// and the interpolating one.
+    #[test]
+    fn a_band_is_the_whole_images_rows() {
+        let (w, h) = (7u32, 9u32);
+        for channels in [1usize, 3] {
+            let px: Vec<u8> = (0..(w * h) as usize * channels)
+                .map(|i| (i * 37 % 251) as u8)
+                .collect();
+            for s in [1.0f32, 1.5] {
+                let mut whole = Resampler::default();
+                whole.upscale(&px, w, h, channels, s);
+                let (ow, oh) = (whole.out_w, whole.out_h);
+                let (top, rows) = (2usize, oh - 5);
+                let mut band = Resampler::default();
+                band.upscale_band(&px, w, h, channels, s, top..top + rows);
+                for c in 0..3 {
+                    for y in 0..rows {
+                        let a = &whole.image[c * ow * oh + (top + y) * ow..][..ow];
+                        let b = &band.image[c * ow * rows + y * ow..][..ow];
+                        assert_eq!(a, b, "channels {channels} s {s} plane {c} row {y}");
+                    }
+                }
+            }
+        }
     }
 }

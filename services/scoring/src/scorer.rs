@@ -570,9 +570,7 @@ impl Scorer {
             return Ok(stats);
         }
         let s = self.params.upscale;
-        self.resampler
-            .upscale(frame.pixels, w, h, frame.channels, s);
-        let (ow, oh) = (self.resampler.out_w, self.resampler.out_h);
+        let (ow, oh) = self.resampler.prepare_for(w, h, s);
         self.rois.clear();
         self.context.clear();
         for &i in &self.selected {
@@ -599,8 +597,10 @@ impl Scorer {
         } else {
             (0, oh)
         };
-        if band0 > 0 || oh < self.resampler.out_h {
-            self.resampler.crop_rows(band0, oh);
+        // Only the band's rows are upscaled, straight into the network's input.
+        self.resampler
+            .upscale_band(frame.pixels, w, h, frame.channels, s, band0..band0 + oh);
+        if band0 > 0 {
             for b in self
                 .rois
                 .chunks_exact_mut(4)
