@@ -7,6 +7,8 @@
 //! (`avg` mode, `half_pixel` coordinates, a fixed sampling ratio), term for term and in the same order,
 //! so the pooled values equal the in-graph ones; the tests compare the two.
 
+use prop3d_simd::{Isa, SimdChoice, multiversion};
+
 /// What the backbone's `prop3d.roi_align` metadata asks for.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RoiAlignSpec {
@@ -56,18 +58,28 @@ impl RoiAlignSpec {
 }
 
 /// Reusable buffers: the channels-last copy of the features and one bin's accumulator.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct RoiAlign {
     nhwc: Vec<f32>,
     acc: Vec<f32>,
+    /// The build of the pooling loop (AVX2 where the CPU has it; every build gives the same bits: Rust
+    /// never contracts `a * b + c` into a fused multiply-add).
+    isa: Isa,
+}
+
+impl Default for RoiAlign {
+    fn default() -> Self {
+        Self::with_isa(Isa::detect(SimdChoice::Auto))
+    }
 }
 
 impl RoiAlign {
-    /// Reserves room for `channels x height x width` features (so that the first frames do not grow it).
-    pub fn with_capacity(features: usize, channels: usize) -> Self {
+    /// With the pooling loop built for `isa` (tests compare the builds).
+    pub fn with_isa(isa: Isa) -> Self {
         Self {
-            nhwc: Vec::with_capacity(features),
-            acc: Vec::with_capacity(channels),
+            nhwc: Vec::new(),
+            acc: Vec::new(),
+            isa,
         }
     }
 
@@ -92,10 +104,25 @@ impl RoiAlign {
     pub fn pool(
         &mut self,
         spec: &RoiAlignSpec,
-        (c, h, w): (usize, usize, usize),
+        dims: (usize, usize, usize),
         boxes: &[f32],
         out: &mut [f32],
     ) {
+        pool_boxes(self.isa, spec, dims, &self.nhwc, &mut self.acc, boxes, out);
+    }
+}
+
+multiversion! {
+    /// [`RoiAlign::pool`]'s loop, over `nhwc` features with `acc` (`c` values) as scratch.
+    fn pool_boxes(
+        spec: &RoiAlignSpec,
+        dims: (usize, usize, usize),
+        nhwc: &[f32],
+        acc: &mut [f32],
+        boxes: &[f32],
+        out: &mut [f32],
+    ) {
+        let (c, h, w) = dims;
         let bins = spec.bins();
         let per_box = c * bins;
         let ratio = spec.sampling_ratio;
@@ -109,7 +136,7 @@ impl RoiAlign {
             let bin_h = (b[3] * spec.spatial_scale - 0.5 - y0) / spec.out_h as f32;
             for ph in 0..spec.out_h {
                 for pw in 0..spec.out_w {
-                    self.acc.iter_mut().for_each(|a| *a = 0.0);
+                    acc.iter_mut().for_each(|a| *a = 0.0);
                     for iy in 0..ratio {
                         let y = y0 + ph as f32 * bin_h + (iy as f32 + 0.5) * bin_h / ratio as f32;
                         for ix in 0..ratio {
@@ -122,19 +149,18 @@ impl RoiAlign {
                             let (xl, xh, lx) = corner(x, w);
                             let (hy, hx) = (1.0 - ly, 1.0 - lx);
                             let (w1, w2, w3, w4) = (hy * hx, hy * lx, ly * hx, ly * lx);
-                            let p1 = &self.nhwc[(yl * w + xl) * c..][..c];
-                            let p2 = &self.nhwc[(yl * w + xh) * c..][..c];
-                            let p3 = &self.nhwc[(yh * w + xl) * c..][..c];
-                            let p4 = &self.nhwc[(yh * w + xh) * c..][..c];
-                            for ((((a, &v1), &v2), &v3), &v4) in
-                                self.acc.iter_mut().zip(p1).zip(p2).zip(p3).zip(p4)
-                            {
-                                *a += w1 * v1 + w2 * v2 + w3 * v3 + w4 * v4;
+                            let p1 = &nhwc[(yl * w + xl) * c..][..c];
+                            let p2 = &nhwc[(yl * w + xh) * c..][..c];
+                            let p3 = &nhwc[(yh * w + xl) * c..][..c];
+                            let p4 = &nhwc[(yh * w + xh) * c..][..c];
+                            let acc = &mut acc[..c];
+                            for k in 0..c {
+                                acc[k] += w1 * p1[k] + w2 * p2[k] + w3 * p3[k] + w4 * p4[k];
                             }
                         }
                     }
                     let bin = ph * spec.out_w + pw;
-                    for (ch, &a) in self.acc.iter().enumerate() {
+                    for (ch, &a) in acc.iter().enumerate() {
                         o[ch * bins + bin] = a / count;
                     }
                 }
@@ -145,7 +171,7 @@ impl RoiAlign {
 
 /// The low and high neighbour of a sample coordinate and its weight toward the high one, clamped as
 /// ONNX Runtime clamps (a coordinate in (-1, 0) reads row 0; at or past the last row, the last row).
-#[inline]
+#[inline(always)]
 fn corner(v: f32, n: usize) -> (usize, usize, f32) {
     let v = v.max(0.0);
     let lo = v as usize;
@@ -218,5 +244,31 @@ mod tests {
             "{:?}",
             &out[c * 4..]
         );
+    }
+
+    #[test]
+    fn every_instruction_set_pools_the_same_bits() {
+        let (c, h, w) = (64usize, 6usize, 9usize);
+        let nchw: Vec<f32> = (0..c * h * w).map(|i| (i as f32 * 0.37).sin()).collect();
+        let spec = RoiAlignSpec::parse("7,7,0.0625,2,avg").expect("spec");
+        let boxes = [
+            -20.0, -8.0, 90.0, 70.0, 3.0, 5.0, 140.0, 95.0, 60.0, 30.0, 61.0, 31.0,
+        ];
+        let mut want = vec![0.0f32; 3 * c * 49];
+        let mut ra = RoiAlign::with_isa(Isa::Portable);
+        ra.set_features(&nchw, c, h, w);
+        ra.pool(&spec, (c, h, w), &boxes, &mut want);
+        for isa in Isa::available() {
+            let mut got = vec![f32::NAN; want.len()];
+            let mut ra = RoiAlign::with_isa(isa);
+            ra.set_features(&nchw, c, h, w);
+            ra.pool(&spec, (c, h, w), &boxes, &mut got);
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{isa:?}"
+            );
+        }
     }
 }
