@@ -17,18 +17,7 @@ fn params() -> ScoringParams {
     }
 }
 
-fn input<'a>(f: &'a common::Frame, disparity: Option<&'a [f32]>) -> FrameInput<'a> {
-    FrameInput {
-        pixels: &f.pixels,
-        width: f.width,
-        height: f.height,
-        channels: 3,
-        calib: &f.calib,
-        disparity,
-        plane: Some([0.0, -1.0, 0.0, 1.65]),
-        lidar_points: None,
-    }
-}
+use common::input;
 
 #[test]
 fn tiny_rgb_model_scores_a_real_frame() {

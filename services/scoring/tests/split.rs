@@ -7,7 +7,7 @@ mod common;
 
 use prop3d_frames::Proposal;
 use prop3d_scoring::contract::Channels;
-use prop3d_scoring::{FrameInput, Scorer, ScoringParams};
+use prop3d_scoring::{Scorer, ScoringParams};
 
 fn params(upscale: f32) -> ScoringParams {
     ScoringParams {
@@ -41,19 +41,6 @@ fn proposals(f: &common::Frame) -> Vec<Proposal> {
     out
 }
 
-fn frame_input<'a>(f: &'a common::Frame, disparity: &'a [f32]) -> FrameInput<'a> {
-    FrameInput {
-        pixels: &f.pixels,
-        width: f.width,
-        height: f.height,
-        channels: 3,
-        calib: &f.calib,
-        disparity: Some(disparity),
-        plane: Some([0.0, -1.0, 0.0, 1.65]),
-        lidar_points: None,
-    }
-}
-
 #[test]
 fn a_split_model_scores_exactly_what_its_fused_model_scores() {
     let f = common::frame();
@@ -85,29 +72,12 @@ fn a_split_model_scores_exactly_what_its_fused_model_scores() {
                 "{head:?}"
             );
             let (mut da, mut db) = (Vec::new(), Vec::new());
-            let input = frame_input(&f, &disparity);
+            let input = common::input(&f, Some(&disparity));
             a.score(&input, &props, &mut da).expect("score fused");
             b.score(&input, &props, &mut db).expect("score split");
-            let (ra, rb) = (a.last_outputs(), b.last_outputs());
-            assert_eq!(ra.selected, rb.selected);
-            assert_eq!(ra.selected.len(), props.len());
-            for (name, x, y) in [
-                ("cls_prob", ra.cls_prob, rb.cls_prob),
-                ("box_deltas", ra.box_deltas, rb.box_deltas),
-                ("orientation", ra.orientation, rb.orientation),
-            ] {
-                assert_eq!(x.len(), y.len(), "{fused} {name}");
-                let worst = x
-                    .iter()
-                    .zip(y)
-                    .map(|(p, q)| (p - q).abs())
-                    .fold(0.0f32, f32::max);
-                // The pooling repeats ONNX Runtime's arithmetic term for term; allow the last bit.
-                assert!(
-                    worst <= 1e-5,
-                    "{fused} s={upscale} {name}: max diff {worst}"
-                );
-            }
+            assert_eq!(a.last_outputs().selected.len(), props.len());
+            // The pooling repeats ONNX Runtime's arithmetic term for term; allow the last bit.
+            common::assert_outputs_close(&a, &b, 1e-5, &format!("{fused} s={upscale}"));
             assert_eq!(da, db, "{fused} s={upscale}: the detections differ");
         }
     }
@@ -200,7 +170,7 @@ fn the_row_band_scores_what_the_whole_image_scores() {
             let mut a = Scorer::load(&common::model(model), &whole, None).expect("load");
             let mut b = Scorer::load(&common::model(model), &band, None).expect("load");
             let (mut da, mut db) = (Vec::new(), Vec::new());
-            let input = frame_input(&f, &disparity);
+            let input = common::input(&f, Some(&disparity));
             let sa = a.score(&input, &props, &mut da).expect("whole");
             let sb = b.score(&input, &props, &mut db).expect("band");
             let full = (f.height as f32 * upscale) as usize;
@@ -210,22 +180,7 @@ fn the_row_band_scores_what_the_whole_image_scores() {
                 "{model} s={upscale}: the band has {} of {full} rows",
                 sb.rows
             );
-            let (ra, rb) = (a.last_outputs(), b.last_outputs());
-            for (name, x, y) in [
-                ("cls_prob", ra.cls_prob, rb.cls_prob),
-                ("box_deltas", ra.box_deltas, rb.box_deltas),
-                ("orientation", ra.orientation, rb.orientation),
-            ] {
-                let worst = x
-                    .iter()
-                    .zip(y)
-                    .map(|(p, q)| (p - q).abs())
-                    .fold(0.0f32, f32::max);
-                assert!(
-                    worst <= 1e-4,
-                    "{model} s={upscale} {name}: max diff {worst}"
-                );
-            }
+            common::assert_outputs_close(&a, &b, 1e-4, &format!("{model} s={upscale}"));
         }
     }
 }

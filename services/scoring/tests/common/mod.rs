@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use prop3d_frames::{Calib, ObjectClass, Proposal};
 use prop3d_kitti::ObjectType;
+use prop3d_scoring::{FrameInput, Scorer};
 
 pub fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
@@ -75,5 +76,38 @@ pub fn frame() -> Frame {
         height: img.height,
         calib,
         proposals,
+    }
+}
+
+/// The frame as the scorer's input, with the flat road plane (and `disparity` for RGB-HHA models).
+pub fn input<'a>(f: &'a Frame, disparity: Option<&'a [f32]>) -> FrameInput<'a> {
+    FrameInput {
+        pixels: &f.pixels,
+        width: f.width,
+        height: f.height,
+        channels: 3,
+        calib: &f.calib,
+        disparity,
+        plane: Some([0.0, -1.0, 0.0, 1.65]),
+        lidar_points: None,
+    }
+}
+
+/// Asserts that two scorers' last raw outputs are within `tol` of each other, output by output.
+pub fn assert_outputs_close(a: &Scorer, b: &Scorer, tol: f32, what: &str) {
+    let (ra, rb) = (a.last_outputs(), b.last_outputs());
+    assert_eq!(ra.selected, rb.selected, "{what}");
+    for (name, x, y) in [
+        ("cls_prob", ra.cls_prob, rb.cls_prob),
+        ("box_deltas", ra.box_deltas, rb.box_deltas),
+        ("orientation", ra.orientation, rb.orientation),
+    ] {
+        assert_eq!(x.len(), y.len(), "{what} {name}");
+        let worst = x
+            .iter()
+            .zip(y)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst <= tol, "{what} {name}: max diff {worst}");
     }
 }
