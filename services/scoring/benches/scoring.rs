@@ -8,7 +8,7 @@
 use std::path::{Path, PathBuf};
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
-use prop3d_scoring::{FrameInput, Scorer, ScoringParams};
+use prop3d_scoring::{Scorer, ScoringParams};
 
 #[path = "support/frame.rs"]
 mod frame;
@@ -45,16 +45,7 @@ fn bench(c: &mut Criterion) {
             ..ScoringParams::default()
         };
         let mut s = Scorer::load(&model, &params, None).expect("model");
-        let input = FrameInput {
-            pixels: &f.pixels,
-            width: f.width,
-            height: f.height,
-            channels: 3,
-            calib: &f.calib,
-            disparity: None,
-            plane: None,
-            lidar_points: None,
-        };
+        let input = f.input();
         let mut out = Vec::new();
         g.bench_with_input(
             BenchmarkId::new(format!("score_x{scale}"), n),

@@ -14,7 +14,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use prop3d_frames::Detection;
-use prop3d_scoring::{FrameInput, Scorer, ScoringParams};
+use prop3d_scoring::{Scorer, ScoringParams};
 
 #[path = "../benches/support/frame.rs"]
 mod frame;
@@ -75,16 +75,7 @@ fn main() {
             Scorer::load(m, &p, None).unwrap_or_else(|e| panic!("{e:#}"))
         })
         .collect();
-    let input = FrameInput {
-        pixels: &f.pixels,
-        width: f.width,
-        height: f.height,
-        channels: 3,
-        calib: &f.calib,
-        disparity: None,
-        plane: None,
-        lidar_points: None,
-    };
+    let input = f.input();
     let k = scorers.len();
     let mut wall = vec![Vec::with_capacity(iters); k];
     let mut cpu = vec![Vec::with_capacity(iters); k];

@@ -5,6 +5,7 @@ use std::path::Path;
 
 use prop3d_frames::{Calib, Proposal};
 use prop3d_geometry::Box3d;
+use prop3d_scoring::FrameInput;
 
 pub struct Frame {
     pub pixels: Vec<u8>,
@@ -61,5 +62,21 @@ pub fn frame(n: usize) -> Frame {
             tr_velo_to_cam,
         },
         proposals,
+    }
+}
+
+impl Frame {
+    /// The scorer's input: the left image and calibration (no disparity, plane or points).
+    pub fn input(&self) -> FrameInput<'_> {
+        FrameInput {
+            pixels: &self.pixels,
+            width: self.width,
+            height: self.height,
+            channels: 3,
+            calib: &self.calib,
+            disparity: None,
+            plane: None,
+            lidar_points: None,
+        }
     }
 }
