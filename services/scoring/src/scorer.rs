@@ -443,8 +443,12 @@ impl Scorer {
             lidar_points: None,
         };
         let mut out = Vec::with_capacity(self.params.max_detections);
-        self.score(&frame, &proposals, &mut out)
-            .map_err(|e| ScoringError::Inference(format!("warm-up run on a blank frame: {e}")))?;
+        // On the whole image, so that the buffers (features, pooled boxes) reach their full size here
+        // and a frame with a taller row band than the warm-up's boxes does not grow them.
+        let row_band = std::mem::replace(&mut self.params.row_band, false);
+        let run = self.score(&frame, &proposals, &mut out);
+        self.params.row_band = row_band;
+        run.map_err(|e| ScoringError::Inference(format!("warm-up run on a blank frame: {e}")))?;
         Ok(())
     }
 
