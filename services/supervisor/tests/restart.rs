@@ -87,6 +87,15 @@ fn shm_entries() -> Vec<String> {
     v
 }
 
+/// Nothing in /dev/shm that was not there `before`.
+fn assert_no_new_shm(before: &[String], stderr: &str) {
+    let leaked: Vec<_> = shm_entries()
+        .into_iter()
+        .filter(|e| !before.contains(e))
+        .collect();
+    assert!(leaked.is_empty(), "left in /dev/shm: {leaked:?}\n{stderr}");
+}
+
 fn stage<'a>(s: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
     s["stages"]
         .as_array()
@@ -178,9 +187,7 @@ fn a_stage_killed_with_sigkill_is_restarted_and_sigterm_leaves_no_shared_memory(
     assert!(ok, "the supervisor did not exit 0\n{stderr}");
     assert!(stderr.contains("stage died; restarting"), "{stderr}");
     // Every segment this run created is gone (the supervisor removed the dead sink's too).
-    let after = shm_entries();
-    let leaked: Vec<_> = after.iter().filter(|e| !before.contains(e)).collect();
-    assert!(leaked.is_empty(), "left in /dev/shm: {leaked:?}\n{stderr}");
+    assert_no_new_shm(&before, &stderr);
     assert!(stdout.contains("latency summary"), "{stdout}");
 }
 
@@ -309,43 +316,17 @@ fn a_stop_during_start_up_exits_0_and_leaves_no_shared_memory() {
     let dir = tempfile::tempdir().expect("tmp");
     let p = prefix("early-stop");
     let before = shm_entries();
-    let cfg = dir.path().join("p.toml");
-    std::fs::write(
-        &cfg,
+    let pipeline = Pipeline::start(
+        dir.path(),
+        &p,
+        "odometry",
         "[pipeline]\nstages = [\"source\", \"depth\", \"sink\"]\n[stages.depth]\nexec = \"sleep 60\"\n",
-    )
-    .expect("config");
-    let mut sup = Guard(
-        prop3d()
-            .args([
-                "run",
-                "--config",
-                cfg.to_str().expect("utf8"),
-                "--bus-prefix",
-                &p,
-            ])
-            .env("PROP3D_RUN_DIR", dir.path())
-            .env("RUST_LOG", "info")
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("spawn"),
     );
     // The depth command never becomes ready (the supervisor would wait `ready_timeout_s`, 30 s): any
     // moment after the supervisor's first steps is during start-up.
     std::thread::sleep(Duration::from_secs(3));
-    signal(sup.0.id(), libc::SIGTERM);
-    let st = common::wait_at_most(&mut sup.0, Duration::from_secs(60), "prop3d run");
-    let mut stderr = String::new();
-    let _ = sup
-        .0
-        .stderr
-        .take()
-        .expect("stderr")
-        .read_to_string(&mut stderr);
-    assert!(st.success(), "{st}\n{stderr}");
+    let (ok, _, stderr) = pipeline.stop();
+    assert!(ok, "{stderr}");
     assert!(stderr.contains("stopped during start-up"), "{stderr}");
-    let after = shm_entries();
-    let leaked: Vec<_> = after.iter().filter(|e| !before.contains(e)).collect();
-    assert!(leaked.is_empty(), "left in /dev/shm: {leaked:?}\n{stderr}");
+    assert_no_new_shm(&before, &stderr);
 }
