@@ -26,7 +26,7 @@ fn main() -> ExitCode {
     let code = match prop3d_depth::stage::daemon::run(&cli.stage, cli.mode) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            tracing::error!("{e:#}");
+            tracing::error!("{}", prop3d_telemetry::chain_message(e.chain()));
             ExitCode::FAILURE
         }
     };

@@ -23,7 +23,7 @@ fn main() -> ExitCode {
     let code = match prop3d_ground::daemon::run(&cli.stage) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            tracing::error!("{e:#}");
+            tracing::error!("{}", prop3d_telemetry::chain_message(e.chain()));
             ExitCode::FAILURE
         }
     };

@@ -25,7 +25,7 @@ fn main() -> ExitCode {
     let code = match prop3d_source::main(&cli.stage, &cli.overrides) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            tracing::error!("{e:#}");
+            tracing::error!("{}", prop3d_telemetry::chain_message(e.chain()));
             ExitCode::FAILURE
         }
     };

@@ -26,7 +26,7 @@ fn main() -> ExitCode {
         Ok(code) => code,
         Err(e) => {
             // The whole chain, so that a config error names file, section and key.
-            let msg = chain_message(&e);
+            let msg = prop3d_telemetry::chain_message(e.chain());
             tracing::error!("{msg}");
             eprintln!("error: {msg}");
             ExitCode::FAILURE
@@ -37,27 +37,8 @@ fn main() -> ExitCode {
     code
 }
 
-/// The error's whole chain, `a: b: c`, each cause once. Many errors display as `{path}: {source}` and
-/// also give that source as their cause; `{e:#}` would then print the cause twice ("No such file or
-/// directory (os error 2): No such file or directory (os error 2)").
-fn chain_message(e: &anyhow::Error) -> String {
-    let mut out = String::new();
-    for cause in e.chain() {
-        let msg = cause.to_string();
-        if out.ends_with(&msg) {
-            continue;
-        }
-        if !out.is_empty() {
-            out.push_str(": ");
-        }
-        out.push_str(&msg);
-    }
-    out
-}
-
 #[cfg(test)]
 mod tests {
-    use super::chain_message;
 
     /// As the workspace's `#[error("{path}: {source}")]` errors: the source in the message and as cause.
     #[derive(Debug)]
@@ -91,11 +72,14 @@ mod tests {
             "--replay /x.mcap: reading its camera info: /x.mcap: no such file: no such file"
         );
         assert_eq!(
-            chain_message(&e),
+            prop3d_telemetry::chain_message(e.chain()),
             "--replay /x.mcap: reading its camera info: /x.mcap: no such file"
         );
         // A chain without repetition is printed as anyhow does.
         let plain = anyhow::anyhow!("inner").context("outer");
-        assert_eq!(chain_message(&plain), format!("{plain:#}"));
+        assert_eq!(
+            prop3d_telemetry::chain_message(plain.chain()),
+            format!("{plain:#}")
+        );
     }
 }

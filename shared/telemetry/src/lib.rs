@@ -219,6 +219,27 @@ impl LatencyRecorder {
     }
 }
 
+/// An error's whole chain, `a: b: c`, each cause once: what every prop3d executable prints when it
+/// fails. Many errors display as `{path}: {source}` and also give that source as their cause, so
+/// anyhow's `{e:#}` would print the cause twice ("No such file or directory (os error 2): No such file
+/// or directory (os error 2)"). Call it with `anyhow::Error::chain()`.
+pub fn chain_message<'a>(
+    causes: impl IntoIterator<Item = &'a (dyn std::error::Error + 'static)>,
+) -> String {
+    let mut out = String::new();
+    for cause in causes {
+        let msg = cause.to_string();
+        if out.ends_with(&msg) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&msg);
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
