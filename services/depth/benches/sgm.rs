@@ -4,7 +4,7 @@
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use prop3d_depth::cli::read_gray;
-use prop3d_depth::sgm::{Paths, Sgm, SgmConfig, SimdChoice};
+use prop3d_depth::sgm::{Paths, Search, Sgm, SgmConfig, SimdChoice};
 
 fn bench(c: &mut Criterion) {
     let Some(root) = prop3d_kitti::kitti_root() else {
@@ -17,20 +17,37 @@ fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("sgm_1242x375_d128");
     g.throughput(Throughput::Elements((w * h) as u64));
     g.sample_size(30);
+    let (ctf, all) = (Search::CoarseToFine, Search::Full);
     let variants = [
-        ("4paths_auto_full", Paths::Four, SimdChoice::Auto, true),
-        ("4paths_auto_raw", Paths::Four, SimdChoice::Auto, false),
-        ("4paths_avx2_full", Paths::Four, SimdChoice::Avx2, true),
+        ("ctf_auto_full", ctf, Paths::Four, SimdChoice::Auto, true),
         (
-            "4paths_portable_full",
+            "ctf_portable_full",
+            ctf,
             Paths::Four,
             SimdChoice::Portable,
             true,
         ),
-        ("8paths_auto_full", Paths::Eight, SimdChoice::Auto, true),
+        ("4paths_auto_full", all, Paths::Four, SimdChoice::Auto, true),
+        ("4paths_auto_raw", all, Paths::Four, SimdChoice::Auto, false),
+        ("4paths_avx2_full", all, Paths::Four, SimdChoice::Avx2, true),
+        (
+            "4paths_portable_full",
+            all,
+            Paths::Four,
+            SimdChoice::Portable,
+            true,
+        ),
+        (
+            "8paths_auto_full",
+            all,
+            Paths::Eight,
+            SimdChoice::Auto,
+            true,
+        ),
     ];
-    for (name, paths, simd, full) in variants {
+    for (name, search, paths, simd, full) in variants {
         let cfg = SgmConfig {
+            search,
             paths,
             simd,
             ..SgmConfig::default()

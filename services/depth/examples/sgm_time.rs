@@ -1,9 +1,9 @@
 //! Times the SGM on one KITTI pair and prints p50/p99/max.
 //!
-//! `cargo run --release -p prop3d-depth --example sgm_time -- [iterations] [paths 4|8] [simd auto|avx2|portable]`
+//! `cargo run --release -p prop3d-depth --example sgm_time -- [iterations] [paths 4|8] [simd auto|avx2|portable] [search coarse-to-fine|full]`
 
 use prop3d_depth::cli::read_gray;
-use prop3d_depth::sgm::{Paths, Sgm, SgmConfig, SimdChoice};
+use prop3d_depth::sgm::{Paths, Search, Sgm, SgmConfig, SimdChoice};
 use std::time::Instant;
 
 fn main() -> anyhow::Result<()> {
@@ -19,6 +19,10 @@ fn main() -> anyhow::Result<()> {
         Some("avx2") => SimdChoice::Avx2,
         _ => SimdChoice::Auto,
     };
+    let search = match args.get(4).map(String::as_str) {
+        Some("full") => Search::Full,
+        _ => Search::CoarseToFine,
+    };
     let root =
         prop3d_kitti::kitti_root().ok_or_else(|| anyhow::anyhow!("shared/data/kitti not found"))?;
     let dir = root.join("object/training");
@@ -27,6 +31,7 @@ fn main() -> anyhow::Result<()> {
     let cfg = SgmConfig {
         paths,
         simd,
+        search,
         ..SgmConfig::default()
     };
     let mut sgm = Sgm::new(w, h, cfg)?;
@@ -48,7 +53,7 @@ fn main() -> anyhow::Result<()> {
     t.sort_by(f64::total_cmp);
     let q = |p: f64| t[((t.len() - 1) as f64 * p).round() as usize];
     println!(
-        "sgm {w}x{h} d128 {paths:?} {:?} threads {}: min {:.1} ms  p50 {:.1} ms  p99 {:.1} ms  max {:.1} ms  (n={iters})",
+        "sgm {w}x{h} d128 {paths:?} {search:?} {:?} threads {}: min {:.1} ms  p50 {:.1} ms  p99 {:.1} ms  max {:.1} ms  (n={iters})",
         sgm.isa(),
         rayon::current_num_threads(),
         t[0],

@@ -464,9 +464,10 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
     };
     let (rows, extras) = evaluate(&root, &cfg.sgm, args.split, args.limit, !args.no_extra)?;
     println!(
-        "SGM: {} disparities, {:?} paths, P1 {} P2 {} (gamma {}), uniqueness {}%, LR {}, speckle {}/{}, \
+        "SGM: {} disparities, {:?} search, {:?} paths, P1 {} P2 {} (gamma {}), uniqueness {}%, LR {}, speckle {}/{}, \
          median {}, fill {}",
         cfg.sgm.num_disparities,
+        cfg.sgm.search,
         cfg.sgm.paths,
         cfg.sgm.p1,
         cfg.sgm.p2,

@@ -536,7 +536,7 @@ mod tests {
             height: 32,
             ..DepthConfig::default()
         };
-        cfg.sgm.num_disparities = 32;
+        cfg.sgm.num_disparities = 64;
         DepthProcessor::new(cfg, mode).expect("processor")
     }
 

@@ -61,7 +61,7 @@ fn daemon_rejects_oversize_adapts_to_size_changes_and_publishes_depth_frames() {
                     height: H,
                     ..DepthConfig::default()
                 };
-                cfg.sgm.num_disparities = 32;
+                cfg.sgm.num_disparities = 64;
                 run_on(&bus, cfg, Mode::Stereo, false, "depth-test", || {
                     stop.load(Ordering::Relaxed)
                 })

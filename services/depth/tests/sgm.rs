@@ -2,7 +2,9 @@
 //! of a known sub-pixel shift, occlusion removal by the left-right check, and named errors.
 
 use prop3d_depth::DepthError;
-use prop3d_depth::sgm::{INVALID_DISP, Paths, Sgm, SgmConfig, SimdChoice, reference};
+use prop3d_depth::sgm::{
+    INVALID_DISP, Paths, Search, Sgm, SgmConfig, SimdChoice, pyramid, reference,
+};
 
 /// xorshift64*: deterministic test noise.
 struct Rng(u64);
@@ -93,6 +95,7 @@ fn render(
 fn raw_cfg(nd: usize, paths: Paths) -> SgmConfig {
     SgmConfig {
         num_disparities: nd,
+        search: Search::Full,
         paths,
         speckle_size: 0,
         median: false,
@@ -341,4 +344,197 @@ fn bad_frames_and_configs_give_named_errors() {
             ..
         })
     ));
+}
+
+/// The windowed oracle with one window of every disparity (start 0, 32 disparities) is the textbook
+/// reference, bit for bit: the infinity outside a window changes nothing when nothing is outside.
+#[test]
+fn windowed_oracle_with_every_disparity_is_the_reference() {
+    let (w, h) = (53, 17);
+    let (l, r) = render(w, h, 11, 8.0, |x, y| 4.0 + x * 0.1 + y * 0.05);
+    let mut cfg = raw_cfg(32, Paths::Four);
+    cfg.lr_max_diff = -1;
+    let want = reference_raw(&l, &r, w, h, &cfg);
+    let got = pyramid::reference_windowed(&l, &r, w, h, &cfg, &vec![0; w * h]);
+    assert_eq!(got.len(), want.len());
+    for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+        assert_eq!(a.to_bits(), b.to_bits(), "pixel ({}, {})", i % w, i / w);
+    }
+}
+
+/// The fast fine pass over windows that move between neighbours (by 0, a few lanes, more than a
+/// window) equals the windowed oracle bit for bit, on every instruction set and thread count.
+#[test]
+fn coarse_to_fine_fine_pass_matches_the_windowed_oracle() {
+    let mut rng = Rng(5);
+    for case in 0..4u64 {
+        let (w, h) = (
+            41 + (rng.next() % 40) as usize,
+            9 + (rng.next() % 16) as usize,
+        );
+        let nd = [64usize, 128, 64, 128][case as usize];
+        let (l, r) = if case == 0 {
+            let l: Vec<u8> = (0..w * h).map(|_| rng.next() as u8).collect();
+            let r: Vec<u8> = (0..w * h).map(|_| rng.next() as u8).collect();
+            (l, r)
+        } else {
+            render(w, h, case, 6.0, |x, y| 5.0 + x * 0.3 + y * 0.2)
+        };
+        let limit = (nd - pyramid::WIN) as u64;
+        // Starts in 2x2 blocks as the guide makes them, every fourth block jumping anywhere, the rest
+        // moving by up to 3 from a smooth ramp.
+        let starts: Vec<u16> = (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as u64, (i / w) as u64);
+                let mut b = Rng((x / 2 + 1000 * (y / 2) + case) * 2 + 1);
+                let v = if b.next().is_multiple_of(4) {
+                    b.next() % (limit + 1)
+                } else {
+                    ((x + y) / 3 + b.next() % 4).min(limit)
+                };
+                v as u16
+            })
+            .collect();
+        let mut cfg = raw_cfg(nd, Paths::Four);
+        cfg.search = Search::CoarseToFine;
+        cfg.p2_gamma = if case == 2 { 0 } else { 32 };
+        let want = pyramid::reference_windowed(&l, &r, w, h, &cfg, &starts);
+        for simd in [SimdChoice::Portable, SimdChoice::Avx2, SimdChoice::Auto] {
+            for threads in [1, 2, 3] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .expect("pool");
+                let cfg = SgmConfig {
+                    simd,
+                    ..cfg.clone()
+                };
+                let got = pool.install(|| {
+                    let mut sgm = Sgm::new(w, h, cfg).expect("config");
+                    let mut got = vec![0f32; w * h];
+                    sgm.compute_fine_raw(&l, &r, &starts, &mut got)
+                        .expect("compute");
+                    got
+                });
+                let bad = got
+                    .iter()
+                    .zip(&want)
+                    .position(|(a, b)| a.to_bits() != b.to_bits());
+                assert_eq!(
+                    bad, None,
+                    "case {case} {w}x{h} nd {nd} {simd:?} {threads} threads: first differing pixel"
+                );
+            }
+        }
+    }
+}
+
+/// Coarse-to-fine end to end on a slanted textured plane with a nearer box in front (a 35-pixel
+/// step): the guide puts each pixel's window around its true disparity on both sides of the step, and
+/// the map is as dense and as right as the full search's.
+#[test]
+fn coarse_to_fine_follows_a_scene_with_a_step_like_the_full_search() {
+    let (w, h) = (160, 48);
+    let inside = |x: f32, y: f32| (60.0..110.0).contains(&x) && (10.0..40.0).contains(&y);
+    let disp = |x: f32, y: f32| {
+        if inside(x, y) {
+            41.0
+        } else {
+            6.0 + x * 0.05 + y * 0.1
+        }
+    };
+    let (l, r) = render(w, h, 3, 4.0, disp);
+    let full_cfg = SgmConfig {
+        num_disparities: 64,
+        search: Search::Full,
+        fill_holes: false,
+        ..SgmConfig::default()
+    };
+    let ctf_cfg = SgmConfig {
+        search: Search::CoarseToFine,
+        ..full_cfg.clone()
+    };
+    // (valid pixels, valid pixels within a pixel of the truth) over the interior, per matcher.
+    let score = |d: &[f32]| {
+        let (mut n, mut good) = (0, 0);
+        for y in 6..h - 6 {
+            for x in 40..w - 6 {
+                let v = d[y * w + x];
+                if v > 0.0 {
+                    n += 1;
+                    good += usize::from((v - disp(x as f32, y as f32)).abs() <= 1.0);
+                }
+            }
+        }
+        (n, good)
+    };
+    let mut a = vec![0f32; w * h];
+    let mut b = vec![0f32; w * h];
+    Sgm::new(w, h, full_cfg)
+        .expect("config")
+        .compute(&l, &r, &mut a)
+        .expect("full");
+    let mut ctf = Sgm::new(w, h, ctf_cfg).expect("config");
+    ctf.compute(&l, &r, &mut b).expect("coarse-to-fine");
+    // The windows follow the scene: around 41 on the box, around the plane's 7-15 elsewhere.
+    let starts = ctf.window_starts().expect("coarse-to-fine has starts");
+    let covers = |x: usize, y: usize| {
+        let s = f32::from(starts[y * w + x]);
+        let t = disp(x as f32, y as f32);
+        t > s && t < s + (pyramid::WIN - 1) as f32
+    };
+    assert!(
+        covers(85, 25) && covers(30, 25) && covers(140, 5),
+        "windows around the truth"
+    );
+    let ((na, ga), (nb, gb)) = (score(&a), score(&b));
+    eprintln!("full {ga}/{na}, coarse-to-fine {gb}/{nb}");
+    assert!(
+        na > 3000 && ga * 100 >= na * 75,
+        "full search: {ga} of {na}"
+    );
+    assert!(
+        nb * 100 >= na * 90,
+        "coarse-to-fine: {nb} valid against {na}"
+    );
+    assert!(
+        gb * na * 100 >= ga * nb * 97,
+        "coarse-to-fine: {gb} of {nb} within a pixel, full {ga} of {na}"
+    );
+}
+
+/// A coarse-to-fine configuration that cannot have a coarse level is refused, naming the field.
+#[test]
+fn coarse_to_fine_configs_are_checked() {
+    let cfg = SgmConfig {
+        search: Search::CoarseToFine,
+        num_disparities: 96,
+        ..SgmConfig::default()
+    };
+    let e = Sgm::new(64, 32, cfg).expect_err("96 is not a multiple of 64");
+    assert!(e.to_string().contains("num_disparities"), "{e}");
+    let cfg = SgmConfig {
+        search: Search::CoarseToFine,
+        paths: Paths::Eight,
+        ..SgmConfig::default()
+    };
+    let e = Sgm::new(64, 32, cfg).expect_err("eight paths");
+    assert!(e.to_string().contains("paths"), "{e}");
+    let cfg = SgmConfig {
+        search: Search::CoarseToFine,
+        uniqueness: 10,
+        ..SgmConfig::default()
+    };
+    let e = Sgm::new(64, 32, cfg).expect_err("uniqueness");
+    assert!(e.to_string().contains("uniqueness"), "{e}");
+    let full = SgmConfig {
+        search: Search::Full,
+        ..SgmConfig::default()
+    };
+    let mut sgm = Sgm::new(64, 32, full).expect("full");
+    let (l, mut d) = (vec![0u8; 64 * 32], vec![0f32; 64 * 32]);
+    let e = sgm
+        .compute_fine_raw(&l, &l, &vec![0; 64 * 32], &mut d)
+        .expect_err("full search has no fine pass");
+    assert!(e.to_string().contains("search"), "{e}");
 }

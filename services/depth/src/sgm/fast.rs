@@ -21,8 +21,9 @@ use super::kernels::{
     Isa, LANES, census_row, cost_pixel, ld8, ld16, min_u8, multiversion, path_step,
 };
 use super::post::PostProcessor;
+use super::pyramid::Pyramid;
 use super::{
-    CENSUS_RX, CENSUS_RY, INVALID_DISP, Paths, SgmConfig, check_len, lr_check_row, p2_lut,
+    CENSUS_RX, CENSUS_RY, INVALID_DISP, Paths, Search, SgmConfig, check_len, lr_check_row, p2_lut,
 };
 use crate::DepthError;
 use rayon::prelude::*;
@@ -89,6 +90,9 @@ pub struct Sgm {
     claim_d: Vec<i32>,
     claim_c: Vec<u32>,
     post: PostProcessor,
+    /// The coarse level and fine-pass scratch with `search = "coarse-to-fine"` (then the full-search
+    /// buffers above are empty).
+    pyr: Option<Box<Pyramid>>,
     timings: SgmTimings,
 }
 
@@ -135,10 +139,17 @@ impl Sgm {
         let rows_per_task = h.div_ceil(threads.clamp(1, h));
         let n_tasks = h.div_ceil(rows_per_task);
         let t_top = n_tasks.div_ceil(2);
-        let four = usize::from(!eight);
+        let full = cfg.search == Search::Full;
+        let pyr = if full {
+            None
+        } else {
+            Some(Box::new(Pyramid::new(w, h, &cfg)?))
+        };
+        // The full search's 4-path buffers (none with coarse-to-fine).
+        let four = usize::from(!eight && full);
         // With 4 paths the diagonal states are one dummy byte per stripe (never read).
         let st = std::array::from_fn(|i| {
-            if i < 2 || eight {
+            if (i < 2 && full) || eight {
                 vec![0u8; w * nd]
             } else {
                 vec![0u8; n_stripes]
@@ -157,7 +168,7 @@ impl Sgm {
             census_l: vec![0; w * h],
             census_r: vec![0; w * h],
             crr: vec![0; (w + nd) * h],
-            store8: if eight {
+            store8: if eight || !full {
                 Vec::new()
             } else {
                 vec![0; w * h * nd]
@@ -193,6 +204,7 @@ impl Sgm {
             claim_d: vec![0; w * h],
             claim_c: vec![0; w * h],
             post: PostProcessor::new(w, h),
+            pyr,
             timings: SgmTimings::default(),
             cfg,
         })
@@ -263,7 +275,26 @@ impl Sgm {
             let t0 = Instant::now();
             tracing::trace_span!("sgm census").in_scope(|| self.census(left, right));
             let t1 = Instant::now();
-            if self.cfg.paths == Paths::Eight {
+            if let Some(pyr) = self.pyr.as_mut() {
+                // Coarse level (its own census, paths and post-processing) counts as "vertical",
+                // the fine pass as "horizontal".
+                tracing::trace_span!("sgm coarse").in_scope(|| pyr.guide(left, right))?;
+                let t2 = Instant::now();
+                tracing::trace_span!("sgm fine").in_scope(|| {
+                    pyr.fine(
+                        self.isa,
+                        &self.cfg,
+                        &self.census_l,
+                        &self.crr,
+                        &self.pad_l,
+                        &mut self.best,
+                        &mut self.bcost,
+                        disp,
+                    )
+                });
+                self.timings.vertical = t2 - t1;
+                self.timings.horizontal = t2.elapsed();
+            } else if self.cfg.paths == Paths::Eight {
                 tracing::trace_span!("sgm paths 1").in_scope(|| self.pass1_eight());
                 let t2 = Instant::now();
                 tracing::trace_span!("sgm paths 2").in_scope(|| self.pass2(disp));
@@ -280,6 +311,59 @@ impl Sgm {
             tracing::trace_span!("sgm lr check").in_scope(|| self.lr_check(disp));
             self.timings.census = t1 - t0;
             self.timings.lr_check = t3.elapsed();
+            Ok(())
+        })
+    }
+
+    /// With `search = "coarse-to-fine"`: the window start of every pixel in the last frame (None
+    /// with the full search).
+    pub fn window_starts(&self) -> Option<&[u16]> {
+        self.pyr.as_ref().map(|p| p.starts())
+    }
+
+    /// With `search = "coarse-to-fine"`: the fine pass alone over windows given by the caller (one
+    /// start per pixel, each `<= num_disparities - pyramid::WIN`), raw (no post-processing), for tests
+    /// against [`super::pyramid::reference_windowed`].
+    pub fn compute_fine_raw(
+        &mut self,
+        left: &[u8],
+        right: &[u8],
+        starts: &[u16],
+        disp: &mut [f32],
+    ) -> Result<(), DepthError> {
+        check_len("left image", left.len(), self.w, self.h)?;
+        check_len("right image", right.len(), self.w, self.h)?;
+        check_len("disparity map", disp.len(), self.w, self.h)?;
+        check_len("window starts", starts.len(), self.w, self.h)?;
+        let limit = self.nd - super::pyramid::WIN;
+        let Some(pyr) = self.pyr.as_mut() else {
+            return Err(DepthError::BadConfig {
+                field: "search",
+                value: 0,
+                expected: "\"coarse-to-fine\" for compute_fine_raw",
+            });
+        };
+        if let Some(&s) = starts.iter().find(|&&s| usize::from(s) > limit) {
+            return Err(DepthError::BadConfig {
+                field: "window start",
+                value: i64::from(s),
+                expected: "<= num_disparities - 32",
+            });
+        }
+        pyr.set_starts(starts);
+        rayon::scope(|_| {
+            self.census(left, right);
+            let pyr = self.pyr.as_mut().expect("checked above");
+            pyr.fine(
+                self.isa,
+                &self.cfg,
+                &self.census_l,
+                &self.crr,
+                &self.pad_l,
+                &mut self.best,
+                &mut self.bcost,
+                disp,
+            );
         });
         Ok(())
     }

@@ -19,6 +19,7 @@
 //! saturating u8 adds never change a minimum. Hence one path fits a byte and a sum of 8 fits a u16.
 
 pub mod post;
+pub mod pyramid;
 pub mod reference;
 
 mod fast;
@@ -59,6 +60,19 @@ pub enum Paths {
     Eight,
 }
 
+/// How the disparities of each pixel are searched.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Search {
+    /// Every disparity `0..num_disparities` at every pixel.
+    Full,
+    /// SGM on the 2x2-averaged pair with half the disparities, then at full resolution a window of
+    /// [`pyramid::WIN`] disparities per pixel around twice the coarse estimate ([`pyramid`]). The
+    /// default: half the depth stage's CPU at D1 5.53 % instead of 5.13 % on val (docs/benchmarks.md).
+    #[default]
+    CoarseToFine,
+}
+
 /// Which instruction set the fast kernels use.
 pub use prop3d_simd::SimdChoice;
 
@@ -69,6 +83,9 @@ pub use prop3d_simd::SimdChoice;
 pub struct SgmConfig {
     /// Number of disparities searched, `0..num_disparities` (a multiple of [`LANES`]).
     pub num_disparities: usize,
+    /// Coarse-to-fine (the default; 4 paths, no uniqueness test, `num_disparities` a multiple of 64)
+    /// or the full search.
+    pub search: Search,
     /// Aggregation directions.
     pub paths: Paths,
     /// Penalty for a disparity change of one pixel.
@@ -100,6 +117,7 @@ impl Default for SgmConfig {
     fn default() -> Self {
         Self {
             num_disparities: 128,
+            search: Search::CoarseToFine,
             paths: Paths::Four,
             p1: 18,
             p2: 120,
@@ -133,6 +151,25 @@ impl SgmConfig {
                 self.num_disparities as i64,
                 "a multiple of 32 in 32..=1024",
             );
+        }
+        if self.search == Search::CoarseToFine {
+            if !self.num_disparities.is_multiple_of(2 * kernels::LANES) {
+                return bad(
+                    "num_disparities",
+                    self.num_disparities as i64,
+                    "a multiple of 64 with search = \"coarse-to-fine\"",
+                );
+            }
+            if self.uniqueness > 0 {
+                return bad(
+                    "uniqueness",
+                    self.uniqueness as i64,
+                    "0 with search = \"coarse-to-fine\" (set search = \"full\" for a uniqueness test)",
+                );
+            }
+            if self.paths != Paths::Four {
+                return bad("paths", 8, "\"four\" with search = \"coarse-to-fine\"");
+            }
         }
         if self.p1 == 0 || self.p1 >= self.p2 {
             return bad("p1", self.p1 as i64, "1..p2");
