@@ -444,8 +444,22 @@ fn coarse_to_fine_follows_a_scene_with_a_step_like_the_full_search() {
         }
     };
     let (l, r) = render(w, h, 3, 4.0, disp);
+    // 64 disparities: a 2x2 coarse level; 128: 4x4.
+    for nd in [64, 128] {
+        step_scene_case(&l, &r, w, h, nd, &disp);
+    }
+}
+
+fn step_scene_case(
+    l: &[u8],
+    r: &[u8],
+    w: usize,
+    h: usize,
+    nd: usize,
+    disp: &dyn Fn(f32, f32) -> f32,
+) {
     let full_cfg = SgmConfig {
-        num_disparities: 64,
+        num_disparities: nd,
         search: Search::Full,
         fill_holes: false,
         ..SgmConfig::default()
@@ -472,10 +486,10 @@ fn coarse_to_fine_follows_a_scene_with_a_step_like_the_full_search() {
     let mut b = vec![0f32; w * h];
     Sgm::new(w, h, full_cfg)
         .expect("config")
-        .compute(&l, &r, &mut a)
+        .compute(l, r, &mut a)
         .expect("full");
     let mut ctf = Sgm::new(w, h, ctf_cfg).expect("config");
-    ctf.compute(&l, &r, &mut b).expect("coarse-to-fine");
+    ctf.compute(l, r, &mut b).expect("coarse-to-fine");
     // The windows follow the scene: around 41 on the box, around the plane's 7-15 elsewhere.
     let starts = ctf.window_starts().expect("coarse-to-fine has starts");
     let covers = |x: usize, y: usize| {
@@ -488,7 +502,7 @@ fn coarse_to_fine_follows_a_scene_with_a_step_like_the_full_search() {
         "windows around the truth"
     );
     let ((na, ga), (nb, gb)) = (score(&a), score(&b));
-    eprintln!("full {ga}/{na}, coarse-to-fine {gb}/{nb}");
+    eprintln!("{nd} disparities: full {ga}/{na}, coarse-to-fine {gb}/{nb}");
     assert!(
         na > 3000 && ga * 100 >= na * 75,
         "full search: {ga} of {na}"

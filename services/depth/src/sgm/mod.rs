@@ -66,9 +66,10 @@ pub enum Paths {
 pub enum Search {
     /// Every disparity `0..num_disparities` at every pixel.
     Full,
-    /// SGM on the 2x2-averaged pair with half the disparities, then at full resolution a window of
-    /// [`pyramid::WIN`] disparities per pixel around twice the coarse estimate ([`pyramid`]). The
-    /// default: half the depth stage's CPU at D1 5.53 % instead of 5.13 % on val (docs/benchmarks.md).
+    /// SGM on the 4x4-averaged pair with a quarter of the disparities (2x2 and half unless
+    /// `num_disparities` is a multiple of 128), then at full resolution a window of [`pyramid::WIN`]
+    /// disparities per pixel around the scaled coarse estimate ([`pyramid`]). The default: D1 5.57 %
+    /// instead of 5.13 % on val for about half the time (docs/benchmarks.md, "Depth").
     #[default]
     CoarseToFine,
 }

@@ -1,6 +1,7 @@
-//! Coarse-to-fine SGM (`search = "coarse-to-fine"`): a full SGM on the 2x2-averaged pair with half the
-//! disparities, then, at full resolution, SGM over a window of [`WIN`] disparities per pixel placed
-//! around twice the coarse estimate (in the spirit of tSGM, Rothermel et al. 2012).
+//! Coarse-to-fine SGM (`search = "coarse-to-fine"`): a full SGM on the 4x4-averaged pair with a quarter of
+//! the disparities (2x2 and half where the disparity count is not a multiple of 128), then, at full
+//! resolution, SGM over a window of [`WIN`] disparities per pixel placed around the scaled coarse
+//! estimate (in the spirit of tSGM, Rothermel et al. 2012).
 //!
 //! The fine pass keeps the SGM recurrence of [`super::reference`] exactly, with disparities outside a
 //! pixel's window treated as infinitely expensive: `L_r(p, d) = C(p, d) + min(L'(q, d), L'(q, d±1) + P1,
@@ -43,6 +44,8 @@ pub(crate) struct Pyramid {
     w: usize,
     h: usize,
     nd: usize,
+    /// Downsampling factor of the coarse level (2 or 4).
+    f: usize,
     wc: usize,
     hc: usize,
     coarse: Box<super::Sgm>,
@@ -93,12 +96,20 @@ impl Pyramid {
                 expected: "at least 4 pixels each with search = \"coarse-to-fine\"",
             });
         }
-        let (wc, hc) = (w / 2, h / 2);
+        // The coarse level: 4x4 averaged with a quarter of the disparities where they come in whole
+        // blocks (128, 256, ...), else 2x2 with half (chosen on train: D1 5.37 % at 4x4, 5.36 % at
+        // 2x2, for 40 % less time).
+        let f = if nd.is_multiple_of(4 * super::LANES) && w >= 16 && h >= 16 {
+            4
+        } else {
+            2
+        };
+        let (wc, hc) = (w / f, h / f);
         let coarse_cfg = SgmConfig {
-            num_disparities: nd / 2,
+            num_disparities: nd / f,
             search: Search::Full,
-            // A quarter of the pixels: a quarter of the speckle size; holes filled so that every
-            // pixel gets a guess.
+            // A quarter of the speckle size (chosen on train: D1 5.37 % against 5.42 % with the size
+            // scaled by the `F * F` fewer pixels); holes filled so that every pixel gets a guess.
             speckle_size: cfg.speckle_size / 4,
             fill_holes: true,
             median: true,
@@ -114,6 +125,7 @@ impl Pyramid {
             w,
             h,
             nd,
+            f,
             wc,
             hc,
             coarse: Box::new(super::Sgm::new(wc, hc, coarse_cfg)?),
@@ -137,20 +149,19 @@ impl Pyramid {
         })
     }
 
-    /// The coarse level: both images averaged 2x2, matched with the full search, post-processed; the
+    /// The coarse level: both images averaged `f x f`, matched with the full search, post-processed; the
     /// window start of every full-resolution pixel.
     pub(crate) fn guide(&mut self, left: &[u8], right: &[u8]) -> Result<(), DepthError> {
-        let (w, wc, hc) = (self.w, self.wc, self.hc);
+        let (w, wc, hc, f) = (self.w, self.wc, self.hc, self.f);
         for (src, dst) in [(left, &mut self.half_l), (right, &mut self.half_r)] {
             dst.par_chunks_mut(wc).enumerate().for_each(|(yc, row)| {
-                let a = &src[2 * yc * w..][..w];
-                let b = &src[(2 * yc + 1) * w..][..w];
                 for (xc, o) in row.iter_mut().enumerate() {
-                    let s = u16::from(a[2 * xc])
-                        + u16::from(a[2 * xc + 1])
-                        + u16::from(b[2 * xc])
-                        + u16::from(b[2 * xc + 1]);
-                    *o = ((s + 2) / 4) as u8;
+                    let mut s = 0u32;
+                    for dy in 0..f {
+                        let r = &src[(f * yc + dy) * w + f * xc..][..f];
+                        s += r.iter().map(|&v| u32::from(v)).sum::<u32>();
+                    }
+                    *o = ((s + (f * f / 2) as u32) / (f * f) as u32) as u8;
                 }
             });
         }
@@ -162,7 +173,7 @@ impl Pyramid {
             .enumerate()
             .for_each(|(yc, row)| {
                 for (xc, o) in row.iter_mut().enumerate() {
-                    *o = window_start(cd, wc, hc, xc, yc, nd);
+                    *o = window_start(cd, wc, hc, xc, yc, nd, f);
                 }
             });
         let cs = &self.cstart;
@@ -170,9 +181,9 @@ impl Pyramid {
             .par_chunks_mut(w)
             .enumerate()
             .for_each(|(y, row)| {
-                let yc = (y / 2).min(hc - 1);
+                let yc = (y / f).min(hc - 1);
                 for (x, o) in row.iter_mut().enumerate() {
-                    *o = cs[yc * wc + (x / 2).min(wc - 1)];
+                    *o = cs[yc * wc + (x / f).min(wc - 1)];
                 }
             });
         Ok(())
@@ -254,10 +265,18 @@ impl Pyramid {
     }
 }
 
-/// Window start of coarse pixel `(xc, yc)`: the window is centred on the range of twice the valid
-/// coarse disparities of its 3x3 neighbourhood (plus [`MARGIN`]) when that range fits, else on twice
+/// Window start of coarse pixel `(xc, yc)`: the window is centred on the range of `f` times the valid
+/// coarse disparities of its 3x3 neighbourhood (plus [`MARGIN`]) when that range fits, else on `f` times
 /// its own disparity; 0 when the neighbourhood has no valid disparity.
-fn window_start(cd: &[f32], wc: usize, hc: usize, xc: usize, yc: usize, nd: usize) -> u16 {
+fn window_start(
+    cd: &[f32],
+    wc: usize,
+    hc: usize,
+    xc: usize,
+    yc: usize,
+    nd: usize,
+    f: usize,
+) -> u16 {
     let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
     for y in yc.saturating_sub(1)..(yc + 2).min(hc) {
         for x in xc.saturating_sub(1)..(xc + 2).min(wc) {
@@ -271,12 +290,13 @@ fn window_start(cd: &[f32], wc: usize, hc: usize, xc: usize, yc: usize, nd: usiz
     if lo > hi {
         return 0;
     }
-    let (lo, hi) = (2.0 * lo - MARGIN, 2.0 * hi + MARGIN);
+    let f = f as f32;
+    let (lo, hi) = (f * lo - MARGIN, f * hi + MARGIN);
     let own = cd[yc * wc + xc];
     let centre = if hi - lo <= (WIN - 1) as f32 || own <= 0.0 {
         0.5 * (lo + hi)
     } else {
-        2.0 * own
+        f * own
     };
     let s = (centre - 0.5 * (WIN - 1) as f32).round();
     s.clamp(0.0, (nd - WIN) as f32) as u16
