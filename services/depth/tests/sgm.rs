@@ -92,6 +92,13 @@ fn render(
     (l, r)
 }
 
+/// The first pixel whose bits differ between two maps.
+fn first_diff(got: &[f32], want: &[f32]) -> Option<usize> {
+    got.iter()
+        .zip(want)
+        .position(|(a, b)| a.to_bits() != b.to_bits())
+}
+
 fn raw_cfg(nd: usize, paths: Paths) -> SgmConfig {
     SgmConfig {
         num_disparities: nd,
@@ -188,12 +195,9 @@ fn fast_matches_reference_for_every_thread_count() {
                 sgm.compute_raw(&l, &r, &mut got).expect("compute");
                 got
             });
-            let bad = got
-                .iter()
-                .zip(&want)
-                .position(|(a, b)| a.to_bits() != b.to_bits());
             assert_eq!(
-                bad, None,
+                first_diff(&got, &want),
+                None,
                 "{paths:?}, {threads} threads: first differing pixel"
             );
         }
@@ -416,12 +420,9 @@ fn coarse_to_fine_fine_pass_matches_the_windowed_oracle() {
                         .expect("compute");
                     got
                 });
-                let bad = got
-                    .iter()
-                    .zip(&want)
-                    .position(|(a, b)| a.to_bits() != b.to_bits());
                 assert_eq!(
-                    bad, None,
+                    first_diff(&got, &want),
+                    None,
                     "case {case} {w}x{h} nd {nd} {simd:?} {threads} threads: first differing pixel"
                 );
             }
@@ -520,27 +521,37 @@ fn step_scene_case(
 /// A coarse-to-fine configuration that cannot have a coarse level is refused, naming the field.
 #[test]
 fn coarse_to_fine_configs_are_checked() {
-    let cfg = SgmConfig {
+    let ctf = SgmConfig {
         search: Search::CoarseToFine,
-        num_disparities: 96,
         ..SgmConfig::default()
     };
-    let e = Sgm::new(64, 32, cfg).expect_err("96 is not a multiple of 64");
-    assert!(e.to_string().contains("num_disparities"), "{e}");
-    let cfg = SgmConfig {
-        search: Search::CoarseToFine,
-        paths: Paths::Eight,
-        ..SgmConfig::default()
-    };
-    let e = Sgm::new(64, 32, cfg).expect_err("eight paths");
-    assert!(e.to_string().contains("paths"), "{e}");
-    let cfg = SgmConfig {
-        search: Search::CoarseToFine,
-        uniqueness: 10,
-        ..SgmConfig::default()
-    };
-    let e = Sgm::new(64, 32, cfg).expect_err("uniqueness");
-    assert!(e.to_string().contains("uniqueness"), "{e}");
+    let bad = [
+        (
+            "num_disparities",
+            SgmConfig {
+                num_disparities: 96,
+                ..ctf.clone()
+            },
+        ),
+        (
+            "paths",
+            SgmConfig {
+                paths: Paths::Eight,
+                ..ctf.clone()
+            },
+        ),
+        (
+            "uniqueness",
+            SgmConfig {
+                uniqueness: 10,
+                ..ctf.clone()
+            },
+        ),
+    ];
+    for (field, cfg) in bad {
+        let e = Sgm::new(64, 32, cfg).expect_err(field);
+        assert!(e.to_string().contains(field), "{field}: {e}");
+    }
     let full = SgmConfig {
         search: Search::Full,
         ..SgmConfig::default()

@@ -280,18 +280,7 @@ impl Sgm {
                 // the fine pass as "horizontal".
                 tracing::trace_span!("sgm coarse").in_scope(|| pyr.guide(left, right))?;
                 let t2 = Instant::now();
-                tracing::trace_span!("sgm fine").in_scope(|| {
-                    pyr.fine(
-                        self.isa,
-                        &self.cfg,
-                        &self.census_l,
-                        &self.crr,
-                        &self.pad_l,
-                        &mut self.best,
-                        &mut self.bcost,
-                        disp,
-                    )
-                });
+                tracing::trace_span!("sgm fine").in_scope(|| self.fine(disp));
                 self.timings.vertical = t2 - t1;
                 self.timings.horizontal = t2.elapsed();
             } else if self.cfg.paths == Paths::Eight {
@@ -353,7 +342,15 @@ impl Sgm {
         pyr.set_starts(starts);
         rayon::scope(|_| {
             self.census(left, right);
-            let pyr = self.pyr.as_mut().expect("checked above");
+            self.fine(disp);
+        });
+        Ok(())
+    }
+
+    /// The coarse-to-fine search's fine pass over the current census and window starts (nothing with
+    /// the full search).
+    fn fine(&mut self, disp: &mut [f32]) {
+        if let Some(pyr) = self.pyr.as_mut() {
             pyr.fine(
                 self.isa,
                 &self.cfg,
@@ -364,8 +361,7 @@ impl Sgm {
                 &mut self.bcost,
                 disp,
             );
-        });
-        Ok(())
+        }
     }
 
     fn census(&mut self, left: &[u8], right: &[u8]) {

@@ -328,6 +328,63 @@ fn pixel(img: &[u8], pw: usize, x: usize, y: usize) -> i32 {
     i32::from(img[(y + CENSUS_RY) * pw + x + CENSUS_RX])
 }
 
+/// What a horizontal path step reads.
+#[derive(Clone, Copy)]
+struct HPath<'a> {
+    geo: Geo,
+    cost: &'a [u8],
+    start: &'a [u16],
+    img: &'a [u8],
+    p1: u8,
+    lut: &'a [u8; 256],
+}
+
+impl HPath<'_> {
+    /// Row slot `r` of the interleaved rows: pixel `p` from column `from` of the same row (None: the
+    /// path starts at `p`).
+    #[inline(always)]
+    fn step(
+        &self,
+        prev: &[u8],
+        cur: &mut [u8],
+        r: usize,
+        p: (usize, usize),
+        from: Option<usize>,
+    ) -> [u8; WIN] {
+        let q = from.map(|x| (x, p.1));
+        let (delta, p2) = link(self.geo, self.start, self.img, self.lut, p, q);
+        let o = self.geo.at(p.0, p.1);
+        step(
+            &prev[r * SLOT..(r + 1) * SLOT],
+            delta,
+            &self.cost[o..o + WIN],
+            self.p1,
+            p2,
+            &mut cur[r * SLOT..(r + 1) * SLOT],
+        )
+    }
+}
+
+/// How pixel `p` continues a path from `q` (None: `p` starts it): the start of `p`'s window minus
+/// `q`'s, and the gradient-adapted P2 of their intensity step.
+#[inline(always)]
+fn link(
+    geo: Geo,
+    start: &[u16],
+    img: &[u8],
+    lut: &[u8; 256],
+    p: (usize, usize),
+    q: Option<(usize, usize)>,
+) -> (Option<isize>, u8) {
+    let Some(q) = q else {
+        return (None, 0);
+    };
+    let (w, pw) = (geo.w, geo.pw);
+    let di = (pixel(img, pw, p.0, p.1) - pixel(img, pw, q.0, q.1)).unsigned_abs();
+    let d = start[p.1 * w + p.0] as isize - start[q.1 * w + q.0] as isize;
+    (Some(d), lut[di as usize])
+}
+
 /// Costs of left pixel `x` for the window `s..s + WIN` (`crr_row`: the right census row reversed and
 /// padded, as in [`super::kernels::cost_pixel`]).
 #[inline(always)]
@@ -424,7 +481,7 @@ multiversion! {
         p1: u8,
         lut: &[u8; 256],
     ) {
-        let Geo { w, h, nd, pw, sw } = geo;
+        let Geo { w, h, nd, sw, .. } = geo;
         let x0 = k * sw;
         let ws = sw.min(w - x0);
         let (s0, s1) = state.split_at_mut(sw * SLOT);
@@ -438,13 +495,7 @@ multiversion! {
                 let s = usize::from(start[y * w + x]);
                 let o = (y * ws + xl) * WIN;
                 cost_win(cl[y * w + x], crow, x, w, s, &mut cost[o..o + WIN]);
-                let (delta, p2) = if y == 0 {
-                    (None, 0)
-                } else {
-                    let sp = start[(y - 1) * w + x] as isize;
-                    let di = (pixel(img, pw, x, y) - pixel(img, pw, x, y - 1)).unsigned_abs();
-                    (Some(s as isize - sp), lut[di as usize])
-                };
+                let (delta, p2) = link(geo, start, img, lut, (x, y), (y > 0).then(|| (x, y - 1)));
                 let l = step(
                     &prev[xl * SLOT..(xl + 1) * SLOT],
                     delta,
@@ -461,15 +512,8 @@ multiversion! {
             let (prev, cur) = if y % 2 == 0 { (&**b, &mut **a) } else { (&**a, &mut **b) };
             for xl in 0..ws {
                 let x = x0 + xl;
-                let s = usize::from(start[y * w + x]);
                 let o = (y * ws + xl) * WIN;
-                let (delta, p2) = if y + 1 == h {
-                    (None, 0)
-                } else {
-                    let sp = start[(y + 1) * w + x] as isize;
-                    let di = (pixel(img, pw, x, y) - pixel(img, pw, x, y + 1)).unsigned_abs();
-                    (Some(s as isize - sp), lut[di as usize])
-                };
+                let (delta, p2) = link(geo, start, img, lut, (x, y), (y + 1 < h).then(|| (x, y + 1)));
                 let l = step(
                     &prev[xl * SLOT..(xl + 1) * SLOT],
                     delta,
@@ -509,30 +553,15 @@ multiversion! {
         bcost: &mut [u32],
         disp: &mut [f32],
     ) {
-        let Geo { w, nd, pw, .. } = geo;
+        let Geo { w, nd, .. } = geo;
         let (s0, s1) = state.split_at_mut(ROWS * SLOT);
         let mut slots = [s0, s1];
         for x in 0..w {
             let [a, b] = &mut slots;
             let (prev, cur) = if x % 2 == 0 { (&**b, &mut **a) } else { (&**a, &mut **b) };
             for r in 0..n {
-                let y = y0 + r;
-                let (delta, p2) = if x == 0 {
-                    (None, 0)
-                } else {
-                    let di = (pixel(img, pw, x, y) - pixel(img, pw, x - 1, y)).unsigned_abs();
-                    let d = start[y * w + x] as isize - start[y * w + x - 1] as isize;
-                    (Some(d), lut[di as usize])
-                };
-                let o = geo.at(x, y);
-                let l = step(
-                    &prev[r * SLOT..(r + 1) * SLOT],
-                    delta,
-                    &cost[o..o + WIN],
-                    p1,
-                    p2,
-                    &mut cur[r * SLOT..(r + 1) * SLOT],
-                );
+                let hp = HPath { geo, cost, start, img, p1, lut };
+                let l = hp.step(prev, cur, r, (x, y0 + r), (x > 0).then(|| x - 1));
                 let q = (r * w + x) * WIN;
                 lr[q..q + WIN].copy_from_slice(&l);
             }
@@ -542,22 +571,9 @@ multiversion! {
             let (prev, cur) = if x % 2 == 0 { (&**b, &mut **a) } else { (&**a, &mut **b) };
             for r in 0..n {
                 let y = y0 + r;
-                let (delta, p2) = if x + 1 == w {
-                    (None, 0)
-                } else {
-                    let di = (pixel(img, pw, x, y) - pixel(img, pw, x + 1, y)).unsigned_abs();
-                    let d = start[y * w + x] as isize - start[y * w + x + 1] as isize;
-                    (Some(d), lut[di as usize])
-                };
+                let hp = HPath { geo, cost, start, img, p1, lut };
+                let l = hp.step(prev, cur, r, (x, y), (x + 1 < w).then(|| x + 1));
                 let o = geo.at(x, y);
-                let l = step(
-                    &prev[r * SLOT..(r + 1) * SLOT],
-                    delta,
-                    &cost[o..o + WIN],
-                    p1,
-                    p2,
-                    &mut cur[r * SLOT..(r + 1) * SLOT],
-                );
                 let q = (r * w + x) * WIN;
                 let (v, hl) = (&vsum[o..o + WIN], &lr[q..q + WIN]);
                 let mut tot = [0u16; WIN];
@@ -603,7 +619,7 @@ pub fn reference_windowed(
     cfg: &SgmConfig,
     start: &[u16],
 ) -> Vec<f32> {
-    use super::reference::{census, cost_volume};
+    use super::reference::{census, cost_volume, path_order};
     let nd = cfg.num_disparities;
     let cl = census(left, w, h);
     let cr = census(right, w, h);
@@ -614,16 +630,7 @@ pub fn reference_windowed(
     let mut sum = vec![0u32; w * h * WIN];
     let mut lr = vec![0u32; w * h * WIN];
     for (dx, dy) in [(1isize, 0isize), (-1, 0), (0, 1), (0, -1)] {
-        let ys: Vec<usize> = if dy >= 0 {
-            (0..h).collect()
-        } else {
-            (0..h).rev().collect()
-        };
-        let xs: Vec<usize> = if dx >= 0 {
-            (0..w).collect()
-        } else {
-            (0..w).rev().collect()
-        };
+        let (ys, xs) = (path_order(h, dy), path_order(w, dx));
         for &y in &ys {
             for &x in &xs {
                 let p = y * w + x;

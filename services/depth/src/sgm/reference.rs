@@ -60,16 +60,7 @@ pub fn aggregate(img: &[u8], cost: &[u8], w: usize, h: usize, cfg: &SgmConfig) -
     let mut sum = vec![0u32; w * h * nd];
     let mut lr = vec![0u32; w * h * nd];
     for &(dx, dy) in &dirs {
-        let ys: Vec<usize> = if dy >= 0 {
-            (0..h).collect()
-        } else {
-            (0..h).rev().collect()
-        };
-        let xs: Vec<usize> = if dx >= 0 {
-            (0..w).collect()
-        } else {
-            (0..w).rev().collect()
-        };
+        let (ys, xs) = (path_order(h, dy), path_order(w, dx));
         for &y in &ys {
             for &x in &xs {
                 let p = y * w + x;
@@ -104,6 +95,15 @@ pub fn aggregate(img: &[u8], cost: &[u8], w: usize, h: usize, cfg: &SgmConfig) -
         }
     }
     sum
+}
+
+/// The order in which a path in direction `step` (along one axis) visits `0..n`.
+pub(crate) fn path_order(n: usize, step: isize) -> Vec<usize> {
+    if step >= 0 {
+        (0..n).collect()
+    } else {
+        (0..n).rev().collect()
+    }
 }
 
 /// Winner-take-all, uniqueness, sub-pixel and left-right check: the raw disparity map.
