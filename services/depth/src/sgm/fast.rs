@@ -353,7 +353,8 @@ impl Sgm {
         if let Some(pyr) = self.pyr.as_mut() {
             pyr.fine(
                 self.isa,
-                &self.cfg,
+                self.cfg.p1,
+                &self.lut,
                 &self.census_l,
                 &self.crr,
                 &self.pad_l,

@@ -205,7 +205,8 @@ impl Pyramid {
     pub(crate) fn fine(
         &mut self,
         isa: Isa,
-        cfg: &SgmConfig,
+        p1: u8,
+        lut: &[u8; 256],
         census_l: &[u64],
         crr: &[u64],
         pad_l: &[u8],
@@ -214,8 +215,6 @@ impl Pyramid {
         disp: &mut [f32],
     ) {
         let (w, h, nd, sw) = (self.w, self.h, self.nd, self.sw);
-        let lut = p2_lut(cfg);
-        let (p1, lut) = (cfg.p1, &lut);
         let pw = w + 2 * CENSUS_RX;
         let geo = Geo { w, h, nd, pw, sw };
         let start = &self.start;
@@ -326,6 +325,17 @@ impl Geo {
 #[inline(always)]
 fn pixel(img: &[u8], pw: usize, x: usize, y: usize) -> i32 {
     i32::from(img[(y + CENSUS_RY) * pw + x + CENSUS_RX])
+}
+
+/// The two state slots of a path as (previous, current) at step `i`: they swap every step.
+#[inline(always)]
+fn prev_cur<'a>(slots: &'a mut [&mut [u8]; 2], i: usize) -> (&'a [u8], &'a mut [u8]) {
+    let [a, b] = slots;
+    if i.is_multiple_of(2) {
+        (&**b, &mut **a)
+    } else {
+        (&**a, &mut **b)
+    }
 }
 
 /// What a horizontal path step reads.
@@ -488,8 +498,7 @@ multiversion! {
         let mut slots = [s0, s1];
         for y in 0..h {
             let crow = &crr[y * (w + nd)..(y + 1) * (w + nd)];
-            let [a, b] = &mut slots;
-            let (prev, cur) = if y % 2 == 0 { (&**b, &mut **a) } else { (&**a, &mut **b) };
+            let (prev, cur) = prev_cur(&mut slots, y);
             for xl in 0..ws {
                 let x = x0 + xl;
                 let s = usize::from(start[y * w + x]);
@@ -508,8 +517,7 @@ multiversion! {
             }
         }
         for y in (0..h).rev() {
-            let [a, b] = &mut slots;
-            let (prev, cur) = if y % 2 == 0 { (&**b, &mut **a) } else { (&**a, &mut **b) };
+            let (prev, cur) = prev_cur(&mut slots, y);
             for xl in 0..ws {
                 let x = x0 + xl;
                 let o = (y * ws + xl) * WIN;
@@ -557,8 +565,7 @@ multiversion! {
         let (s0, s1) = state.split_at_mut(ROWS * SLOT);
         let mut slots = [s0, s1];
         for x in 0..w {
-            let [a, b] = &mut slots;
-            let (prev, cur) = if x % 2 == 0 { (&**b, &mut **a) } else { (&**a, &mut **b) };
+            let (prev, cur) = prev_cur(&mut slots, x);
             for r in 0..n {
                 let hp = HPath { geo, cost, start, img, p1, lut };
                 let l = hp.step(prev, cur, r, (x, y0 + r), (x > 0).then(|| x - 1));
@@ -567,8 +574,7 @@ multiversion! {
             }
         }
         for x in (0..w).rev() {
-            let [a, b] = &mut slots;
-            let (prev, cur) = if x % 2 == 0 { (&**b, &mut **a) } else { (&**a, &mut **b) };
+            let (prev, cur) = prev_cur(&mut slots, x);
             for r in 0..n {
                 let y = y0 + r;
                 let hp = HPath { geo, cost, start, img, p1, lut };
